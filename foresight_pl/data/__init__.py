@@ -1,0 +1,1 @@
+"""Rollout data: schema, WebDataset shards, validation, synthetic rollouts, converters and splits."""

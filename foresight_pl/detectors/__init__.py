@@ -1,0 +1,1 @@
+"""Failure-detector heads (plain nn.Modules) and the LightningModule that trains them."""
