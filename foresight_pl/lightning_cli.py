@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sys
+
 from lightning.pytorch import LightningDataModule, LightningModule
 from lightning.pytorch.cli import LightningCLI
 
@@ -20,5 +22,7 @@ def run_lightning_cli(args: list[str]) -> ForesightCLI:
         save_config_kwargs={"overwrite": True},
         # Modules configure their own optimisers (paper hyper-parameters); YAML optimizer groups are off.
         auto_configure_optimizers=False,
-        args=args,
+        # When called from the console script the args are sys.argv[1:]; passing them again only makes
+        # LightningCLI warn. DDP re-launches the same sys.argv in every rank, so both paths agree.
+        args=None if args == sys.argv[1:] else args,
     )

@@ -1,0 +1,87 @@
+"""Entry-point registry: discovery, lazy loading, type checks and "did you mean" errors on a fake distribution."""
+
+from __future__ import annotations
+
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from foresight_pl.errors import PluginError
+from foresight_pl.registry import BACKBONE_GROUP, BACKBONES, DETECTOR_GROUP, DETECTORS, Registry
+
+
+def _fake_distribution(root: Path, name: str, entry_points: str, module_source: str) -> None:
+    """Write `<name>.py` and a `<name>-0.1.dist-info` that importlib.metadata discovers on sys.path."""
+    (root / f"{name}.py").write_text(textwrap.dedent(module_source))
+    info = root / f"{name}-0.1.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {name}\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text(textwrap.dedent(entry_points))
+
+
+@pytest.fixture
+def fake_plugin(tmp_path, monkeypatch):
+    _fake_distribution(
+        tmp_path,
+        "fake_foresight_plugin",
+        f"""
+        [{BACKBONE_GROUP}]
+        fake-world-model = fake_foresight_plugin:FakeBackbone
+        not-a-backbone = fake_foresight_plugin:NotABackbone
+        broken = fake_foresight_plugin_missing:Thing
+        """,
+        """
+        from foresight_pl.backbones.base import Backbone
+
+        class FakeBackbone(Backbone):
+            feature_dim, action_dim, context_len = 3, 2, 1
+            def encode(self, frames): return frames
+            def predict(self, tokens, chunks, states=None): return tokens
+            def features(self, frames, chunks, states=None): return {}
+
+        class NotABackbone:
+            pass
+        """,
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    return Registry(BACKBONE_GROUP, "backbone", "foresight_pl.backbones.base:Backbone")
+
+
+def test_fake_distribution_is_discovered_and_loads(fake_plugin):
+    assert "fake-world-model" in fake_plugin.names()
+    cls = fake_plugin.get("fake-world-model")
+    assert cls.__name__ == "FakeBackbone"
+    assert fake_plugin.create("fake-world-model").feature_dim == 3
+    info = {row.name: row for row in fake_plugin.infos()}["fake-world-model"]
+    assert (info.distribution, info.version, info.value) == (
+        "fake_foresight_plugin",
+        "0.1",
+        "fake_foresight_plugin:FakeBackbone",
+    )
+
+
+def test_wrong_type_is_rejected_with_origin(fake_plugin):
+    with pytest.raises(PluginError, match=r"not-a-backbone.*fake_foresight_plugin.*subclass of .*Backbone"):
+        fake_plugin.get("not-a-backbone")
+
+
+def test_import_failure_names_distribution(fake_plugin):
+    with pytest.raises(PluginError, match=r"'broken' from 'fake_foresight_plugin'.*failed to import"):
+        fake_plugin.get("broken")
+
+
+def test_unknown_name_suggests_close_names_and_lists_all(fake_plugin):
+    with pytest.raises(PluginError) as info:
+        fake_plugin.get("fake-world-modle")
+    message = str(info.value)
+    assert "Did you mean 'fake-world-model'" in message
+    assert "vjepa2 (foresight-pl)" in message
+    assert BACKBONE_GROUP in message
+    assert not message.startswith("'")  # KeyError would quote the whole text
+
+
+def test_builtins_are_registered_through_entry_points():
+    assert "vjepa2" in BACKBONES.names()
+    assert {"mlp", "lstm", "transformer"} <= set(DETECTORS.names())
+    assert all(row.distribution == "foresight-pl" for row in DETECTORS.infos() if row.group == DETECTOR_GROUP)
