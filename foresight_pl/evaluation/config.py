@@ -1,0 +1,177 @@
+"""The `foresight evaluate` configuration: dataclasses parsed from YAML (plus dotted CLI overrides)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from foresight_pl.errors import ConfigError
+from foresight_pl.evaluation.alpha import PAPER_ALPHAS, check_alphas
+
+FEATURE_KINDS = ("predicted", "hidden", "policy")
+
+
+@dataclass
+class MethodConfig:
+    """One detector to evaluate: a registered head on one feature kind."""
+
+    head: str = "transformer"
+    """Detector head name in the `foresight_pl.detectors` registry (mlp, lstm, transformer, or a plugin)."""
+    features: str = "predicted"
+    """Feature kind the head reads: predicted (z_p), hidden (z_h) or policy (policy embedding)."""
+    name: str | None = None
+    """Row label in the results table; defaults to `<head>/<features>`."""
+    head_args: dict[str, Any] = field(default_factory=dict)
+    """Keyword arguments of the head besides input_dim (e.g. hidden_dim, num_layers, dropout)."""
+
+    @property
+    def label(self) -> str:
+        """The name used in tables, figures and the scores file."""
+        return self.name or f"{self.head}/{self.features}"
+
+
+@dataclass
+class DetectorTrainingConfig:
+    """How each detector is trained in every fold (FailureDetectorModule + FeatureDataModule)."""
+
+    max_epochs: int = 30
+    """Training epochs per fold; the checkpoint with the best val/auroc is kept."""
+    batch_size: int = 32
+    """Episodes per batch (padded to the longest with a mask)."""
+    lr: float = 1e-4
+    """Adam learning rate (paper: 1e-4)."""
+    weight_decay: float = 1e-2
+    """L2 regularisation λ (paper: 1e-2)."""
+    module_args: dict[str, Any] = field(default_factory=dict)
+    """Further FailureDetectorModule keyword arguments (e.g. the early-detection weight)."""
+    accelerator: str = "cpu"
+    """Lightning accelerator for detector training (cpu, gpu, auto)."""
+    devices: int = 1
+    """Devices per detector run; evaluation trains many small models, so 1 is usually fastest."""
+    num_workers: int = 0
+    """DataLoader workers of the FeatureDataModule (feature episodes are small; 0 avoids process start-up)."""
+    seed: int = 0
+    """Seed of each detector run (the same in every fold, so methods differ only by head and features)."""
+
+
+@dataclass
+class PredictorConfig:
+    """Where the world-model features come from."""
+
+    mode: Literal["checkpoint", "per_fold"] = "checkpoint"
+    """checkpoint: `features` was extracted once with a given AC predictor; per_fold: in round r the AC
+    predictor is fitted on all non-test episodes of r and the features are re-extracted (paper protocol)."""
+    fit_config: str | None = None
+    """per_fold only: the predictor `foresight fit` config (e.g. configs/predictor/tiny.yaml)."""
+    extract_config: str | None = None
+    """per_fold only: the `foresight extract` config (e.g. configs/extract/tiny.yaml)."""
+    max_epochs: int | None = None
+    """per_fold only: override of the predictor's epochs (None keeps the fit config's)."""
+
+
+@dataclass
+class EvalConfig:
+    """Everything `foresight evaluate` needs: data, methods, training, α grid and outputs."""
+
+    features: str = ""
+    """Feature-shard directory (features_io format). In per_fold mode: where each round's features go."""
+    splits: str | None = None
+    """Splits file (data.splits format); defaults to `<rollouts>/splits.json`, then `<features>/splits.json`."""
+    output_dir: str = "runs/eval"
+    """Where results.md/csv/json, scores.jsonl, figures/ and the per-fold checkpoints are written."""
+    rollouts: str | None = None
+    """Rollout-shard directory: frames for the qualitative figure and, in per_fold mode, predictor data."""
+    methods: list[MethodConfig] = field(default_factory=lambda: [MethodConfig()])
+    """Methods (head × feature kind) to run on identical splits."""
+    folds: list[int] = field(default_factory=lambda: [0, 1, 2])
+    """Cross-validation rounds to run (round r tests on fold r)."""
+    alphas: list[float] = field(default_factory=lambda: list(PAPER_ALPHAS))
+    """Significance levels α of the band sweep (default: the paper's grid)."""
+    quantile: Literal["finite_sample", "linear"] = "finite_sample"
+    """Band quantile: finite_sample (rank ⌈(n+1)(1−α)⌉, carries the guarantee) or linear (reference code)."""
+    detector: DetectorTrainingConfig = field(default_factory=DetectorTrainingConfig)
+    """Detector training settings shared by every method."""
+    predictor: PredictorConfig = field(default_factory=PredictorConfig)
+    """Source of the features (given checkpoint or per-fold retraining)."""
+    figures: bool = True
+    """Draw the figures (ROC, balanced accuracy vs α, detection time vs balanced accuracy, score curves)."""
+    progress: bool = True
+    """Print one progress line per (method, fold)."""
+
+    def validate(self) -> EvalConfig:
+        """Check values that the types alone do not; raises ConfigError."""
+        if not self.features:
+            raise ConfigError("evaluate config: `features` (feature-shard directory) is required, found nothing")
+        if not self.methods:
+            raise ConfigError("evaluate config: `methods` must list at least one method, found an empty list")
+        self.alphas = list(check_alphas(self.alphas, "evaluate config `alphas`"))
+        labels = [m.label for m in self.methods]
+        if len(set(labels)) != len(labels):
+            raise ConfigError(f"evaluate config: method names must be unique, found {labels}")
+        for m in self.methods:
+            if m.features not in FEATURE_KINDS:
+                raise ConfigError(
+                    f"evaluate config: method {m.label!r} asks for features {m.features!r}; "
+                    f"expected one of {list(FEATURE_KINDS)}"
+                )
+        if not self.folds or len(set(self.folds)) != len(self.folds) or any(f < 0 for f in self.folds):
+            raise ConfigError(f"evaluate config: `folds` must be distinct non-negative rounds, found {self.folds}")
+        if self.detector.max_epochs < 1:
+            raise ConfigError(f"evaluate config: detector.max_epochs must be >= 1, found {self.detector.max_epochs}")
+        if self.predictor.mode == "per_fold":
+            missing = [k for k in ("fit_config", "extract_config") if not getattr(self.predictor, k)]
+            if missing or not self.rollouts:
+                raise ConfigError(
+                    "evaluate config: predictor.mode per_fold needs predictor.fit_config, predictor.extract_config "
+                    f"and rollouts; missing {missing + ([] if self.rollouts else ['rollouts'])}"
+                )
+        return self
+
+    def splits_path(self) -> Path:
+        """The splits file to use: the configured one, else splits.json beside the rollouts or features."""
+        if self.splits:
+            return Path(self.splits)
+        for base in (self.rollouts, self.features):
+            if base and (Path(base) / "splits.json").is_file():
+                return Path(base) / "splits.json"
+        raise ConfigError(
+            "evaluate config: no splits file given and no splits.json found in "
+            f"rollouts={self.rollouts!r} or features={self.features!r}; run `foresight data split` first"
+        )
+
+
+def build_parser():
+    """The jsonargparse parser of `foresight evaluate` (config file + dotted overrides)."""
+    from jsonargparse import ActionConfigFile, ArgumentParser
+
+    parser = ArgumentParser(
+        prog="foresight evaluate",
+        description="Run the paper's 3-fold evaluation protocol and write the results table, figures and scores.",
+        exit_on_error=False,
+    )
+    parser.add_argument("--config", action=ActionConfigFile, help="YAML file with the keys below")
+    parser.add_class_arguments(EvalConfig, nested_key=None, fail_untyped=False)
+    return parser
+
+
+def parse_eval_config(argv: list[str]) -> EvalConfig:
+    """Parse `--config file.yaml` plus overrides into a validated EvalConfig; bad input raises ConfigError."""
+    from jsonargparse import ArgumentError
+
+    parser = build_parser()
+    try:
+        ns = parser.parse_args(argv)
+        init = parser.instantiate_classes(ns)
+    except (ArgumentError, ValueError, TypeError) as err:
+        raise ConfigError(f"foresight evaluate: invalid configuration: {err}") from err
+    values = {k: v for k, v in vars(init).items() if k != "config" and k != "__path__"}
+    return EvalConfig(**values).validate()
+
+
+def load_eval_config(path: str | Path, **overrides: Any) -> EvalConfig:
+    """Load a YAML eval config file, with keyword overrides of top-level keys: -> EvalConfig."""
+    argv = ["--config", str(path)]
+    for key, value in overrides.items():
+        argv += [f"--{key}", str(value)]
+    return parse_eval_config(argv)

@@ -1,0 +1,43 @@
+"""Figure functions: files are written, frame borders switch colour at the latched alarm."""
+
+from __future__ import annotations
+
+import numpy as np
+from PIL import Image
+
+from foresight_pl.evaluation import figures
+
+
+def test_strip_indices_are_uniform_and_distinct():
+    assert figures.strip_indices(100, 10).tolist() == [0, 11, 22, 33, 44, 55, 66, 77, 88, 99]
+    assert figures.strip_indices(4, 10).tolist() == [0, 1, 2, 3]  # short episodes: every frame once
+
+
+def test_border_colours_green_before_red_from_the_alarm_on():
+    green, red = figures.SAFE_COLOR, figures.ALARM_COLOR
+    assert figures.frame_border_colors([0, 5, 10, 15], alarm=10) == [green, green, red, red]
+    assert figures.frame_border_colors([0, 5], alarm=None) == [green, green]
+
+
+def _png_size(path):
+    with Image.open(path) as im:
+        return im.size
+
+
+def test_every_figure_is_written(tmp_path):
+    rng = np.random.default_rng(0)
+    scores = np.linspace(0.1, 0.9, 30)
+    band = np.full(30, 0.5)
+    frames = rng.integers(0, 255, (30, 16, 16, 3), dtype=np.uint8)
+    paths = [
+        figures.plot_score_curve(tmp_path / "curve.png", scores, band, alarm=15, frames=frames, onset=12),
+        figures.plot_score_curve(tmp_path / "curve_noframes.png", scores, band, alarm=None),
+        figures.plot_roc(tmp_path / "roc.png", {"a": (np.array([0, 0.5, 1]), np.array([0, 0.9, 1]), "AUC 0.9")}),
+        figures.plot_balacc_vs_alpha(tmp_path / "ba.png", {"a": ([0.1, 0.2], [0.7, 0.8], [0.1, 0.0], 0.2)}),
+        figures.plot_dettime_vs_balacc(tmp_path / "dt.png", {"a": ([0.4, 0.2], [0.7, 0.8])}),
+    ]
+    for path in paths:
+        width, height = _png_size(path)
+        assert width > 300 and height > 200, path
+    # The frame strip makes the qualitative figure taller than the curve alone.
+    assert _png_size(paths[0])[1] > _png_size(paths[1])[1]
