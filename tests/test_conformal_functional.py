@@ -236,7 +236,7 @@ def test_band_json_round_trip(tmp_path) -> None:
 
 @pytest.mark.parametrize("alpha", [0.0, 1.0, -0.1, 1.5, float("nan"), "x"])
 def test_alpha_outside_unit_interval(alpha) -> None:
-    with pytest.raises(ConfigError, match="between 0 and 1|in \\(0, 1\\)"):
+    with pytest.raises(ConfigError, match=r"between 0 and 1|in \(0, 1\)"):
         fit_band(FIXTURE, alpha)
     with pytest.raises(ConfigError):
         conformal_quantile(np.arange(3.0), alpha)

@@ -259,7 +259,7 @@ class Band:
     @property
     def horizon(self) -> int:
         """Number of calibrated steps L."""
-        return int(len(self.delta))
+        return len(self.delta)
 
     @property
     def is_finite(self) -> bool:
