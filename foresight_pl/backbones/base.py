@@ -1,4 +1,19 @@
-"""The Backbone interface every world model (built in or plugin) implements."""
+"""The Backbone interface every world model (built in or plugin) implements.
+
+A backbone maps the observations and action chunks of a window of K policy calls to latents:
+
+* ``encode(frames (B, K, 3, H, W)) -> tokens (B, K, N, D)``: the frozen visual encoder, one frame per step;
+* ``predict(tokens, chunks (B, K, Hc, A), states (B, K, S) | None) -> (B, K, N, D)``: output step k is the
+  predicted latent of the observation *after* executing chunk k, given steps <= k only (causal);
+* ``features(frames, chunks, states) -> {"hidden": (B, D), "predicted": (B, D)}``: patch-pooled latents of
+  the *last* step of the window (the encoder latent of the last frame, and the prediction after the last
+  chunk).
+
+Plugin authors implement ``encode`` and ``predict``, set the attributes listed on :class:`Backbone`, and
+override :meth:`Backbone.tiny_for_tests` so that the shared contract test
+(:func:`foresight_pl.testing.check_backbone_contract`) can build a small instance. Everything else
+(``pool``, ``encode_frame``, ``features_from_tokens``, ``features``) has a default built on those two.
+"""
 
 from __future__ import annotations
 
@@ -12,14 +27,24 @@ class Backbone(nn.Module, ABC):
     """A frozen visual encoder plus an action-conditioned predictor over policy calls.
 
     Attributes every implementation sets in ``__init__``:
-        feature_dim: width D of the pooled features returned by :meth:`features`.
+        feature_dim: width D of the tokens and of the pooled features returned by :meth:`features`.
         action_dim: width A of one action in a chunk.
-        context_len: number K of policy calls the predictor sees at once.
+        chunk_len: number Hc of actions in one chunk.
+        state_dim: width S of the proprioceptive state, or None if the backbone ignores states.
+        context_len: number K of policy calls the predictor is meant to see at once (the window).
+        image_size: (H, W) of the preprocessed frames :meth:`encode` expects.
+        tokens_per_frame: number N of tokens one frame is encoded to.
+        encoder: the frozen ``nn.Module`` (no gradients, always in eval mode).
     """
 
     feature_dim: int
     action_dim: int
+    chunk_len: int
+    state_dim: int | None
     context_len: int
+    image_size: tuple[int, int]
+    tokens_per_frame: int
+    encoder: nn.Module
 
     @abstractmethod
     def encode(self, frames: torch.Tensor) -> torch.Tensor:
@@ -31,8 +56,32 @@ class Backbone(nn.Module, ABC):
     ) -> torch.Tensor:
         """Predict the latent after each chunk: (B, K, N, D), (B, K, H, A), (B, K, S) -> (B, K, N, D)."""
 
-    @abstractmethod
+    @classmethod
+    def tiny_for_tests(cls) -> Backbone:
+        """A small, fast instance for the contract test and CPU smoke runs; plugins must override this."""
+        raise NotImplementedError(f"{cls.__qualname__} does not define tiny_for_tests()")
+
+    def preprocess(self, frames: torch.Tensor) -> torch.Tensor:
+        """Raw uint8 frames (B, K, H, W, 3) -> model input (B, K, 3, H', W'); the default only permutes/scales."""
+        return frames.permute(0, 1, 4, 2, 3).float().div(255.0)
+
+    def pool(self, tokens: torch.Tensor) -> torch.Tensor:
+        """Mean over patches: (B, K, N, D) -> (B, K, D)."""
+        return tokens.mean(dim=-2)
+
+    def encode_frame(self, frame: torch.Tensor) -> torch.Tensor:
+        """Encode one new frame per batch item (for a ring buffer of tokens): (B, 3, H, W) -> (B, N, D)."""
+        return self.encode(frame[:, None])[:, 0]
+
+    def features_from_tokens(
+        self, tokens: torch.Tensor, chunks: torch.Tensor, states: torch.Tensor | None = None
+    ) -> dict[str, torch.Tensor]:
+        """Pooled latents of the last step from encoded tokens: (B, K, N, D), (B, K, H, A) -> 2 x (B, D)."""
+        predicted = self.predict(tokens, chunks, states)
+        return {"hidden": self.pool(tokens[:, -1:])[:, 0], "predicted": self.pool(predicted[:, -1:])[:, 0]}
+
     def features(
         self, frames: torch.Tensor, chunks: torch.Tensor, states: torch.Tensor | None = None
     ) -> dict[str, torch.Tensor]:
         """Pooled latents of the last step: (B, K, 3, H, W), (B, K, H, A) -> {"hidden", "predicted"}: (B, D)."""
+        return self.features_from_tokens(self.encode(frames), chunks, states)

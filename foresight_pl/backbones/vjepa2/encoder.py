@@ -1,0 +1,116 @@
+"""The V-JEPA 2 video ViT encoder (spec §1): tubelet patch embedding, 3D RoPE blocks, final LayerNorm."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from foresight_pl.backbones.vjepa2.layers import Block, LayerNorm, init_vjepa_weights, run_blocks
+from foresight_pl.backbones.vjepa2.presets import EncoderConfig, encoder_preset
+from foresight_pl.backbones.vjepa2.rope import grid_positions, rope_tables, table_dtype
+
+
+class PatchEmbed3D(nn.Module):
+    """Conv3d tubelet embedding, kernel = stride = (t, p, p): (B, 3, T_in, H, W) -> (B, T*Hp*Wp, D), grid."""
+
+    def __init__(self, embed_dim: int, patch_size: int = 16, tubelet_size: int = 2, in_chans: int = 3) -> None:
+        super().__init__()
+        self.patch_size = patch_size
+        self.tubelet_size = tubelet_size
+        kernel = (tubelet_size, patch_size, patch_size)
+        self.proj = nn.Conv3d(in_chans, embed_dim, kernel_size=kernel, stride=kernel)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, tuple[int, int, int]]:
+        """(B, 3, T_in, H, W) -> tokens (B, N, D) in time-major, row-major order, and the (T, Hp, Wp) grid."""
+        if x.ndim != 5:
+            raise ValueError(f"expected a video tensor (B, 3, T, H, W), found shape {tuple(x.shape)}")
+        _, _, t_in, h, w = x.shape
+        p, tub = self.patch_size, self.tubelet_size
+        if t_in % tub or h % p or w % p:
+            raise ValueError(
+                f"video of {t_in} frames at {h}x{w} does not tile into {tub}-frame tubelets of {p}x{p} patches"
+            )
+        out = self.proj(x)  # (B, D, T, Hp, Wp)
+        grid = (out.shape[2], out.shape[3], out.shape[4])
+        return out.flatten(2).transpose(1, 2), grid
+
+
+class VJEPA2Encoder(nn.Module):
+    """V-JEPA 2 ViT: (B, 3, T_in, H, W) [+ kept token indices (B, M)] -> (B, N or M, D) after the final norm."""
+
+    def __init__(
+        self,
+        embed_dim: int = 1024,
+        depth: int = 24,
+        num_heads: int = 16,
+        mlp_hidden: int = 4096,
+        patch_size: int = 16,
+        tubelet_size: int = 2,
+        img_size: int = 256,
+        activation_checkpointing: bool = False,
+        init_std: float = 0.02,
+    ) -> None:
+        super().__init__()
+        self.embed_dim = embed_dim
+        self.num_heads = num_heads
+        self.head_dim = embed_dim // num_heads
+        self.patch_size = patch_size
+        self.tubelet_size = tubelet_size
+        # Only a default for callers; RoPE positions come from the actual input size (spec §1.2).
+        self.img_size = img_size
+        self.activation_checkpointing = activation_checkpointing
+        self.patch_embed = PatchEmbed3D(embed_dim, patch_size, tubelet_size)
+        self.blocks = nn.ModuleList(Block(embed_dim, num_heads, mlp_hidden) for _ in range(depth))
+        self.norm = LayerNorm(embed_dim)
+        if not any(p.is_meta for p in self.parameters()):
+            init_vjepa_weights(self, self.blocks, std=init_std)
+
+    @classmethod
+    def from_config(cls, config: EncoderConfig | str, **overrides) -> VJEPA2Encoder:
+        """Build from a preset name or an EncoderConfig; keyword overrides win."""
+        cfg = encoder_preset(config) if isinstance(config, str) else config
+        kwargs = dict(
+            embed_dim=cfg.embed_dim,
+            depth=cfg.depth,
+            num_heads=cfg.num_heads,
+            mlp_hidden=cfg.mlp_hidden,
+            patch_size=cfg.patch_size,
+            tubelet_size=cfg.tubelet_size,
+            img_size=cfg.img_size,
+        )
+        kwargs.update(overrides)
+        return cls(**kwargs)
+
+    def forward(
+        self, x: torch.Tensor, masks: torch.Tensor | list[torch.Tensor] | None = None
+    ) -> torch.Tensor:
+        """Video (B, 3, T_in, H, W), optional kept indices (B, M) or a list of them -> (B', N or M, D).
+
+        With a list of masks the masked batches are concatenated along the batch (B' = len(masks) * B),
+        as the reference encoder does.
+        """
+        tokens, grid = self.patch_embed(x)
+        positions = grid_positions(*grid, device=x.device)
+        cos, sin = rope_tables(positions, self.head_dim, table_dtype(tokens.dtype))  # (N, hd)
+        if masks is None:
+            return self._run(tokens, cos[None, None], sin[None, None])
+        mask_list = masks if isinstance(masks, (list, tuple)) else [masks]
+        outs = []
+        for idx in mask_list:
+            if idx.ndim != 2 or idx.shape[0] != tokens.shape[0]:
+                raise ValueError(f"kept indices must be (B={tokens.shape[0]}, M), found {tuple(idx.shape)}")
+            kept = torch.gather(tokens, 1, idx[..., None].expand(-1, -1, tokens.shape[-1]))
+            # Kept tokens keep their original positions (spec §1.6).
+            outs.append(self._run(kept, cos[idx][:, None], sin[idx][:, None]))
+        return torch.cat(outs, dim=0)
+
+    def _run(self, tokens: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
+        use_ckpt = self.activation_checkpointing and self.training
+        return self.norm(run_blocks(self.blocks, tokens, cos, sin, None, use_ckpt))
+
+    def forward_frames(self, frames: torch.Tensor) -> torch.Tensor:
+        """Each image as its own duplicated 2-frame tubelet (spec §1.8): (B, 3, H, W) -> (B, Hp*Wp, D)."""
+        if frames.ndim != 4:
+            raise ValueError(f"expected images (B, 3, H, W), found shape {tuple(frames.shape)}")
+        video = frames[:, :, None].expand(-1, -1, self.tubelet_size, -1, -1)
+        return self(video)
