@@ -1,0 +1,1 @@
+"""Evaluation: rollout-level metrics, the cross-validation protocol, α selection, reports and figures."""
