@@ -24,6 +24,14 @@ def test_round_trip_is_bit_exact_for_float32_scores(tmp_path):
     assert bands2[0].extra == {"quantile": "finite_sample"}
 
 
+def test_infinite_bands_survive_the_round_trip(tmp_path):
+    path = write_scores(tmp_path / "s.jsonl", [], [Band("m", 0, 0.02, np.array([np.inf, np.inf]))])
+    assert '"inf"' in path.read_text()  # strict JSON: no bare Infinity
+    assert np.array_equal(read_scores(path)[1][0].delta, [np.inf, np.inf])
+    with pytest.raises(DataError, match="must not be NaN"):
+        write_scores(tmp_path / "s.jsonl", [], [Band("m", 0, 0.1, np.array([0.1, np.nan]))])
+
+
 def test_band_holds_its_last_value_beyond_the_horizon():
     band = Band("m", 0, 0.1, np.array([0.1, 0.2, 0.3]))
     assert np.array_equal(band.at(2), [0.1, 0.2])

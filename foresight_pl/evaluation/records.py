@@ -9,7 +9,8 @@ One JSON object per line, of two kinds:
   episode (each episode is in the test set of exactly one fold).
 
 Floats are written with full double precision (float32 scores widen exactly), so reading the file back
-gives the very numbers the report was computed from.
+gives the very numbers the report was computed from. A band that is +inf (fewer calibration successes than
+the finite-sample rank of that α needs: it never alarms) is written as the string "inf".
 """
 
 from __future__ import annotations
@@ -63,10 +64,9 @@ class Band:
 
     def at(self, length: int) -> np.ndarray:
         """The band over the first `length` calls, held at its last value beyond its horizon: -> (length,)."""
-        delta = np.asarray(self.delta, dtype=np.float64)
-        if length <= len(delta):
-            return delta[:length]
-        return np.concatenate([delta, np.full(length - len(delta), delta[-1])])
+        from foresight_pl.conformal.functional import band_at
+
+        return band_at(self.delta, length)
 
 
 def _floats(values: np.ndarray) -> list[float]:
@@ -89,10 +89,14 @@ def write_scores(path: str | Path, episodes: Iterable[EpisodeScores], bands: Ite
             delta = np.asarray(band.delta, dtype=np.float64)
             if delta.ndim != 1 or len(delta) == 0:
                 raise DataError(f"{where}: expected a non-empty 1-D band, found shape {delta.shape}")
-            _check_finite(delta, "band values", where)
+            # +inf is legitimate (too few calibration successes for this α: the band never alarms); NaN is not.
+            if np.any(np.isnan(delta)):
+                raise DataError(
+                    f"{where}: band values must not be NaN, found NaN at step {int(np.argmax(np.isnan(delta)))}"
+                )
             row = {"kind": "band", "method": band.method, "fold": int(band.fold), "alpha": float(band.alpha)}
             row.update(band.extra)
-            row["delta"] = _floats(delta)
+            row["delta"] = [v if math.isfinite(v) else str(v) for v in _floats(delta)]
             fh.write(json.dumps(row) + "\n")
         for ep in episodes:
             where = f"episode {ep.episode_id!r} (method {ep.method!r}, fold {ep.fold})"
@@ -143,7 +147,13 @@ def read_scores(path: str | Path) -> tuple[list[EpisodeScores], list[Band]]:
                 if kind == "band":
                     extra = {k: v for k, v in row.items() if k not in {"kind", "method", "fold", "alpha", "delta"}}
                     bands.append(
-                        Band(row["method"], int(row["fold"]), float(row["alpha"]), np.asarray(row["delta"]), extra)
+                        Band(
+                            row["method"],
+                            int(row["fold"]),
+                            float(row["alpha"]),
+                            np.asarray([float(v) for v in row["delta"]], dtype=np.float64),
+                            extra,
+                        )
                     )
                 elif kind == "episode":
                     scores = np.asarray(row["scores"], dtype=np.float64)
