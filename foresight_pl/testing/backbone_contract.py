@@ -1,0 +1,105 @@
+"""The contract every Backbone must meet, as one function a plugin's own tests can call.
+
+    from foresight_pl.testing import check_backbone_contract
+    def test_my_backbone():
+        check_backbone_contract(MyBackbone.tiny_for_tests())
+
+It checks attributes, shapes, that the encoder is frozen (no gradients, eval mode even under train()),
+that the trainable part does receive gradients, and causality: the encoding and the prediction of step k
+do not change when frames, chunks or states after k change, while they do change with step k's own chunk.
+Failures raise AssertionError with a message saying which property broke.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from foresight_pl.backbones.base import Backbone
+
+
+def _inputs(bb: Backbone, batch: int, steps: int, gen: torch.Generator) -> tuple[torch.Tensor, ...]:
+    h, w = bb.image_size
+    raw = torch.randint(0, 256, (batch, steps, h, w, 3), dtype=torch.uint8, generator=gen)
+    chunks = torch.randn(batch, steps, bb.chunk_len, bb.action_dim, generator=gen)
+    states = None if bb.state_dim is None else torch.randn(batch, steps, bb.state_dim, generator=gen)
+    return raw, chunks, states
+
+
+def _maxdiff(a: torch.Tensor, b: torch.Tensor) -> float:
+    return (a.float() - b.float()).abs().max().item()
+
+
+def check_backbone_contract(
+    backbone: Backbone, *, batch: int = 2, steps: int | None = None, seed: int = 0, atol: float = 1e-5
+) -> dict[str, float]:
+    """Assert the Backbone contract on `backbone`; returns the measured causality leak per check (all <= atol)."""
+    bb = backbone
+    assert isinstance(bb, Backbone), f"{type(bb).__name__} is not a foresight_pl Backbone"
+    for attr in ("feature_dim", "action_dim", "chunk_len", "context_len", "tokens_per_frame"):
+        value = getattr(bb, attr, None)
+        assert isinstance(value, int) and value > 0, f"attribute {attr} must be a positive int, found {value!r}"
+    assert bb.state_dim is None or (isinstance(bb.state_dim, int) and bb.state_dim > 0), "bad state_dim"
+    assert len(bb.image_size) == 2, f"image_size must be (H, W), found {bb.image_size!r}"
+    assert isinstance(bb.encoder, torch.nn.Module), "attribute encoder must be an nn.Module"
+    k = steps if steps is not None else min(bb.context_len, 3)
+    assert k >= 2, "the causality check needs at least 2 steps"
+    gen = torch.Generator().manual_seed(seed)
+    raw, chunks, states = _inputs(bb, batch, k, gen)
+    n, d = bb.tokens_per_frame, bb.feature_dim
+
+    # -- shapes ---------------------------------------------------------------------------------------
+    bb.eval()
+    frames = bb.preprocess(raw)
+    assert frames.shape[:2] == (batch, k) and frames.shape[-2:] == tuple(bb.image_size), (
+        f"preprocess must give (B, K, C, H, W) at image_size, found {tuple(frames.shape)}"
+    )
+    with torch.no_grad():
+        tokens = bb.encode(frames)
+        assert tuple(tokens.shape) == (batch, k, n, d), f"encode: {tuple(tokens.shape)}, not {(batch, k, n, d)}"
+        pred = bb.predict(tokens, chunks, states)
+        assert tuple(pred.shape) == (batch, k, n, d), f"predict: {tuple(pred.shape)}, not {(batch, k, n, d)}"
+        feats = bb.features(frames, chunks, states)
+        assert set(feats) >= {"hidden", "predicted"}, f"features keys {sorted(feats)} lack hidden/predicted"
+        for key in ("hidden", "predicted"):
+            assert tuple(feats[key].shape) == (batch, d), f"features[{key!r}] is {tuple(feats[key].shape)}"
+            assert torch.isfinite(feats[key]).all(), f"features[{key!r}] is not finite"
+        one = bb.encode_frame(frames[:, -1])
+        assert _maxdiff(one, tokens[:, -1]) <= atol, "encode_frame differs from encode on the same frame"
+
+    # -- frozen encoder, trainable predictor ----------------------------------------------------------
+    bb.train()
+    assert not bb.encoder.training, "the encoder must stay in eval mode under backbone.train()"
+    assert all(not p.requires_grad for p in bb.encoder.parameters()), "encoder parameters require grad"
+    tokens_t = bb.encode(frames)
+    assert not tokens_t.requires_grad, "encode output carries a graph into the frozen encoder"
+    bb.predict(tokens_t, chunks, states).float().square().mean().backward()
+    assert all(p.grad is None for p in bb.encoder.parameters()), "the frozen encoder received gradients"
+    trainable = [p for p in bb.parameters() if p.requires_grad]
+    assert trainable and any(p.grad is not None and p.grad.abs().sum() > 0 for p in trainable), (
+        "no trainable parameter received a gradient from predict()"
+    )
+    bb.zero_grad(set_to_none=True)
+    bb.eval()
+
+    # -- causality ------------------------------------------------------------------------------------
+    leaks: dict[str, float] = {}
+    with torch.no_grad():
+        for step in range(k - 1):
+            raw2, chunks2, states2 = _inputs(bb, batch, k, torch.Generator().manual_seed(seed + 1 + step))
+            raw2[:, : step + 1] = raw[:, : step + 1]
+            chunks2[:, : step + 1] = chunks[:, : step + 1]
+            if states is not None:
+                states2[:, : step + 1] = states[:, : step + 1]
+            tokens2 = bb.encode(bb.preprocess(raw2))
+            leak_enc = _maxdiff(tokens2[:, : step + 1], tokens[:, : step + 1])
+            assert leak_enc <= atol, f"encode of step {step} changed by {leak_enc:.3g} when later frames changed"
+            pred2 = bb.predict(tokens2, chunks2, states2)
+            leak = _maxdiff(pred2[:, : step + 1], pred[:, : step + 1])
+            assert leak <= atol, f"predict of step {step} changed by {leak:.3g} when later inputs changed"
+            leaks[f"step{step}"] = max(leak, leak_enc)
+        # Sensitivity: the prediction of step 0 must depend on chunk 0 (a constant predictor is not causal).
+        chunks3 = chunks.clone()
+        chunks3[:, 0] += 1.0
+        moved = _maxdiff(bb.predict(tokens, chunks3, states)[:, 0], pred[:, 0])
+        assert moved > atol, "the prediction of step 0 ignores chunk 0"
+    return leaks
