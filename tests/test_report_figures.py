@@ -41,3 +41,16 @@ def test_every_figure_is_written(tmp_path):
         assert width > 300 and height > 200, path
     # The frame strip makes the qualitative figure taller than the curve alone.
     assert _png_size(paths[0])[1] > _png_size(paths[1])[1]
+
+
+def test_frame_strip_borders_carry_the_alarm_colours():
+    frames = np.full((6, 8, 8, 3), 7, dtype=np.uint8)
+    indices = [0, 2, 4]
+    strip = figures.frame_strip(frames, indices, figures.frame_border_colors(indices, alarm=3), border=2, gap=3)
+    assert strip.shape == (12, 3 * 12 + 2 * 3, 3)
+    green = [int(figures.SAFE_COLOR[i : i + 2], 16) for i in (1, 3, 5)]
+    red = [int(figures.ALARM_COLOR[i : i + 2], 16) for i in (1, 3, 5)]
+    assert strip[0, 0].tolist() == green and strip[0, 15].tolist() == green  # frames t=0, t=2
+    assert strip[0, 30].tolist() == red and strip[11, 41].tolist() == red  # frame t=4 >= alarm
+    assert strip[5, 5].tolist() == [7, 7, 7]  # the frame itself is untouched
+    assert strip[5, 13].tolist() == [255, 255, 255]  # white gap between tiles

@@ -27,6 +27,28 @@ def frame_border_colors(indices: Sequence[int], alarm: int | None) -> list[str]:
     return [ALARM_COLOR if alarm is not None and int(t) >= alarm else SAFE_COLOR for t in indices]
 
 
+def _hex_rgb(color: str) -> np.ndarray:
+    return np.array([int(color[i : i + 2], 16) for i in (1, 3, 5)], dtype=np.uint8)
+
+
+def frame_strip(
+    frames: np.ndarray, indices: Sequence[int], colors: Sequence[str], border: int | None = None, gap: int | None = None
+) -> np.ndarray:
+    """The chosen frames side by side, each in a coloured border: (T, H, W, 3) uint8 -> (H', W', 3) uint8."""
+    h, w = frames.shape[1:3]
+    border = border if border is not None else max(2, h // 16)
+    gap = gap if gap is not None else max(2, w // 8)
+    tiles = []
+    for k, (idx, color) in enumerate(zip(indices, colors)):
+        tile = np.empty((h + 2 * border, w + 2 * border, 3), dtype=np.uint8)
+        tile[:] = _hex_rgb(color)
+        tile[border : border + h, border : border + w] = frames[int(idx)]
+        tiles.append(tile)
+        if k < len(indices) - 1:
+            tiles.append(np.full((h + 2 * border, gap, 3), 255, dtype=np.uint8))
+    return np.concatenate(tiles, axis=1)
+
+
 def plot_score_curve(
     path: str | Path,
     scores: np.ndarray,
@@ -46,9 +68,9 @@ def plot_score_curve(
     t = np.arange(len(scores))
     indices = strip_indices(len(scores), num_frames)
     with_frames = frames is not None and len(frames) > 0
-    fig = plt.figure(figsize=(12, 4.6 if with_frames else 3.2))
-    grid = fig.add_gridspec(2 if with_frames else 1, len(indices), height_ratios=[2.2, 1] if with_frames else [1])
-    ax = fig.add_subplot(grid[0, :])
+    fig = plt.figure(figsize=(12, 4.8 if with_frames else 3.2))
+    # Fixed margins instead of tight_layout: the layout pass costs more than drawing on a busy CPU.
+    ax = fig.add_axes((0.06, 0.42, 0.92, 0.5) if with_frames else (0.06, 0.16, 0.92, 0.74))
     ax.plot(t, scores, color="#1F77B4", lw=1.8, label="failure score $s_t$")
     ax.plot(t, band, color=ALARM_COLOR, lw=1.5, ls="--", label=r"threshold $\delta_t$")
     if onset is not None:
@@ -59,24 +81,21 @@ def plot_score_curve(
         ax.annotate(f"alarm t*={alarm}", (alarm, 1.0), xytext=(4, -12), textcoords="offset points",
                     color=ALARM_COLOR, fontsize=9)  # fmt: skip
     ax.set_xlim(0, max(len(scores) - 1, 1))
-    top = max(1.0, float(np.max(band)) * 1.05, float(np.max(scores)) * 1.05)
+    finite_band = band[np.isfinite(band)]
+    top = max(1.0, float(np.max(finite_band, initial=0.0)) * 1.05, float(np.max(scores)) * 1.05)
     ax.set_ylim(0, top)
     ax.set_xlabel("policy call t")
     ax.set_ylabel("score")
     ax.set_title(title, fontsize=10)
     ax.legend(loc="upper left", fontsize=8, frameon=False)
     if with_frames:
-        colors = frame_border_colors(indices, alarm)
-        for k, (idx, color) in enumerate(zip(indices, colors)):
-            fax = fig.add_subplot(grid[1, k])
-            fax.imshow(frames[int(idx)])
-            fax.set_xticks([])
-            fax.set_yticks([])
-            for spine in fax.spines.values():
-                spine.set_edgecolor(color)
-                spine.set_linewidth(4)
-            fax.set_title(f"t={int(idx)}", fontsize=8)
-    fig.tight_layout()
+        strip = frame_strip(np.asarray(frames), indices, frame_border_colors(indices, alarm))
+        sax = fig.add_axes((0.02, 0.02, 0.96, 0.27))
+        sax.imshow(strip, interpolation="nearest")
+        sax.set_axis_off()
+        width = strip.shape[1] / len(indices)
+        for k, idx in enumerate(indices):
+            sax.text((k + 0.5) * width, -2, f"t={int(idx)}", ha="center", va="bottom", fontsize=8)
     return _save(fig, path)
 
 
@@ -139,3 +158,131 @@ def _save(fig, path: str | Path) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+# -- the report's figure set ----------------------------------------------------------------------------
+
+
+def roc_points(labels: Sequence[int], scores: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+    """ROC curve of rollout scores, one point per distinct threshold: (N,), (N,) -> fpr (K,), tpr (K,)."""
+    y = np.asarray(labels, dtype=int)
+    s = np.asarray(scores, dtype=float)
+    n_pos, n_neg = int(y.sum()), int((1 - y).sum())
+    order = np.argsort(-s, kind="mergesort")
+    s, y = s[order], y[order]
+    # The last index of each run of tied scores: a threshold cannot separate ties.
+    cut = np.r_[np.flatnonzero(np.diff(s)), len(s) - 1]
+    tp, fp = np.cumsum(y)[cut], np.cumsum(1 - y)[cut]
+    fpr = np.r_[0.0, fp / n_neg] if n_neg else np.r_[0.0, np.zeros_like(fp, dtype=float)]
+    tpr = np.r_[0.0, tp / n_pos] if n_pos else np.r_[0.0, np.zeros_like(tp, dtype=float)]
+    return fpr, tpr
+
+
+def _pick(candidates: list, key) -> object | None:
+    # The median element by `key` (deterministic: ties broken by episode id).
+    if not candidates:
+        return None
+    ranked = sorted(candidates, key=lambda c: (key(c), c[0].episode_id))
+    return ranked[(len(ranked) - 1) // 2]
+
+
+def draw_report_figures(
+    results: dict,
+    episodes: Sequence,
+    bands: Sequence,
+    out_dir: str | Path,
+    rollouts: str | Path | None = None,
+    methods: Sequence[str] | None = None,
+) -> dict[str, Path]:
+    """Every report figure from results + per-episode scores + bands; frames from `rollouts` if given.
+
+    Score-curve figures are drawn for `methods` (default: the method with the best balanced accuracy):
+    one true positive (the detected failure with the median alarm time) and one true negative (the
+    un-flagged success with the median max score) at the chosen α.
+    """
+    from foresight_pl.conformal.functional import first_alarm
+    from foresight_pl.evaluation.records import band_table
+
+    out = Path(out_dir)
+    paths: dict[str, Path] = {}
+    by_method: dict[str, list] = {}
+    for ep in episodes:
+        by_method.setdefault(ep.method, []).append(ep)
+    rows = {m["method"]: m for m in results["methods"]}
+
+    curves = {}
+    for name, m in rows.items():
+        eps = by_method.get(name, [])
+        fpr, tpr = roc_points([e.label for e in eps], [float(np.max(e.scores)) for e in eps])
+        auc = m["summary"]["auroc"]
+        suffix = f"AUC {auc['mean']:.2f} ± {auc['std']:.2f}" if auc["mean"] is not None else ""
+        curves[name] = (fpr, tpr, suffix)
+    paths["roc"] = plot_roc(out / "roc.png", curves)
+
+    def _series(m: dict, key: str) -> list[float]:
+        return [np.nan if s[key]["mean"] is None else s[key]["mean"] for s in m["sweep"]]
+
+    paths["balacc_vs_alpha"] = plot_balacc_vs_alpha(
+        out / "balacc_vs_alpha.png",
+        {
+            n: (
+                [s["alpha"] for s in m["sweep"]],
+                _series(m, "bal_acc"),
+                [np.nan if s["bal_acc"]["std"] is None else s["bal_acc"]["std"] for s in m["sweep"]],
+                m["chosen_alpha"],
+            )
+            for n, m in rows.items()
+        },
+    )
+    paths["dettime_vs_balacc"] = plot_dettime_vs_balacc(
+        out / "dettime_vs_balacc.png", {n: (_series(m, "det_time"), _series(m, "bal_acc")) for n, m in rows.items()}
+    )
+
+    if methods is None:
+        scored = [(m["summary"]["bal_acc"]["mean"], n) for n, m in rows.items() if m["summary"]["bal_acc"]["mean"]]
+        methods = [max(scored)[1]] if scored else []
+    table = band_table(bands)
+    wanted: dict[str, tuple[str, object, np.ndarray, int | None]] = {}
+    for name in methods:
+        alpha = rows[name]["chosen_alpha"]
+        tps, tns = [], []
+        for ep in by_method.get(name, []):
+            band = table[(name, ep.fold, float(alpha))].at(ep.num_calls)
+            alarm = first_alarm(ep.scores, band)
+            if ep.label == 1 and alarm is not None:
+                tps.append((ep, band, alarm))
+            elif ep.label == 0 and alarm is None:
+                tns.append((ep, band, alarm))
+        tp = _pick(tps, key=lambda c: c[2] / c[0].num_calls)
+        tn = _pick(tns, key=lambda c: float(np.max(c[0].scores)))
+        safe = name.replace("/", "_")
+        for tag, pick in (("true_positive", tp), ("true_negative", tn)):
+            if pick is not None:
+                ep, band, alarm = pick
+                wanted[f"curve_{safe}_{tag}"] = (tag, ep, band, alarm)
+    frames = _load_frames(rollouts, [w[1].episode_id for w in wanted.values()]) if rollouts else {}
+    for key, (tag, ep, band, alarm) in wanted.items():
+        outcome = "failure" if ep.label else "success"
+        alpha = rows[ep.method]["chosen_alpha"]
+        title = (
+            f"{ep.method} | {tag.replace('_', ' ')}: episode {ep.episode_id} (task {ep.task}, {outcome}) | "
+            f"α = {alpha:.2f}, fold {ep.fold}"
+        )
+        paths[key] = plot_score_curve(
+            out / f"{key}.png", ep.scores, band, alarm, frames.get(ep.episode_id), title, onset=ep.failure_onset
+        )
+    return paths
+
+
+def _load_frames(rollouts: str | Path, episode_ids: Sequence[str]) -> dict[str, np.ndarray]:
+    from foresight_pl.data.shards import iter_episodes
+    from foresight_pl.errors import DataError
+
+    ids = sorted(set(episode_ids))
+    if not ids:
+        return {}
+    found = {ep.episode_id: ep.frames for ep in iter_episodes(rollouts, episode_ids=ids)}
+    missing = [i for i in ids if i not in found]
+    if missing:
+        raise DataError(f"rollout shards {rollouts}: no frames for episodes {missing} (wrong `rollouts` directory?)")
+    return found

@@ -1,0 +1,197 @@
+"""The results table from hand-made per-episode scores: hand-computed values, an independent
+recomputation (sklearn ROC-AUC, explicit loops for alarms), the written files and their round trip."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import numpy as np
+import pytest
+from sklearn.metrics import roc_auc_score
+
+from foresight_pl.errors import DataError
+from foresight_pl.evaluation.figures import draw_report_figures, roc_points
+from foresight_pl.evaluation.records import Band, EpisodeScores, read_scores, write_scores
+from foresight_pl.evaluation.report import compute_results, recompute_results, write_results
+
+ALPHAS = (0.1, 0.2)
+
+
+def _hand_fold0(method: str) -> tuple[list[EpisodeScores], list[Band]]:
+    eps = [
+        EpisodeScores(method, 0, "f0a", 1, np.array([0.2, 0.9, 0.4]), task="A", exec_horizon=8, failure_onset=0),
+        EpisodeScores(method, 0, "f0b", 1, np.array([0.1, 0.3, 0.35, 0.2]), task="A", exec_horizon=8),
+        EpisodeScores(method, 0, "s0a", 0, np.array([0.1, 0.2, 0.3]), task="A", exec_horizon=8),
+        EpisodeScores(method, 0, "s0b", 0, np.array([0.5, 0.1]), task="B", exec_horizon=8),
+    ]
+    bands = [Band(method, 0, 0.1, np.full(3, 0.6)), Band(method, 0, 0.2, np.array([0.25, 0.25, 0.3]))]
+    return eps, bands
+
+
+def _random_folds(method: str, rng: np.random.Generator, folds=(1, 2)) -> tuple[list, list]:
+    eps, bands = [], []
+    for fold in folds:
+        for i in range(6):
+            label = i % 2
+            t = int(rng.integers(3, 9))
+            scores = np.clip(rng.normal(0.35 + 0.25 * label, 0.15, t), 0, 1).astype(np.float32)
+            onset = int(rng.integers(0, t)) if label else None
+            eps.append(EpisodeScores(method, fold, f"e{fold}_{i}", label, scores, task="AB"[i % 3 == 0],
+                                     exec_horizon=8, failure_onset=onset))  # fmt: skip
+        for alpha in ALPHAS:
+            bands.append(Band(method, fold, alpha, rng.uniform(0.3, 0.7, int(rng.integers(2, 6))).astype(np.float32)))
+    return eps, bands
+
+
+@pytest.fixture
+def hand_made():
+    rng = np.random.default_rng(7)
+    episodes, bands = [], []
+    for method in ("mlp/hidden", "transformer/predicted"):
+        e0, b0 = _hand_fold0(method)
+        e12, b12 = _random_folds(method, rng)
+        episodes += e0 + e12
+        bands += b0 + b12
+    return episodes, bands
+
+
+def _method(results, name):
+    return next(m for m in results["methods"] if m["method"] == name)
+
+
+def test_fold_values_equal_the_hand_computation(hand_made):
+    results = compute_results(*hand_made)
+    fold0 = _method(results, "mlp/hidden")["folds"][0]
+    # Max scores 0.9, 0.35 (failures) vs 0.3, 0.5 (successes): 3 of 4 pairs ordered -> 0.75.
+    assert fold0["auroc"] == pytest.approx(0.75)
+    a10, a20 = fold0["per_alpha"]
+    # α=0.1, band 0.6: only f0a is flagged (at t=1).
+    assert (a10["tpr"], a10["tnr"], a10["bal_acc"]) == pytest.approx((0.5, 1.0, 0.75))
+    # T-det: (1/4 + undetected 4/4) / 2 with L = 4, the longest test rollout of the fold.
+    assert a10["det_time"] == pytest.approx(0.625)
+    assert a10["detect_time_steps"] == pytest.approx(8.0)  # call 1 × 8 executed steps
+    assert a10["mean_delay"] == pytest.approx(1.0)  # f0a: onset 0, alarm 1
+    # α=0.2, band (0.25, 0.25, 0.3) held at 0.3: every rollout crosses (s0a at t=2, s0b at t=0).
+    assert (a20["tpr"], a20["tnr"], a20["bal_acc"]) == pytest.approx((1.0, 0.0, 0.5))
+    # Early ROC-AUC: task A's shortest rollout has 3 calls, task B's (s0b only... and fold-1/2 B rollouts) fewer.
+    assert results["task_min_step"]["A"] == min(e.num_calls for e in hand_made[0] if e.task == "A")
+
+
+def _independent(episodes, bands):
+    """Recompute the summary with sklearn and explicit loops, sharing no code with the package."""
+    band_of = {(b.method, b.fold, b.alpha): np.asarray(b.delta, dtype=float) for b in bands}
+    out = {}
+    for method in sorted({e.method for e in episodes}):
+        folds = sorted({e.fold for e in episodes if e.method == method})
+        aucs, bal = [], {a: [] for a in ALPHAS}
+        tpr, tnr = {a: [] for a in ALPHAS}, {a: [] for a in ALPHAS}
+        for fold in folds:
+            eps = [e for e in episodes if e.method == method and e.fold == fold]
+            y = [e.label for e in eps]
+            aucs.append(roc_auc_score(y, [max(e.scores) for e in eps]))
+            for a in ALPHAS:
+                delta = band_of[(method, fold, a)]
+                flagged = []
+                for e in eps:
+                    hit = False
+                    for t, s in enumerate(e.scores):
+                        thr = delta[t] if t < len(delta) else delta[-1]
+                        if s >= thr:
+                            hit = True
+                            break
+                    flagged.append(hit)
+                tp = sum(f and l == 1 for f, l in zip(flagged, y))
+                tn = sum((not f) and l == 0 for f, l in zip(flagged, y))
+                tpr[a].append(tp / sum(y))
+                tnr[a].append(tn / (len(y) - sum(y)))
+                bal[a].append((tpr[a][-1] + tnr[a][-1]) / 2)
+        means = {a: sum(v) / len(v) for a, v in bal.items()}
+        best = max(means.values())
+        chosen = min(a for a in ALPHAS if means[a] >= best - 1e-12)
+        out[method] = {
+            "auroc": (np.mean(aucs), np.std(aucs)),
+            "chosen": chosen,
+            "bal_acc": (means[chosen], np.std(bal[chosen])),
+            "tpr": (np.mean(tpr[chosen]), np.std(tpr[chosen])),
+            "tnr": (np.mean(tnr[chosen]), np.std(tnr[chosen])),
+        }
+    return out
+
+
+def test_table_values_equal_an_independent_recomputation(hand_made):
+    results = compute_results(*hand_made)
+    reference = _independent(*hand_made)
+    assert [m["method"] for m in results["methods"]] == ["mlp/hidden", "transformer/predicted"]
+    for name, ref in reference.items():
+        m = _method(results, name)
+        assert m["chosen_alpha"] == ref["chosen"]
+        for key in ("auroc", "bal_acc", "tpr", "tnr"):
+            assert (m["summary"][key]["mean"], m["summary"][key]["std"]) == pytest.approx(ref[key]), (name, key)
+        assert m["n_episodes"] == 16 and m["n_folds"] == 3
+
+
+def test_files_are_written_and_results_json_recomputes_from_scores(tmp_path, hand_made):
+    episodes, bands = hand_made
+    scores_file = write_scores(tmp_path / "scores.jsonl", episodes, bands)
+    results = recompute_results(scores_file)
+    paths = write_results(results, tmp_path)
+    for path in paths.values():
+        assert path.is_file() and path.stat().st_size > 0
+    assert json.loads(paths["json"].read_text()) == recompute_results(scores_file)
+    # The file order of episodes does not matter.
+    eps2, bands2 = read_scores(scores_file)
+    assert compute_results(eps2[::-1], bands2[::-1]) == results
+
+    reference = _independent(episodes, bands)
+    md = paths["md"].read_text()
+    for name, ref in reference.items():
+        row = next(line for line in md.splitlines() if line.startswith(f"| {name} "))
+        assert f"{ref['auroc'][0]:.2f} ± {ref['auroc'][1]:.2f}" in row
+        assert f"{ref['bal_acc'][0]:.2f} ± {ref['bal_acc'][1]:.2f}" in row
+        assert f"| {ref['chosen']:.2f} |" in row
+    assert "## ROC-AUC by feature kind" in md  # hidden and predicted both present
+
+    rows = list(csv.DictReader(paths["csv"].open()))
+    assert [r["method"] for r in rows] == ["mlp/hidden", "transformer/predicted"]
+    assert float(rows[0]["auroc_mean"]) == pytest.approx(reference["mlp/hidden"]["auroc"][0])
+    sweep = list(csv.DictReader(paths["sweep"].open()))
+    assert len(sweep) == 2 * 3 * len(ALPHAS)  # method × fold × α
+
+
+def test_figures_from_hand_made_scores(tmp_path, hand_made):
+    episodes, bands = hand_made
+    results = compute_results(episodes, bands)
+    paths = draw_report_figures(results, episodes, bands, tmp_path / "figures")
+    names = {p.name for p in paths.values()}
+    assert {"roc.png", "balacc_vs_alpha.png", "dettime_vs_balacc.png"} <= names
+    assert any(n.endswith("true_positive.png") for n in names)
+    for path in paths.values():
+        assert path.is_file() and path.stat().st_size > 1000
+
+
+def test_roc_points_give_sklearn_auc():
+    rng = np.random.default_rng(3)
+    y = rng.integers(0, 2, 40)
+    s = np.round(rng.random(40), 1)  # many ties
+    fpr, tpr = roc_points(y, s)
+    assert np.trapezoid(tpr, fpr) == pytest.approx(roc_auc_score(y, s))
+
+
+def test_undefined_folds_and_bad_input():
+    # A fold without failures: its ROC-AUC and TPR are undefined (null) and left out of the mean.
+    eps = [EpisodeScores("m", 0, "a", 1, np.array([0.9])), EpisodeScores("m", 0, "b", 0, np.array([0.1])),
+           EpisodeScores("m", 1, "c", 0, np.array([0.2])), EpisodeScores("m", 1, "d", 0, np.array([0.3]))]  # fmt: skip
+    bands = [Band("m", f, 0.1, np.array([0.5])) for f in (0, 1)]
+    res = compute_results(eps, bands)
+    m = res["methods"][0]
+    assert m["summary"]["auroc"]["values"] == [1.0, None]
+    assert m["summary"]["auroc"]["mean"] == 1.0 and m["summary"]["auroc"]["n"] == 1
+    assert m["summary"]["bal_acc"]["mean"] == 1.0
+    assert math.isclose(m["summary"]["tnr"]["mean"], 1.0)
+    with pytest.raises(DataError, match="fold 1: episode scores but no band"):
+        compute_results(eps, bands[:1])
+    dup = [*eps, EpisodeScores("m", 1, "a", 1, np.array([0.9]))]
+    with pytest.raises(DataError, match="episode 'a' is scored in fold 0 and fold 1"):
+        compute_results(dup, bands)
