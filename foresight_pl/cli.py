@@ -13,7 +13,9 @@ from foresight_pl.errors import ForesightError
 COMMANDS: dict[str, tuple[str, str]] = {
     "data": ("foresight_pl.data.cli:main", "make, convert, validate, inspect and split rollout shards"),
     "plugins": ("foresight_pl.cli:plugins_main", "list registered backbones and detector heads"),
+    "extract": ("foresight_pl.extraction:extract_main", "extract world-model features (LightningCLI predict)"),
     "demo": ("foresight_pl.demo:main", "run the whole pipeline on generated demo data"),
+    "cache-tokens": ("foresight_pl.predictor:cache_tokens_main", "precompute encoder tokens for AC training"),
 }
 
 # Verbs that go to LightningCLI (each is a Trainer method).
