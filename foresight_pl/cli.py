@@ -14,6 +14,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "data": ("foresight_pl.data.cli:main", "make, convert, validate, inspect and split rollout shards"),
     "plugins": ("foresight_pl.cli:plugins_main", "list registered backbones and detector heads"),
     "extract": ("foresight_pl.extraction:extract_main", "extract world-model features (LightningCLI predict)"),
+    "evaluate": ("foresight_pl.evaluation.cli:main", "3-fold protocol: train, calibrate, test, α sweep, report"),
     "demo": ("foresight_pl.demo:main", "run the whole pipeline on generated demo data"),
     "cache-tokens": ("foresight_pl.predictor:cache_tokens_main", "precompute encoder tokens for AC training"),
 }

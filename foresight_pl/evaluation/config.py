@@ -46,9 +46,7 @@ class DetectorTrainingConfig:
     module_args: dict[str, Any] = field(default_factory=dict)
     """Further FailureDetectorModule keyword arguments (e.g. the early-detection weight)."""
     accelerator: str = "cpu"
-    """Lightning accelerator for detector training (cpu, gpu, auto)."""
-    devices: int = 1
-    """Devices per detector run; evaluation trains many small models, so 1 is usually fastest."""
+    """Lightning accelerator for detector training (cpu, gpu, auto); one device per run, the heads are small."""
     num_workers: int = 0
     """DataLoader workers of the FeatureDataModule (feature episodes are small; 0 avoids process start-up)."""
     seed: int = 0

@@ -1,0 +1,259 @@
+"""The paper's evaluation protocol: per fold, train → select on val → calibrate → score the test fold.
+
+For every round r of the split file and every configured method (head × feature kind):
+
+1. a FailureDetectorModule is fitted by a real Lightning Trainer on the round's train part, keeping the
+   checkpoint with the best ``val/auroc`` (ROC-AUC of the per-episode max score on the val part);
+2. at fit end the ConformalCalibration callback scores the calibration part with those best weights
+   and fits one functional band per α of the grid on its successes;
+3. the best weights score every test episode (fold r); scores and bands go to ``scores.jsonl``.
+
+The report (results.json/csv/md, figures) is then computed from ``scores.jsonl`` alone
+(report.recompute_results), so every table can be recomputed from the saved scores. Run facts that are
+not results (timings, best val/auroc, checkpoint paths, the resolved config) go to ``run.json``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import shutil
+import time
+import warnings
+from collections.abc import Callable, Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from foresight_pl.errors import ConfigError, DataError
+from foresight_pl.evaluation.config import EvalConfig, MethodConfig
+from foresight_pl.evaluation.records import SCORES_FILE, Band, EpisodeScores, read_scores, write_scores
+from foresight_pl.evaluation.report import recompute_results, write_results
+
+RUN_FILE = "run.json"
+
+
+@dataclass
+class FoldRun:
+    """What one (method, fold) produced: test scores, bands and run facts."""
+
+    episodes: list[EpisodeScores]
+    bands: list[Band]
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class EvalOutputs:
+    """Paths and results of one `foresight evaluate` run."""
+
+    output_dir: Path
+    results: dict[str, Any]
+    files: dict[str, Path]
+    figures: dict[str, Path]
+    run: dict[str, Any]
+
+
+@contextlib.contextmanager
+def quiet_lightning() -> Iterator[None]:
+    """Silence Lightning's per-fit banners and hints: evaluate runs dozens of small fits."""
+    names = ("lightning.pytorch", "lightning.fabric", "lightning")
+    loggers = [logging.getLogger(n) for n in names]
+    levels = [lg.level for lg in loggers]
+    for lg in loggers:
+        lg.setLevel(logging.ERROR)
+    try:
+        with warnings.catch_warnings():
+            # "does not have many workers", "log_every_n_steps", sanity-check hints: not actionable here.
+            warnings.filterwarnings("ignore", module=r"lightning\..*")
+            yield
+    finally:
+        for lg, level in zip(loggers, levels):
+            lg.setLevel(level)
+
+
+def run_fold(
+    cfg: EvalConfig, method: MethodConfig, fold: int, features_dir: Path, splits_file: Path, run_dir: Path
+) -> FoldRun:
+    """Train, select, calibrate and test one method in one round; returns its test scores and bands."""
+    import lightning.pytorch as pl
+    import torch
+    from lightning.pytorch.callbacks import ModelCheckpoint
+    from lightning.pytorch.loggers import CSVLogger
+
+    from foresight_pl.conformal.callback import ConformalCalibration, load_bands
+    from foresight_pl.detectors.datamodule import FeatureDataModule
+    from foresight_pl.detectors.module import FailureDetectorModule
+
+    det = cfg.detector
+    if run_dir.exists():
+        shutil.rmtree(run_dir)  # a re-run must not pick up "best-v1.ckpt" beside an old best.ckpt
+    run_dir.mkdir(parents=True)
+    start = time.perf_counter()
+    with quiet_lightning():
+        pl.seed_everything(det.seed, workers=True, verbose=False)
+        dm = FeatureDataModule(
+            str(features_dir),
+            str(splits_file),
+            round=fold,
+            kind=method.features,
+            batch_size=det.batch_size,
+            num_workers=det.num_workers,
+        )
+        module = FailureDetectorModule(
+            head=method.head,
+            head_kwargs=dict(method.head_args),
+            lr=det.lr,
+            weight_decay=det.weight_decay,
+            **det.module_args,
+        )
+        ckpt = ModelCheckpoint(dirpath=run_dir, filename="best", monitor="val/auroc", mode="max", save_top_k=1)
+        calib = ConformalCalibration(alphas=cfg.alphas, quantile=cfg.quantile, seed=det.seed)
+        trainer = pl.Trainer(
+            max_epochs=det.max_epochs,
+            accelerator=det.accelerator,
+            devices=1,
+            callbacks=[ckpt, calib],
+            logger=CSVLogger(run_dir, name="", version=""),
+            default_root_dir=run_dir,
+            enable_progress_bar=False,
+            enable_model_summary=False,
+            num_sanity_val_steps=0,
+            log_every_n_steps=1,
+        )
+        trainer.fit(module, datamodule=dm)
+        best = Path(ckpt.best_model_path)
+        if not best.is_file():
+            raise DataError(f"method {method.label!r}, fold {fold}: training wrote no checkpoint in {run_dir}")
+        module.load_state_dict(torch.load(best, map_location="cpu", weights_only=False)["state_dict"])
+        test = dm.episodes("test")
+        scores = module.score_episodes(test)
+        bandset = load_bands(calib.bands_path)
+    seconds = time.perf_counter() - start
+
+    episodes = []
+    for item, s in zip(test, scores):
+        row = dm.index.episode(item["episode_id"])
+        episodes.append(
+            EpisodeScores(
+                method=method.label,
+                fold=fold,
+                episode_id=item["episode_id"],
+                label=int(item["label"]),
+                scores=s,
+                task=str(item.get("task", "")),
+                policy=str(item.get("policy", "")),
+                exec_horizon=int(row.exec_horizon or 1),
+                failure_onset=item.get("failure_onset"),
+            )
+        )
+    bands = [
+        Band(method.label, fold, b.alpha, b.delta, {"q_hat": _finite_or_str(b.q_hat), "n_calib": b.n_calib})
+        for b in bandset.bands
+    ]
+    best_score = ckpt.best_model_score
+    info = {
+        "method": method.label,
+        "head": method.head,
+        "features": method.features,
+        "fold": fold,
+        "seconds": round(seconds, 2),
+        "epochs": int(trainer.current_epoch),
+        "best_val_auroc": None if best_score is None else float(best_score),
+        "checkpoint": str(best),
+        "bands": str(calib.bands_path),
+        "n_train": len(dm.episodes("train")),
+        "n_val": len(dm.episodes("val")),
+        "n_calib": len(dm.episodes("calib")),
+        "n_calib_successes": bandset.payload.get("n_calib_successes"),
+        "n_test": len(test),
+        "feature_dim": dm.feature_dim,
+    }
+    return FoldRun(episodes, bands, info)
+
+
+def _finite_or_str(x: float) -> float | str:
+    return x if x == x and abs(x) != float("inf") else str(x)
+
+
+def fold_features(cfg: EvalConfig, fold: int, splits_file: Path, say: Callable[[str], None]) -> Path:
+    """The feature directory of round r: the given one, or (per_fold) a predictor fitted and extracted anew."""
+    if cfg.predictor.mode == "checkpoint":
+        return Path(cfg.features)
+    from foresight_pl.evaluation.retrain import retrain_and_extract
+
+    return retrain_and_extract(cfg, fold, splits_file, say)
+
+
+def run_evaluation(cfg: EvalConfig, say: Callable[[str], None] | None = None) -> EvalOutputs:
+    """Run every (fold, method), write scores.jsonl, then the report and figures computed from it."""
+    cfg.validate()
+    say = say or (print if cfg.progress else (lambda _msg: None))
+    out = Path(cfg.output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    splits_file = cfg.splits_path()
+    _check_folds(cfg, splits_file)
+    started = time.perf_counter()
+    runs: list[FoldRun] = []
+    n_total = len(cfg.folds) * len(cfg.methods)
+    for fold in cfg.folds:
+        features_dir = fold_features(cfg, fold, splits_file, say)
+        for method in cfg.methods:
+            run = run_fold(
+                cfg, method, fold, features_dir, splits_file, out / "runs" / _safe(method.label) / f"fold{fold}"
+            )
+            runs.append(run)
+            say(_progress_line(len(runs), n_total, run))
+    scores_path = write_scores(
+        out / SCORES_FILE, [e for r in runs for e in r.episodes], [b for r in runs for b in r.bands]
+    )
+    results = recompute_results(scores_path)
+    files = write_results(results, out)
+    files["scores"] = scores_path
+    figures: dict[str, Path] = {}
+    if cfg.figures:
+        from foresight_pl.evaluation.figures import draw_report_figures
+
+        episodes, bands = read_scores(scores_path)
+        figures = draw_report_figures(results, episodes, bands, out / "figures", rollouts=cfg.rollouts)
+    run_info = {
+        "config": _config_dict(cfg),
+        "splits": str(splits_file),
+        "seconds": round(time.perf_counter() - started, 2),
+        "runs": [r.info for r in runs],
+    }
+    files["run"] = out / RUN_FILE
+    files["run"].write_text(json.dumps(run_info, indent=1, allow_nan=False) + "\n")
+    return EvalOutputs(out, results, files, figures, run_info)
+
+
+def _check_folds(cfg: EvalConfig, splits_file: Path) -> None:
+    from foresight_pl.data.splits import Splits
+
+    splits = Splits.from_path(splits_file)
+    n_rounds = getattr(splits, "n_folds", None)
+    if n_rounds is not None:
+        bad = [f for f in cfg.folds if f >= n_rounds]
+        if bad:
+            raise ConfigError(f"evaluate config: folds {bad} do not exist in {splits_file}, which has {n_rounds} folds")
+
+
+def _progress_line(k: int, n: int, run: FoldRun) -> str:
+    from foresight_pl.evaluation import metrics
+
+    i = run.info
+    auc = metrics.rollout_roc_auc([e.scores for e in run.episodes], [e.label for e in run.episodes])
+    val = "–" if i["best_val_auroc"] is None else f"{i['best_val_auroc']:.3f}"
+    return (
+        f"[{k}/{n}] fold {i['fold']} {i['method']:<24} train {i['n_train']:>4} val {i['n_val']:>3} "
+        f"calib {i['n_calib']:>3} test {i['n_test']:>3} | best val/auroc {val} | test ROC-AUC {auc:.3f} "
+        f"| {i['seconds']:.1f} s"
+    )
+
+
+def _safe(label: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_" else "_" for c in label)
+
+
+def _config_dict(cfg: EvalConfig) -> dict[str, Any]:
+    return asdict(cfg)
