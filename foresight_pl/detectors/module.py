@@ -1,0 +1,242 @@
+"""FailureDetectorModule: trains any registered detector head on trajectory-level labels."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any, Literal
+
+import lightning.pytorch as pl
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torchmetrics.classification import BinaryAUROC
+
+from foresight_pl.detectors.base import DetectorHead
+from foresight_pl.errors import ConfigError
+from foresight_pl.registry import DETECTORS
+
+EarlyWeight = Literal["none", "ramp", "decay"]
+
+
+def early_detection_weights(
+    mask: torch.Tensor,
+    label: torch.Tensor,
+    kind: EarlyWeight = "ramp",
+    ramp_start: float = 0.2,
+    ramp_end: float = 0.5,
+    decay_gain: float = 5.0,
+    decay_rate: float = 3.0,
+) -> torch.Tensor:
+    """Per-step loss weights over failure rollouts (successes get 1): mask (B, T), label (B,) -> (B, T).
+
+    u = t / (T_i − 1) is the relative position in rollout i.
+    ``ramp``: w = ramp_start + (1 − ramp_start)·min(u / ramp_end, 1) — early calls of a failure, which
+    often still look like a success, count less; from ``ramp_end`` of the rollout on they count fully.
+    ``decay``: w = 1 + decay_gain·exp(−decay_rate·u) — SAFE's optional weighting, pushing scores up early.
+    ``none``: w = 1. Weights are renormalised to mean 1 over each failure rollout's real steps, so
+    they move emphasis in time without changing a rollout's share of the loss. Padded steps get 0.
+    """
+    mask_f = mask.to(torch.float32)
+    length = mask_f.sum(1, keepdim=True)
+    t = torch.arange(mask.shape[1], device=mask.device, dtype=torch.float32)[None, :]
+    u = t / (length - 1).clamp(min=1.0)
+    if kind == "none":
+        w = torch.ones_like(u)
+    elif kind == "ramp":
+        w = ramp_start + (1.0 - ramp_start) * (u / ramp_end).clamp(max=1.0)
+    elif kind == "decay":
+        w = 1.0 + decay_gain * torch.exp(-decay_rate * u)
+    else:
+        raise ConfigError(f"model.early_weight: expected one of ['none', 'ramp', 'decay'], found {kind!r}")
+    w = w * mask_f
+    w = w / (w.sum(1, keepdim=True) / length.clamp(min=1.0)).clamp(min=1e-12)
+    fail = (label > 0.5)[:, None]
+    return torch.where(fail, w, mask_f)
+
+
+def masked_max(scores: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Per-episode max over real steps: (B, T), (B, T) bool -> (B,)."""
+    return scores.masked_fill(~mask, float("-inf")).max(dim=1).values
+
+
+class FailureDetectorModule(pl.LightningModule):
+    """A detector head trained with per-step BCE on the rollout label; validation by ROC-AUC of max scores.
+
+    Args:
+        head: name of the head in the ``foresight_pl.detectors`` registry (built in: mlp, lstm,
+            transformer; plugins register under the same entry-point group).
+        head_kwargs: keyword arguments of the head besides input_dim (hidden_dim, num_layers, ...).
+        input_dim: feature width D; None (default) takes it from the datamodule's ``feature_dim`` in
+            ``setup`` and records it in the hyper-parameters, so checkpoints reload without a datamodule.
+        lr: Adam learning rate (paper: 1e-4).
+        weight_decay: L2 regularisation λ as Adam's (coupled) weight decay on weight matrices; biases
+            and LayerNorm parameters are not decayed (paper: 1e-2).
+        class_balance: weight rollouts by N / (2·n_class) of the training split, so failures and
+            successes count equally whatever the success rate.
+        early_weight, early_ramp_start, early_ramp_end, early_decay_gain, early_decay_rate: the
+            early-detection weighting of failure rollouts, see :func:`early_detection_weights`.
+    """
+
+    def __init__(
+        self,
+        head: str = "transformer",
+        head_kwargs: dict[str, Any] | None = None,
+        input_dim: int | None = None,
+        lr: float = 1e-4,
+        weight_decay: float = 1e-2,
+        class_balance: bool = True,
+        early_weight: EarlyWeight = "ramp",
+        early_ramp_start: float = 0.2,
+        early_ramp_end: float = 0.5,
+        early_decay_gain: float = 5.0,
+        early_decay_rate: float = 3.0,
+    ) -> None:
+        super().__init__()
+        self.save_hyperparameters()
+        if early_weight not in ("none", "ramp", "decay"):
+            raise ConfigError(f"model.early_weight: expected one of ['none', 'ramp', 'decay'], found {early_weight!r}")
+        if not 0.0 <= early_ramp_start <= 1.0 or not 0.0 < early_ramp_end <= 1.0:
+            raise ConfigError(
+                f"model.early_ramp_start must be in [0, 1] and early_ramp_end in (0, 1], "
+                f"found {early_ramp_start}, {early_ramp_end}"
+            )
+        if lr <= 0 or weight_decay < 0:
+            raise ConfigError(f"model.lr must be > 0 and weight_decay >= 0, found {lr}, {weight_decay}")
+        DETECTORS.get(head)  # fail early, with "did you mean", on an unknown head name
+        self.head: DetectorHead | None = None
+        if input_dim is not None:
+            self._build(input_dim)
+        # (w_success, w_failure); set from the training split in setup("fit"), saved in checkpoints.
+        self.register_buffer("class_weights", torch.ones(2))
+        self.val_auroc = BinaryAUROC()
+        self.test_auroc = BinaryAUROC()
+        #: Conformal bands fitted at the end of fit (ConformalCalibration), or read from a checkpoint.
+        self.bands: dict[str, Any] | None = None
+
+    # -- construction ----------------------------------------------------------------------------------
+
+    def _build(self, input_dim: int) -> None:
+        kwargs = dict(self.hparams.head_kwargs or {})
+        if "input_dim" in kwargs:
+            raise ConfigError("model.head_kwargs must not contain input_dim; set model.input_dim instead")
+        self.head = DETECTORS.create(self.hparams.head, input_dim=int(input_dim), **kwargs)
+        self.hparams["input_dim"] = int(input_dim)
+
+    def setup(self, stage: str) -> None:
+        """Size the head from the datamodule (if input_dim was not given) and set the class weights."""
+        dm = getattr(self.trainer, "datamodule", None) if self._trainer is not None else None
+        dim = getattr(dm, "feature_dim", None)
+        if self.head is None:
+            if dim is None:
+                raise ConfigError(
+                    "model.input_dim is not set and the datamodule has no feature_dim to take it from; "
+                    "set model.input_dim or use foresight_pl.detectors.datamodule.FeatureDataModule"
+                )
+            self._build(dim)
+        elif dim is not None and dim != self.head.input_dim:
+            raise ConfigError(
+                f"model.input_dim is {self.head.input_dim} but the datamodule's {getattr(dm, 'kind', '')} "
+                f"features have width {dim}"
+            )
+        if stage == "fit" and self.hparams.class_balance and hasattr(dm, "class_counts"):
+            n_succ, n_fail = dm.class_counts("train")
+            n = n_succ + n_fail
+            self.class_weights.copy_(torch.tensor([n / (2.0 * n_succ), n / (2.0 * n_fail)]))
+
+    def configure_optimizers(self) -> torch.optim.Optimizer:
+        """Adam with L2 (weight_decay) on weight matrices only."""
+        decay = [p for p in self.parameters() if p.requires_grad and p.ndim >= 2]
+        no_decay = [p for p in self.parameters() if p.requires_grad and p.ndim < 2]
+        return torch.optim.Adam(
+            [
+                {"params": decay, "weight_decay": self.hparams.weight_decay},
+                {"params": no_decay, "weight_decay": 0.0},
+            ],
+            lr=self.hparams.lr,
+        )
+
+    # -- maths -------------------------------------------------------------------------------------------
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """Per-step failure logits: (B, T, D), (B, T) -> (B, T)."""
+        if self.head is None:
+            raise ConfigError("the detector head is not built yet: set model.input_dim or call trainer.fit first")
+        return self.head(x, mask)
+
+    def loss(self, logits: torch.Tensor, batch: dict[str, Any]) -> torch.Tensor:
+        """Class-weighted mean over rollouts of the (early-weighted) masked mean BCE: (B, T) -> ()."""
+        mask, label = batch["mask"], batch["label"].to(logits.dtype)
+        hp = self.hparams
+        w = early_detection_weights(
+            mask,
+            label,
+            hp.early_weight,
+            hp.early_ramp_start,
+            hp.early_ramp_end,
+            hp.early_decay_gain,
+            hp.early_decay_rate,
+        )
+        bce = F.binary_cross_entropy_with_logits(logits, label[:, None].expand_as(logits), reduction="none")
+        per_rollout = (bce * w).sum(1) / mask.sum(1).clamp(min=1)
+        return (self.class_weights[label.long()] * per_rollout).mean()
+
+    # -- loops -------------------------------------------------------------------------------------------
+
+    def training_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:
+        """One batch of padded episodes -> loss."""
+        loss = self.loss(self(batch["x"], batch["mask"]), batch)
+        self.log("train/loss", loss, on_step=False, on_epoch=True, batch_size=len(batch["label"]), sync_dist=True)
+        return loss
+
+    def _eval_step(self, batch: dict[str, Any], prefix: str, metric: BinaryAUROC) -> None:
+        logits = self(batch["x"], batch["mask"])
+        loss = self.loss(logits, batch)
+        metric.update(masked_max(torch.sigmoid(logits), batch["mask"]), batch["label"].long())
+        bs = len(batch["label"])
+        self.log(f"{prefix}/loss", loss, on_step=False, on_epoch=True, batch_size=bs, sync_dist=True)
+        self.log(f"{prefix}/auroc", metric, on_step=False, on_epoch=True, batch_size=bs)
+
+    def validation_step(self, batch: dict[str, Any], batch_idx: int) -> None:
+        """Validation loss and ROC-AUC of the per-episode max score (logged as val/auroc)."""
+        self._eval_step(batch, "val", self.val_auroc)
+
+    def test_step(self, batch: dict[str, Any], batch_idx: int) -> None:
+        """Test loss and ROC-AUC of the per-episode max score (test/auroc)."""
+        self._eval_step(batch, "test", self.test_auroc)
+
+    def predict_step(self, batch: dict[str, Any], batch_idx: int) -> list[dict[str, Any]]:
+        """Per-episode scores: one dict per episode with episode_id, label and scores (T_i,) numpy."""
+        scores = torch.sigmoid(self(batch["x"], batch["mask"])).detach().cpu()
+        return [
+            {"episode_id": e, "label": int(y), "scores": scores[i, :n].numpy()}
+            for i, (e, y, n) in enumerate(zip(batch["episode_id"], batch["label"], batch["length"].tolist()))
+        ]
+
+    @torch.no_grad()
+    def score_episodes(self, episodes: Sequence[dict[str, Any]], batch_size: int = 64) -> list[np.ndarray]:
+        """Failure scores of in-memory episodes (dicts with x (T_i, D)), in eval mode: -> list of (T_i,) float64."""
+        from foresight_pl.detectors.datamodule import pad_collate
+
+        was_training = self.training
+        self.eval()
+        out: list[np.ndarray] = []
+        try:
+            for start in range(0, len(episodes), batch_size):
+                batch = pad_collate(episodes[start : start + batch_size])
+                scores = torch.sigmoid(self(batch["x"].to(self.device), batch["mask"].to(self.device)))
+                scores = scores.to(torch.float64).cpu().numpy()
+                out += [scores[i, :n] for i, n in enumerate(batch["length"].tolist())]
+        finally:
+            self.train(was_training)
+        return out
+
+    # -- checkpoints -------------------------------------------------------------------------------------
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Build the head before the weights arrive (input_dim is in the saved hyper-parameters); read bands."""
+        if self.head is None:
+            dim = checkpoint.get("hyper_parameters", {}).get("input_dim")
+            if dim is not None and not (isinstance(dim, float) and math.isnan(dim)):
+                self._build(int(dim))
+        self.bands = checkpoint.get("foresight_bands")
