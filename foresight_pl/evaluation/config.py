@@ -49,6 +49,9 @@ class DetectorTrainingConfig:
     """Lightning accelerator for detector training (cpu, gpu, auto); one device per run, the heads are small."""
     num_workers: int = 0
     """DataLoader workers of the FeatureDataModule (feature episodes are small; 0 avoids process start-up)."""
+    num_threads: int | None = None
+    """torch intra-op threads while detectors train (None: torch's default). Small heads on a shared CPU run
+    far faster with 1: with more threads than free cores, OpenMP workers spin and wait on each other."""
     seed: int = 0
     """Seed of each detector run (the same in every fold, so methods differ only by head and features)."""
 
@@ -115,6 +118,8 @@ class EvalConfig:
                 )
         if not self.folds or len(set(self.folds)) != len(self.folds) or any(f < 0 for f in self.folds):
             raise ConfigError(f"evaluate config: `folds` must be distinct non-negative rounds, found {self.folds}")
+        if self.detector.num_threads is not None and self.detector.num_threads < 1:
+            raise ConfigError(f"evaluate config: detector.num_threads must be >= 1, found {self.detector.num_threads}")
         if self.detector.max_epochs < 1:
             raise ConfigError(f"evaluate config: detector.max_epochs must be >= 1, found {self.detector.max_epochs}")
         if self.predictor.mode == "per_fold":

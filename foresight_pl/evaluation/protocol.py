@@ -55,6 +55,20 @@ class EvalOutputs:
 
 
 @contextlib.contextmanager
+def torch_threads(n: int | None) -> Iterator[None]:
+    """Set torch's intra-op thread count for a block (None: leave it), restoring it afterwards."""
+    import torch
+
+    before = torch.get_num_threads()
+    if n is not None:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+@contextlib.contextmanager
 def quiet_lightning() -> Iterator[None]:
     """Silence Lightning's per-fit banners and hints: evaluate runs dozens of small fits."""
     names = ("lightning.pytorch", "lightning.fabric", "lightning")
@@ -90,7 +104,7 @@ def run_fold(
         shutil.rmtree(run_dir)  # a re-run must not pick up "best-v1.ckpt" beside an old best.ckpt
     run_dir.mkdir(parents=True)
     start = time.perf_counter()
-    with quiet_lightning():
+    with quiet_lightning(), torch_threads(det.num_threads):
         pl.seed_everything(det.seed, workers=True, verbose=False)
         dm = FeatureDataModule(
             str(features_dir),
@@ -204,12 +218,14 @@ def run_evaluation(cfg: EvalConfig, say: Callable[[str], None] | None = None) ->
             )
             runs.append(run)
             say(_progress_line(len(runs), n_total, run))
+    fits_done = time.perf_counter()
     scores_path = write_scores(
         out / SCORES_FILE, [e for r in runs for e in r.episodes], [b for r in runs for b in r.bands]
     )
     results = recompute_results(scores_path)
     files = write_results(results, out)
     files["scores"] = scores_path
+    report_done = time.perf_counter()
     figures: dict[str, Path] = {}
     if cfg.figures:
         from foresight_pl.evaluation.figures import draw_report_figures
@@ -220,6 +236,9 @@ def run_evaluation(cfg: EvalConfig, say: Callable[[str], None] | None = None) ->
         "config": _config_dict(cfg),
         "splits": str(splits_file),
         "seconds": round(time.perf_counter() - started, 2),
+        "seconds_fits": round(fits_done - started, 2),
+        "seconds_report": round(report_done - fits_done, 2),
+        "seconds_figures": round(time.perf_counter() - report_done, 2),
         "runs": [r.info for r in runs],
     }
     files["run"] = out / RUN_FILE
@@ -230,12 +249,10 @@ def run_evaluation(cfg: EvalConfig, say: Callable[[str], None] | None = None) ->
 def _check_folds(cfg: EvalConfig, splits_file: Path) -> None:
     from foresight_pl.data.splits import Splits
 
-    splits = Splits.from_path(splits_file)
-    n_rounds = getattr(splits, "n_folds", None)
-    if n_rounds is not None:
-        bad = [f for f in cfg.folds if f >= n_rounds]
-        if bad:
-            raise ConfigError(f"evaluate config: folds {bad} do not exist in {splits_file}, which has {n_rounds} folds")
+    n_rounds = Splits.from_path(splits_file).num_rounds
+    bad = [f for f in cfg.folds if f >= n_rounds]
+    if bad:
+        raise ConfigError(f"evaluate config: folds {bad} do not exist in {splits_file}, which has {n_rounds} rounds")
 
 
 def _progress_line(k: int, n: int, run: FoldRun) -> str:
