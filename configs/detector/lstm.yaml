@@ -1,7 +1,8 @@
 # Failure detector: LSTM on predicted latents z_p (paper §4.3 and appendix "Failure detector
 # architectures"), then the functional conformal band fitted on the calibration successes at fit end.
 #   foresight fit --config configs/detector/lstm.yaml --data.features_dir DIR --data.splits FILE [--data.round R]
-# Writes <default_root_dir>/checkpoints/best.ckpt (with the bands under "foresight_bands") and bands.json beside it.
+# Writes runs/detector/lstm/logs/version_N/{checkpoints/best.ckpt, checkpoints/bands.json, metrics.csv, config.yaml};
+# best.ckpt carries the bands under the key "foresight_bands" (foresight_pl.conformal.callback.load_bands reads both).
 seed_everything: 0                 # same init and shuffling in every run (and on every rank)
 trainer:
   accelerator: auto                # a GPU if there is one, else the CPU (the heads are small; both are fine)
@@ -10,7 +11,7 @@ trainer:
   log_every_n_steps: 1             # batches per epoch are few (batch 512), so log every step
   num_sanity_val_steps: 0          # val/auroc needs the whole validation split, not a sanity batch
   enable_progress_bar: true        # episodes are few; the bar shows epochs and losses
-  default_root_dir: runs/detector/lstm   # checkpoints/ and bands.json go under here
+  default_root_dir: runs/detector/lstm   # root of the run (checkpoints go under the logger's version dir)
   logger:
     class_path: lightning.pytorch.loggers.CSVLogger   # metrics.csv (train/loss, val/loss, val/auroc per epoch)
     init_args:
