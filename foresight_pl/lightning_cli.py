@@ -3,17 +3,52 @@
 from __future__ import annotations
 
 import sys
+import warnings
 
 from lightning.pytorch import LightningDataModule, LightningModule
 from lightning.pytorch.cli import LightningCLI
+
+from foresight_pl.errors import ForesightError
 
 
 class ForesightCLI(LightningCLI):
     """LightningCLI over any LightningModule / LightningDataModule named by class_path in the config."""
 
+    def instantiate_classes(self) -> None:
+        """Instantiate model, data and trainer; a ForesightError raised inside surfaces as itself."""
+        try:
+            super().instantiate_classes()
+        except (Exception, SystemExit) as err:
+            # jsonargparse folds errors raised in __init__ into a parser error; keep ours readable.
+            cause = _foresight_cause(err)
+            if cause is None:
+                raise
+            raise cause from None
+
+
+def _foresight_cause(err: BaseException) -> ForesightError | None:
+    seen: set[int] = set()
+    stack = [err]
+    while stack:
+        e = stack.pop()
+        if e is None or id(e) in seen:
+            continue
+        seen.add(id(e))
+        if isinstance(e, ForesightError):
+            return e
+        stack += [e.__cause__, e.__context__]
+    return None
+
 
 def run_lightning_cli(args: list[str]) -> ForesightCLI:
     """Parse `args` (verb first) and run it: models and data modules are chosen by class_path."""
+    with warnings.catch_warnings():
+        # Sub-commands such as `extract` rewrite their argv into a Lightning verb on purpose.
+        warnings.filterwarnings("ignore", message=".*LightningCLI's args parameter is intended.*")
+        return _build(args)
+
+
+def _build(args: list[str]) -> ForesightCLI:
     return ForesightCLI(
         LightningModule,
         LightningDataModule,

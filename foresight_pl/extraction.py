@@ -1,0 +1,293 @@
+"""`foresight extract`: LightningCLI `predict` over rollout episodes, writing feature shards.
+
+Pieces (all configurable by class_path in configs/extract/*.yaml):
+* RolloutEpisodesDataModule: whole episodes of a rollout-shard set (or of some parts of a split), split
+  across DDP ranks by episode (rank captured in the main process), each episode exactly once.
+* FeatureExtractor: the backbone (frozen) and, optionally, trained AC-predictor weights; predict_step
+  turns one episode into z_h(t), z_p(t) for every call (foresight_pl.features).
+* FeatureShardWriterCallback: every rank writes its own shards and index part; rank 0 merges index.json.
+  Episodes already in the output directory are skipped, so an interrupted run resumes.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import time
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import lightning.pytorch as pl
+from lightning.pytorch.callbacks import BasePredictionWriter
+from torch.utils.data import DataLoader, IterableDataset
+
+from foresight_pl.backbones.base import Backbone
+from foresight_pl.backbones.vjepa2.checkpoint import load_predictor_checkpoint, read_checkpoint
+from foresight_pl.data.shards import iter_episodes, read_index
+from foresight_pl.errors import ConfigError, DataError
+from foresight_pl.features import extract_episode_features
+from foresight_pl.features_io import (
+    PART_SUFFIX,
+    FeatureIndex,
+    FeatureShardWriter,
+    checkpoint_hash,
+    merge_feature_indexes,
+)
+
+
+class _EpisodeStream(IterableDataset):
+    """Yields the episodes of a fixed id list in shard order, as dicts of numpy arrays."""
+
+    def __init__(self, shards: str, episode_ids: list[str]) -> None:
+        super().__init__()
+        self.shards = shards
+        self.episode_ids = episode_ids
+
+    def __len__(self) -> int:
+        # Lets the progress bar show a total (episodes, so its rate reads episodes/s).
+        return len(self.episode_ids)
+
+    def __iter__(self) -> Iterator[dict[str, Any]]:
+        if not self.episode_ids:
+            return
+        for ep in iter_episodes(self.shards, self.episode_ids):
+            yield {
+                "episode_id": ep.episode_id,
+                "label": ep.label,
+                "task": ep.task,
+                "policy": ep.policy,
+                "exec_horizon": ep.exec_horizon,
+                "failure_onset": ep.failure_onset,
+                "frames": ep.frames,
+                "chunks": ep.chunks,
+                "states": ep.states,
+                "policy_features": ep.policy_features,
+            }
+
+
+class RolloutEpisodesDataModule(pl.LightningDataModule):
+    """Whole episodes of a rollout-shard set for extraction, split across ranks by episode."""
+
+    def __init__(
+        self,
+        shards: str,
+        splits_file: str | None = None,
+        round: int | None = None,
+        parts: Sequence[str] | None = None,
+        num_workers: int = 0,
+    ) -> None:
+        """Args:
+        shards: directory of rollout shards (with index.json).
+        splits_file: optional splits.json; with `round` and `parts`, only those episodes are extracted.
+        round: cross-validation round whose parts are taken (needs splits_file).
+        parts: parts of that round, e.g. [train, val, calib, test]; default all of them.
+        num_workers: DataLoader workers decoding episodes (0 decodes in the main process).
+        """
+        super().__init__()
+        if (splits_file is None) != (round is None):
+            raise ConfigError(f"splits_file and round go together, found splits_file={splits_file!r}, round={round!r}")
+        self.shards = shards
+        self.splits_file = splits_file
+        self.round = round
+        self.parts = list(parts) if parts is not None else ["train", "val", "calib", "test"]
+        self.num_workers = num_workers
+        self.exclude: set[str] = set()
+        self.episode_ids: list[str] = []
+
+    def all_episode_ids(self) -> list[str]:
+        """Episode ids to extract (before skipping finished ones), in shard order."""
+        index = read_index(self.shards)
+        ids = index.episode_ids
+        if self.splits_file is None:
+            return ids
+        from foresight_pl.data.splits import Splits
+
+        splits = Splits.from_path(self.splits_file)
+        wanted = {e for part in self.parts for e in splits.episodes(self.round, part)}
+        unknown = sorted(wanted - set(ids))
+        if unknown:
+            raise DataError(
+                f"{self.splits_file}: {len(unknown)} episode(s) of round {self.round} are not in {self.shards}, "
+                f"e.g. {unknown[:3]}"
+            )
+        return [e for e in ids if e in wanted]
+
+    def setup(self, stage: str) -> None:
+        self.episode_ids = self.all_episode_ids()
+
+    def predict_dataloader(self) -> DataLoader:
+        todo = [e for e in self.episode_ids if e not in self.exclude]
+        trainer = self.trainer
+        rank, world = (trainer.global_rank, trainer.world_size) if trainer is not None else (0, 1)
+        # Round-robin by episode: disjoint across ranks, every episode exactly once (no sampler padding).
+        mine = todo[rank::world]
+        return DataLoader(
+            _EpisodeStream(self.shards, mine),
+            batch_size=None,
+            num_workers=self.num_workers,
+            collate_fn=lambda item: item,
+        )
+
+
+class FeatureExtractor(pl.LightningModule):
+    """Frozen backbone (+ trained AC-predictor weights) mapping one episode to per-call features."""
+
+    def __init__(self, backbone: Backbone, predictor_checkpoint: str | None = None) -> None:
+        """Args:
+        backbone: the world model, e.g. {class_path: foresight_pl.backbones.vjepa2.backbone.VJEPA2Backbone}.
+        predictor_checkpoint: AC-predictor weights: a `foresight fit` checkpoint of ACPredictorModule
+            (its state_dict), or an official file with a "predictor" entry. None keeps the backbone's own.
+        """
+        super().__init__()
+        self.backbone = backbone
+        self.predictor_checkpoint = predictor_checkpoint
+        if predictor_checkpoint is not None:
+            key = "state_dict" if "state_dict" in read_checkpoint(predictor_checkpoint) else "predictor"
+            load_predictor_checkpoint(backbone.predictor, predictor_checkpoint, key=key)
+        self.backbone.requires_grad_(False)
+
+    def backbone_info(self) -> dict[str, Any]:
+        """What produced the features: backbone name, presets, checkpoint hashes (recorded in every shard)."""
+        b = self.backbone
+        info: dict[str, Any] = {
+            "class": f"{type(b).__module__}.{type(b).__qualname__}",
+            "feature_dim": int(b.feature_dim),
+            "context_len": int(b.context_len),
+        }
+        for attr in ("preset", "predictor_preset", "action_token"):
+            if hasattr(b, attr):
+                info[attr] = getattr(b, attr)
+        for attr, key in (("checkpoint", "encoder_checkpoint"), ("predictor_checkpoint", "predictor_checkpoint")):
+            path = self.predictor_checkpoint if attr == "predictor_checkpoint" and self.predictor_checkpoint else (
+                getattr(b, attr, None)
+            )
+            info[key] = None if path is None else {"path": str(path), "sha256_16": checkpoint_hash(path)}
+        return info
+
+    def predict_step(self, batch: dict[str, Any], batch_idx: int) -> dict[str, Any]:
+        """One episode -> its record with "hidden" and "predicted" (T, D) float32 arrays."""
+        self.backbone.eval()
+        feats = extract_episode_features(self.backbone, batch["frames"], batch["chunks"], batch["states"])
+        record = {k: v for k, v in batch.items() if k not in ("frames", "chunks", "states")}
+        record["num_calls"] = int(batch["frames"].shape[0])
+        record["hidden"] = feats["hidden"].float().cpu().numpy()
+        record["predicted"] = feats["predicted"].float().cpu().numpy()
+        if record.get("policy_features") is None:
+            record.pop("policy_features", None)
+        return record
+
+
+_RUN_RE = re.compile(r"^features-run(\d+)-rank\d+$")
+
+
+def finished_episodes(out_dir: str | Path) -> set[str]:
+    """Episode ids already written to `out_dir` (from every index part there)."""
+    out = set()
+    for part in Path(out_dir).glob(f"*{PART_SUFFIX}"):
+        out.update(row.episode_id for row in FeatureIndex.from_dict(json.loads(part.read_text()), str(part)).episodes)
+    return out
+
+
+class FeatureShardWriterCallback(BasePredictionWriter):
+    """Writes each rank's episode records to its own feature shards; rank 0 merges index.json at the end."""
+
+    def __init__(self, out_dir: str, max_episodes_per_shard: int = 16, skip_finished: bool = True) -> None:
+        """Args:
+        out_dir: feature directory to write (created if missing).
+        max_episodes_per_shard: episodes per feature shard; a finished shard survives an interrupted run.
+        skip_finished: skip episodes already in out_dir (resume); False refuses a non-empty out_dir.
+        """
+        super().__init__(write_interval="batch")
+        self.out_dir = Path(out_dir)
+        self.max_episodes_per_shard = max_episodes_per_shard
+        self.skip_finished = skip_finished
+        self._writer: FeatureShardWriter | None = None
+        # How long rank 0 waits for the other ranks' index parts before merging.
+        self.merge_timeout_s = 3600.0
+
+    def _next_run(self) -> int:
+        runs = [int(m.group(1)) for p in self.out_dir.glob(f"*{PART_SUFFIX}")
+                if (m := _RUN_RE.match(p.name[: -len(PART_SUFFIX)]))]
+        return max(runs, default=-1) + 1
+
+    def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        done = finished_episodes(self.out_dir)
+        if done and not self.skip_finished:
+            raise DataError(f"{self.out_dir} already holds {len(done)} extracted episodes (skip_finished is false)")
+        self._run = self._next_run()
+        self._world = trainer.world_size
+        # Every rank must agree on the run number before any of them writes a new part.
+        trainer.strategy.barrier("foresight-extract-setup")
+        dm = trainer.datamodule
+        if dm is not None and hasattr(dm, "exclude"):
+            dm.exclude = set(done)
+            skipped = len(done & set(dm.episode_ids or dm.all_episode_ids()))
+            if trainer.is_global_zero and skipped:
+                print(f"foresight extract: skipping {skipped} episodes already in {self.out_dir}", flush=True)
+        self._prefix = self._rank_prefix(trainer.global_rank)
+        self._writer = FeatureShardWriter(
+            self.out_dir,
+            backbone_info=pl_module.backbone_info(),
+            prefix=self._prefix,
+            max_episodes_per_shard=self.max_episodes_per_shard,
+        )
+
+    def _rank_prefix(self, rank: int) -> str:
+        return f"features-run{self._run:03d}-rank{rank:02d}"
+
+    def write_on_batch_end(self, trainer, pl_module, prediction, batch_indices, batch, batch_idx, dataloader_idx=0):
+        assert self._writer is not None
+        shards_before = len(self._writer.index.shards)
+        self._writer.write(prediction)
+        if len(self._writer.index.shards) > shards_before:
+            self._write_closed_part()
+
+    def _write_closed_part(self) -> None:
+        # Index part for the shards closed so far, so an interrupted run keeps them.
+        w = self._writer
+        closed = {e for s in w.index.shards for e in s.episodes}
+        part = FeatureIndex(
+            feature_dims=dict(w.index.feature_dims),
+            backbone=dict(w.index.backbone),
+            shards=list(w.index.shards),
+            episodes=[e for e in w.index.episodes if e.episode_id in closed],
+        )
+        part.write(self.out_dir / f"{self._prefix}{PART_SUFFIX}")
+
+    def teardown(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
+        # teardown runs on every rank, also on one whose predict loop was skipped for lack of episodes
+        # (fewer episodes left than ranks), so the hand-over is done with files, not collectives.
+        if self._writer is None:
+            return
+        self._writer.close()
+        self._writer = None
+        (self.out_dir / f"{self._prefix}.done").touch()
+        if not trainer.is_global_zero:
+            return
+        markers = [self.out_dir / f"{self._rank_prefix(r)}.done" for r in range(self._world)]
+        deadline = time.monotonic() + self.merge_timeout_s
+        while not all(m.exists() for m in markers):
+            if time.monotonic() > deadline:
+                missing = [m.name for m in markers if not m.exists()]
+                raise DataError(f"{self.out_dir}: ranks did not finish within {self.merge_timeout_s} s: {missing}")
+            time.sleep(0.2)
+        index = merge_feature_indexes(self.out_dir)
+        for m in markers:
+            m.unlink()
+        print(f"foresight extract: {len(index.episodes)} episodes in {self.out_dir / 'index.json'}", flush=True)
+
+
+def extract_main(argv: Sequence[str]) -> int:
+    """`foresight extract --config X.yaml [overrides]`: LightningCLI predict with the feature writer."""
+    from foresight_pl.lightning_cli import run_lightning_cli
+
+    args = list(argv)
+    if not any(a in ("-h", "--help") for a in args) and not any(
+        a.startswith("--return_predictions") for a in args
+    ):
+        # Records go to disk as they come; keeping them in memory too would grow with the data set.
+        args.append("--return_predictions=false")
+    run_lightning_cli(["predict", *args])
+    return 0
