@@ -1,0 +1,71 @@
+"""Every shipped eval config parses and validates; per-fold retraining rewrites the right config keys."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from foresight_pl.errors import ConfigError
+from foresight_pl.evaluation.alpha import PAPER_ALPHAS
+from foresight_pl.evaluation.config import parse_eval_config
+from foresight_pl.evaluation.retrain import extract_config_for_round, fit_config_for_round
+
+ROOT = Path(__file__).resolve().parents[1]
+EVAL_CONFIGS = sorted((ROOT / "configs" / "eval").glob("*.yaml"))
+
+
+def test_there_is_an_eval_config_per_benchmark():
+    names = {p.stem for p in EVAL_CONFIGS}
+    assert {"tiny", "libero_long", "maniskill_long", "behavior1k", "real_franka", "real_reactorx"} <= names
+
+
+@pytest.mark.parametrize("path", EVAL_CONFIGS, ids=lambda p: p.stem)
+def test_shipped_eval_configs_parse(path):
+    cfg = parse_eval_config(["--config", str(path)])
+    assert tuple(cfg.alphas) == PAPER_ALPHAS
+    assert {(m.head, m.features) for m in cfg.methods} == {
+        (h, k) for h in ("mlp", "lstm", "transformer") for k in ("predicted", "hidden")
+    }
+    if cfg.predictor.mode == "per_fold":
+        assert (ROOT / cfg.predictor.fit_config).is_file() and (ROOT / cfg.predictor.extract_config).is_file()
+        assert cfg.detector.max_epochs == 300 and cfg.detector.batch_size == 512 and cfg.detector.lr == 1e-4
+
+
+def test_the_callback_grid_is_the_same_list():
+    from foresight_pl.conformal.callback import PAPER_ALPHAS as CALLBACK_ALPHAS
+
+    assert tuple(CALLBACK_ALPHAS) == PAPER_ALPHAS
+
+
+def test_per_fold_mode_needs_its_configs():
+    with pytest.raises(ConfigError, match=r"missing \['fit_config', 'extract_config', 'rollouts'\]"):
+        parse_eval_config(["--features", "x", "--predictor.mode", "per_fold"])
+
+
+def test_round_configs_point_every_output_into_the_round_folder(tmp_path):
+    fit = fit_config_for_round(
+        str(ROOT / "configs/predictor/maniskill_long.yaml"), "data/ms/rollouts", tmp_path / "s.json", 2, tmp_path, 7
+    )
+    data = fit["data"]["init_args"]
+    assert (data["shards"], data["round"], data["split_file"]) == ("data/ms/rollouts", 2, str(tmp_path / "s.json"))
+    assert "test" not in data["train_parts"] + data["val_parts"]
+    assert fit["trainer"]["max_epochs"] == 7 and fit["trainer"]["default_root_dir"] == str(tmp_path)
+    ckpts = [c for c in fit["trainer"]["callbacks"] if c["class_path"].endswith("ModelCheckpoint")]
+    assert ckpts and all(c["init_args"]["dirpath"] == str(tmp_path / "checkpoints") for c in ckpts)
+
+    ext = extract_config_for_round(
+        str(ROOT / "configs/extract/vjepa2_vitg.yaml"), "data/ms/rollouts", tmp_path / "p.ckpt", tmp_path / "f", fit
+    )
+    assert ext["model"]["init_args"]["predictor_checkpoint"] == str(tmp_path / "p.ckpt")
+    # The extraction config is LIBERO's (7-D, chunks of 10); ManiSkill's predictor is 8-D with chunks of 16.
+    backbone = ext["model"]["init_args"]["backbone"]["init_args"]
+    assert (backbone["action_dim"], backbone["chunk_len"]) == (8, 16)
+    assert ext["data"]["init_args"]["shards"] == "data/ms/rollouts" and ext["data"]["init_args"]["round"] is None
+    writer = [c for c in ext["trainer"]["callbacks"] if "out_dir" in c["init_args"]]
+    assert writer[0]["init_args"]["out_dir"] == str(tmp_path / "f")
+
+
+def test_missing_round_config_is_a_config_error(tmp_path):
+    with pytest.raises(ConfigError, match=r"predictor\.fit_config 'nope\.yaml' does not exist"):
+        fit_config_for_round("nope.yaml", "r", tmp_path / "s.json", 0, tmp_path, None)
