@@ -23,9 +23,9 @@ from lightning.pytorch.callbacks import BasePredictionWriter
 from torch.utils.data import DataLoader, IterableDataset
 
 from foresight_pl.backbones.base import Backbone
-from foresight_pl.backbones.vjepa2.checkpoint import load_predictor_checkpoint, read_checkpoint
+from foresight_pl.backbones.vjepa2.checkpoint import load_into, load_predictor_checkpoint, read_checkpoint
 from foresight_pl.data.shards import iter_episodes, read_index
-from foresight_pl.errors import ConfigError, DataError
+from foresight_pl.errors import CheckpointError, ConfigError, DataError
 from foresight_pl.features import extract_episode_features
 from foresight_pl.features_io import (
     PART_SUFFIX,
@@ -133,18 +133,23 @@ class RolloutEpisodesDataModule(pl.LightningDataModule):
 class FeatureExtractor(pl.LightningModule):
     """Frozen backbone (+ trained AC-predictor weights) mapping one episode to per-call features."""
 
-    def __init__(self, backbone: Backbone, predictor_checkpoint: str | None = None) -> None:
+    def __init__(self, backbone: Backbone | None = None, predictor_checkpoint: str | None = None) -> None:
         """Args:
         backbone: the world model, e.g. {class_path: foresight_pl.backbones.vjepa2.backbone.VJEPA2Backbone}.
+            None rebuilds it from the hyper-parameters stored in `predictor_checkpoint`.
         predictor_checkpoint: AC-predictor weights: a `foresight fit` checkpoint of ACPredictorModule
-            (its state_dict), or an official file with a "predictor" entry. None keeps the backbone's own.
+            (predictor, and encoder when it was saved), or an official file with a "predictor" entry.
+            None keeps the backbone's own weights.
         """
         super().__init__()
+        if backbone is None:
+            if predictor_checkpoint is None:
+                raise ConfigError("FeatureExtractor needs a backbone, a predictor_checkpoint, or both; found neither")
+            backbone = backbone_from_predictor_checkpoint(predictor_checkpoint)
+        elif predictor_checkpoint is not None:
+            load_trained_weights(backbone, predictor_checkpoint)
         self.backbone = backbone
         self.predictor_checkpoint = predictor_checkpoint
-        if predictor_checkpoint is not None:
-            key = "state_dict" if "state_dict" in read_checkpoint(predictor_checkpoint) else "predictor"
-            load_predictor_checkpoint(backbone.predictor, predictor_checkpoint, key=key)
         self.backbone.requires_grad_(False)
 
     def backbone_info(self) -> dict[str, Any]:
@@ -176,6 +181,33 @@ class FeatureExtractor(pl.LightningModule):
         if record.get("policy_features") is None:
             record.pop("policy_features", None)
         return record
+
+
+def backbone_from_predictor_checkpoint(path: str) -> Backbone:
+    """The backbone of an ACPredictorModule checkpoint written by `foresight fit`, with its trained weights."""
+    from foresight_pl.predictor import ACPredictorModule
+
+    ckpt = read_checkpoint(path)
+    if "state_dict" not in ckpt or "backbone" not in ckpt.get("hyper_parameters", {}):
+        raise CheckpointError(
+            f"{path}: expected a `foresight fit` checkpoint of ACPredictorModule (with 'state_dict' and the "
+            f"backbone config in 'hyper_parameters'), found top-level keys {sorted(ckpt)[:8]}; "
+            "pass model.init_args.backbone explicitly"
+        )
+    return ACPredictorModule.load_from_checkpoint(path, map_location="cpu").backbone
+
+
+def load_trained_weights(backbone: Backbone, path: str) -> None:
+    """Load AC-predictor weights (and saved encoder weights, if any) from `path` into `backbone`, strictly."""
+    ckpt = read_checkpoint(path)
+    key = "state_dict" if "state_dict" in ckpt else "predictor"
+    load_predictor_checkpoint(backbone.predictor, path, key=key)
+    if key == "state_dict":
+        prefix = "backbone.encoder."
+        encoder_state = {k[len(prefix) :]: v for k, v in ckpt["state_dict"].items() if k.startswith(prefix)}
+        if encoder_state:
+            # A tiny random encoder is saved with the predictor: extraction must see the same weights.
+            load_into(backbone.encoder, encoder_state, path, "encoder (saved with the predictor)")
 
 
 _RUN_RE = re.compile(r"^features-run(\d+)-rank\d+$")

@@ -15,3 +15,22 @@ def tiny_rollouts(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("tiny_rollouts") / "rollouts"
     write_synthetic(out, num_episodes=6, seed=0, size=64, max_calls_per_shard=400)
     return out
+
+
+@pytest.fixture(scope="session")
+def tiny_predictor_checkpoint(tiny_rollouts, tmp_path_factory) -> Path:
+    """A real `foresight fit` checkpoint of the tiny AC predictor (a few steps on `tiny_rollouts`)."""
+    import subprocess
+    import sys
+
+    root = tmp_path_factory.mktemp("tiny_predictor")
+    config = Path(__file__).resolve().parents[1] / "configs" / "predictor" / "tiny.yaml"
+    cmd = [
+        sys.executable, "-m", "foresight_pl", "fit", "--config", str(config),
+        f"--data.init_args.shards={tiny_rollouts}", "--trainer.max_steps=4", "--trainer.max_epochs=1",
+        f"--trainer.default_root_dir={root}", f"--trainer.logger.init_args.save_dir={root}",
+        f"--trainer.callbacks.init_args.dirpath={root / 'checkpoints'}",
+    ]
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    return root / "checkpoints" / "last.ckpt"

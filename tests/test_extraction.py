@@ -49,7 +49,7 @@ def test_ddp_extraction_writes_every_episode_once_and_resume_skips(tiny_rollouts
     # Stored features equal an in-process extraction with the same (seeded) backbone, to float16 precision.
     torch.manual_seed(0)
     backbone = VJEPA2Backbone(preset="tiny", predictor_preset="tiny", action_dim=4, chunk_len=8,
-                              use_state=True, state_dim=4, context_len=8).eval()
+                              context_len=8, img_size=64).eval()
     episode = next(iter_episodes(tiny_rollouts, [expected[1]]))
     ref = extract_episode_features(backbone, episode.frames, episode.chunks, episode.states)
     stored = next(iter_feature_episodes(out, [expected[1]]))
@@ -88,3 +88,20 @@ def test_mismatched_predictor_checkpoint_is_a_clear_error(tmp_path):
     result = _extract(tmp_path, tmp_path / "f", f"--model.init_args.predictor_checkpoint={ckpt}")
     assert result.returncode == 2
     assert "foresight: error:" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_extraction_with_a_trained_predictor_checkpoint_uses_its_weights(tiny_rollouts, tiny_predictor_checkpoint):
+    from foresight_pl.predictor import ACPredictorModule
+
+    trained = ACPredictorModule.load_from_checkpoint(tiny_predictor_checkpoint, map_location="cpu").backbone.eval()
+    # Rebuilt from the checkpoint alone, and loaded into an explicitly configured backbone: same weights.
+    rebuilt = FeatureExtractor(backbone=None, predictor_checkpoint=str(tiny_predictor_checkpoint)).backbone
+    torch.manual_seed(123)  # a different random init, overwritten by the checkpoint's encoder and predictor
+    explicit = VJEPA2Backbone(preset="tiny", predictor_preset="tiny", action_dim=4, chunk_len=8, context_len=8)
+    explicit = FeatureExtractor(explicit, predictor_checkpoint=str(tiny_predictor_checkpoint)).backbone
+    episode = next(iter_episodes(tiny_rollouts))
+    ref = extract_episode_features(trained, episode.frames, episode.chunks)
+    for backbone in (rebuilt, explicit):
+        out = extract_episode_features(backbone.eval(), episode.frames, episode.chunks)
+        for kind in ("hidden", "predicted"):
+            torch.testing.assert_close(out[kind], ref[kind], atol=1e-6, rtol=0)

@@ -8,6 +8,8 @@ model:
   class_path: foresight_pl.extraction.FeatureExtractor
   init_args:
     predictor_checkpoint: null  # ACPredictorModule checkpoint from `foresight fit` (null: untrained predictor)
+    # The backbone below must match the one the checkpoint was trained with (configs/predictor/tiny.yaml);
+    # set `backbone: null` to rebuild it from the checkpoint's own hyper-parameters instead.
     backbone:
       class_path: foresight_pl.backbones.vjepa2.backbone.VJEPA2Backbone
       init_args:                # must match the backbone the predictor checkpoint was trained with
@@ -16,9 +18,9 @@ model:
         action_dim: 4           # synthetic data: dx, dy, dz, gripper
         chunk_len: 8            # actions per chunk
         action_token: flatten   # one Linear over the whole chunk (training from scratch)
-        use_state: true         # the synthetic data carries a 4-D proprioceptive state
-        state_dim: 4            # width of that state
+        use_state: false        # no proprioceptive state token (as configs/predictor/tiny.yaml)
         context_len: 8          # K: the predictor sees the last 8 calls
+        img_size: 64            # frames stay 64x64
 data:
   class_path: foresight_pl.extraction.RolloutEpisodesDataModule
   init_args:
