@@ -186,3 +186,16 @@ def test_module_bad_config(features) -> None:
         path = Path(trainer.default_root_dir) / "plain.ckpt"
         torch.save({"state_dict": {}}, path)
         load_bands(path)
+
+
+def test_score_episodes_equals_head_on_each_episode() -> None:
+    torch.manual_seed(0)
+    model = FailureDetectorModule(head="lstm", input_dim=4).train()  # score_episodes switches to eval and back
+    episodes = [{"x": torch.randn(n, 4)} for n in (5, 2, 9)]
+    got = model.score_episodes(episodes, batch_size=2)
+    assert model.training
+    model.eval()
+    with torch.no_grad():
+        for g, e in zip(got, episodes):
+            assert g.shape == (len(e["x"]),) and g.dtype == np.float64
+            np.testing.assert_allclose(g, torch.sigmoid(model.head(e["x"][None]))[0].numpy(), atol=1e-6)

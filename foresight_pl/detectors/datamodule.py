@@ -42,11 +42,12 @@ def pad_collate(items: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     return {
         "x": x,
         "mask": mask,
-        "label": torch.tensor([float(it["label"]) for it in items]),
+        # Only x is required, so bare {"x": tensor} episodes can be scored (labels then read as -1).
+        "label": torch.tensor([float(it.get("label", -1)) for it in items]),
         "length": torch.tensor(lengths),
-        "episode_id": [it["episode_id"] for it in items],
-        "task": [it["task"] for it in items],
-        "failure_onset": [it["failure_onset"] for it in items],
+        "episode_id": [it.get("episode_id") for it in items],
+        "task": [it.get("task") for it in items],
+        "failure_onset": [it.get("failure_onset") for it in items],
     }
 
 
