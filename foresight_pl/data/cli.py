@@ -1,0 +1,156 @@
+"""`foresight data ...`: synth, convert, validate, inspect and split rollout shards."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Callable, Sequence
+
+from foresight_pl.errors import DataError
+
+# Converters by source format: `foresight data convert <format> SRC OUT`. LeRobot / HDF5 add entries here.
+CONVERTERS: dict[str, str] = {"npz": "one .npz file per episode (see docs/data.md)"}
+
+
+def _add_writer_options(p: argparse.ArgumentParser) -> None:
+    from foresight_pl.data.shards import DEFAULT_MAX_BYTES_PER_SHARD, DEFAULT_MAX_CALLS_PER_SHARD
+
+    p.add_argument("--image-format", choices=("png", "jpg"), default="png", help="frame codec (png is lossless)")
+    p.add_argument("--jpg-quality", type=int, default=95, help="JPEG quality 1-100 (with --image-format jpg)")
+    p.add_argument(
+        "--max-calls-per-shard", type=int, default=DEFAULT_MAX_CALLS_PER_SHARD, help="start a new shard beyond this"
+    )
+    p.add_argument(
+        "--max-bytes-per-shard", type=int, default=DEFAULT_MAX_BYTES_PER_SHARD, help="start a new shard beyond this"
+    )
+    p.add_argument("--overwrite", action="store_true", help="replace the shards and index of an existing OUT")
+
+
+def _writer_kwargs(args: argparse.Namespace) -> dict:
+    return {
+        "image_format": args.image_format,
+        "jpg_quality": args.jpg_quality,
+        "max_calls_per_shard": args.max_calls_per_shard,
+        "max_bytes_per_shard": args.max_bytes_per_shard,
+        "overwrite": args.overwrite,
+    }
+
+
+def _synth(args: argparse.Namespace) -> int:
+    from foresight_pl.data.synthetic import write_synthetic
+
+    if args.episodes < 1:
+        raise DataError(f"--episodes: expected at least 1, found {args.episodes}")
+    start = time.perf_counter()
+    index = write_synthetic(args.out, args.episodes, args.seed, args.size, **_writer_kwargs(args))
+    took = time.perf_counter() - start
+    print(
+        f"wrote {len(index.episodes)} episodes, {index.num_calls} calls in {len(index.shards)} shards to {args.out} "
+        f"({took:.1f} s)"
+    )
+    return 0
+
+
+def _convert(args: argparse.Namespace) -> int:
+    if args.format == "npz":
+        from foresight_pl.data.convert_npz import convert_npz
+
+        index = convert_npz(
+            args.src, args.out, dataset=args.dataset, ignore_keys=args.ignore_key, **_writer_kwargs(args)
+        )
+    else:  # argparse choices make this unreachable; kept so a new CONVERTERS entry fails loudly
+        raise DataError(f"convert: no converter for {args.format!r} (known: {', '.join(CONVERTERS)})")
+    print(
+        f"converted {len(index.episodes)} episodes, {index.num_calls} calls "
+        f"into {len(index.shards)} shards at {args.out}"
+    )
+    return 0
+
+
+def _validate(args: argparse.Namespace) -> int:
+    from foresight_pl.data.validate import validate_dataset
+
+    report = validate_dataset(args.dir)
+    shown = report.problems if args.max_problems <= 0 else report.problems[: args.max_problems]
+    for p in shown:
+        print(p)
+    if len(shown) < len(report.problems):
+        print(f"... {len(report.problems) - len(shown)} more problems not shown (--max-problems 0 shows all)")
+    if not report.ok:
+        raise DataError(report.summary())
+    print(report.summary())
+    return 0
+
+
+def _inspect(args: argparse.Namespace) -> int:
+    from foresight_pl.data.inspection import format_inspection, inspect_dataset, inspection_json
+
+    info = inspect_dataset(args.dir)
+    print(inspection_json(info) if args.json else format_inspection(info))
+    return 0
+
+
+def _split(args: argparse.Namespace) -> int:
+    from foresight_pl.data.shards import read_index
+    from foresight_pl.data.splits import PARTS, make_splits
+
+    splits = make_splits(read_index(args.dir), n_folds=args.folds, seed=args.seed, by=args.by)
+    file = splits.to_path(args.out or args.dir)
+    for r in range(splits.num_rounds):
+        sizes = ", ".join(f"{p} {len(splits.episodes(r, p))}" for p in PARTS)
+        test = f"policy {splits.fold_names[r]}" if splits.by == "policy" else f"fold {r}"
+        print(f"round {r} (test = {test}): {sizes}")
+    print(f"wrote {file}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argparse tree of `foresight data`."""
+    parser = argparse.ArgumentParser(prog="foresight data", description=__doc__)
+    sub = parser.add_subparsers(dest="command", metavar="{synth,convert,validate,inspect,split}", required=True)
+
+    p = sub.add_parser("synth", help="generate synthetic long-horizon tabletop rollouts")
+    p.add_argument("--out", required=True, help="output shard directory")
+    p.add_argument("--episodes", type=int, default=150, help="number of episodes")
+    p.add_argument("--seed", type=int, default=0, help="data set seed (same seed, same data)")
+    p.add_argument("--size", type=int, default=64, help="image side in pixels")
+    _add_writer_options(p)
+    p.set_defaults(func=_synth)
+
+    p = sub.add_parser("convert", help="import rollouts from another format")
+    conv = p.add_subparsers(dest="format", metavar="{" + ",".join(CONVERTERS) + "}", required=True)
+    for fmt, text in CONVERTERS.items():
+        c = conv.add_parser(fmt, help=text)
+        c.add_argument("src", help="source directory")
+        c.add_argument("out", help="output shard directory")
+        c.add_argument("--dataset", default=None, help="data set name in index.json (default: SRC's folder name)")
+        c.add_argument("--ignore-key", action="append", default=[], help="drop this npz key on purpose (repeatable)")
+        _add_writer_options(c)
+        c.set_defaults(func=_convert)
+
+    p = sub.add_parser("validate", help="check every shard against index.json; exit 2 on any problem")
+    p.add_argument("dir", help="shard directory")
+    p.add_argument("--max-problems", type=int, default=0, help="print at most this many problems (0 = all)")
+    p.set_defaults(func=_validate)
+
+    p = sub.add_parser("inspect", help="print what a shard directory holds")
+    p.add_argument("dir", help="shard directory")
+    p.add_argument("--json", action="store_true", help="print JSON instead of text")
+    p.set_defaults(func=_inspect)
+
+    p = sub.add_parser("split", help="write deterministic train/val/calib/test splits (splits.json)")
+    p.add_argument("dir", help="shard directory")
+    p.add_argument("--seed", type=int, default=0, help="split seed")
+    p.add_argument("--by", choices=("label_task", "policy"), default="label_task", help="fold assignment")
+    p.add_argument("--folds", type=int, default=3, help="number of folds (label_task only)")
+    p.add_argument("--out", default=None, help="output file (default DIR/splits.json)")
+    p.set_defaults(func=_split)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run `foresight data` with `argv`; bad data raises DataError (the top-level CLI prints it, exit 2)."""
+    args = build_parser().parse_args(list(sys.argv[1:] if argv is None else argv))
+    func: Callable[[argparse.Namespace], int] = args.func
+    return func(args)
