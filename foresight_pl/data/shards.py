@@ -11,7 +11,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import webdataset as wds
 
 from foresight_pl.data.images import decode_image, encode_image
 from foresight_pl.data.schema import (
@@ -94,7 +93,7 @@ class _ShardSink:
     def __init__(self, out_dir: Path, max_calls: int, max_bytes: int):
         self.out_dir, self.max_calls, self.max_bytes = out_dir, max_calls, max_bytes
         self.shards: list[ShardInfo] = []
-        self.writer: wds.TarWriter | None = None
+        self.writer: Any = None  # webdataset.TarWriter of the open shard
         self.member_bytes = 0
 
     def add(self, episode_id: str, samples: list[dict[str, Any]]) -> str:
@@ -109,6 +108,9 @@ class _ShardSink:
             # A lone episode above a limit still gets a shard of its own: splitting it would break the format.
             cur = ShardInfo(name=SHARD_PATTERN.format(len(self.shards)), num_calls=0, num_bytes=0, episodes=[])
             self.shards.append(cur)
+            # imported here: webdataset imports torch (seconds), which readers and validate do not need
+            import webdataset as wds
+
             # mtime=0 makes the tars byte-identical for identical episodes.
             self.writer = wds.TarWriter(str(self.out_dir / cur.name), encoder=False, mtime=0)
             self.member_bytes = 0
