@@ -92,9 +92,9 @@ class FeatureIndex:
 
     def episode(self, episode_id: str) -> FeatureEpisode:
         """The row of one episode; DataError naming the directory's size if unknown."""
-        for row in self.episodes:
-            if row.episode_id == episode_id:
-                return row
+        rows = {row.episode_id: row for row in self.episodes}
+        if episode_id in rows:
+            return rows[episode_id]
         raise DataError(f"feature index: no episode {episode_id!r} among {len(self.episodes)} episodes")
 
     def to_dict(self) -> dict[str, Any]:
