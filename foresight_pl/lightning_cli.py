@@ -6,7 +6,7 @@ import sys
 import warnings
 
 from lightning.pytorch import LightningDataModule, LightningModule
-from lightning.pytorch.cli import LightningCLI
+from lightning.pytorch.cli import LightningCLI, SaveConfigCallback
 
 from foresight_pl.errors import ForesightError
 
@@ -55,6 +55,9 @@ def _build(args: list[str]) -> ForesightCLI:
         subclass_mode_model=True,
         subclass_mode_data=True,
         save_config_kwargs={"overwrite": True},
+        # predict (`foresight extract`) has no log directory of its own: saving config.yaml would litter
+        # the working directory, so only training/evaluation verbs save their resolved config.
+        save_config_callback=None if args[:1] == ["predict"] else SaveConfigCallback,
         # Modules configure their own optimisers (paper hyper-parameters); YAML optimizer groups are off.
         auto_configure_optimizers=False,
         # When called from the console script the args are sys.argv[1:]; passing them again only makes
