@@ -199,3 +199,29 @@ def test_score_episodes_equals_head_on_each_episode() -> None:
         for g, e in zip(got, episodes):
             assert g.shape == (len(e["x"]),) and g.dtype == np.float64
             np.testing.assert_allclose(g, torch.sigmoid(model.head(e["x"][None]))[0].numpy(), atol=1e-6)
+
+
+def test_callback_without_checkpoint_writes_bands_in_root_dir(features, tmp_path) -> None:
+    with pytest.raises(ConfigError, match=r"strictly between 0 and 1, found 1\.0"):
+        ConformalCalibration(alphas=[0.1, 1.0])
+    pl.seed_everything(0, verbose=False)
+    calib = ConformalCalibration(alphas=[0.5])
+    trainer = pl.Trainer(
+        max_epochs=1,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        default_root_dir=tmp_path,
+        callbacks=[calib],
+    )
+    model = FailureDetectorModule(head="mlp", head_kwargs={"hidden_dim": 8})
+    dm = FeatureDataModule(str(features))
+    trainer.fit(model, datamodule=dm)
+    assert calib.bands_path == tmp_path / "bands.json"
+    payload = json.loads(calib.bands_path.read_text())
+    assert payload["checkpoint"] is None and payload == model.bands
+    # No checkpoint: the final weights were used.
+    calib_eps = dm.episodes("calib")
+    succ = [s for s, e in zip(model.score_episodes(calib_eps), calib_eps) if e["label"] == 0]
+    np.testing.assert_allclose(load_bands(calib.bands_path).bands[0].delta, fit_bands(succ, [0.5])[0].delta, atol=1e-9)
