@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from foresight_pl.backbones.vjepa2.layers import Block, LayerNorm, init_vjepa_weights, run_blocks
@@ -19,20 +20,52 @@ class PatchEmbed3D(nn.Module):
         self.tubelet_size = tubelet_size
         kernel = (tubelet_size, patch_size, patch_size)
         self.proj = nn.Conv3d(in_chans, embed_dim, kernel_size=kernel, stride=kernel)
+        self._image_weight: tuple[tuple, torch.Tensor] | None = None  # (weight identity, summed kernel)
 
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, tuple[int, int, int]]:
-        """(B, 3, T_in, H, W) -> tokens (B, N, D) in time-major, row-major order, and the (T, Hp, Wp) grid."""
-        if x.ndim != 5:
-            raise ValueError(f"expected a video tensor (B, 3, T, H, W), found shape {tuple(x.shape)}")
-        _, _, t_in, h, w = x.shape
+    def _check(self, t_in: int, h: int, w: int) -> None:
         p, tub = self.patch_size, self.tubelet_size
         if t_in % tub or h % p or w % p:
             raise ValueError(
                 f"video of {t_in} frames at {h}x{w} does not tile into {tub}-frame tubelets of {p}x{p} patches"
             )
-        out = self.proj(x)  # (B, D, T, Hp, Wp)
-        grid = (out.shape[2], out.shape[3], out.shape[4])
-        return out.flatten(2).transpose(1, 2), grid
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, tuple[int, int, int]]:
+        """(B, 3, T_in, H, W) -> tokens (B, N, D) in time-major, row-major order, and the (T, Hp, Wp) grid.
+
+        A stride = kernel Conv3d is a matmul over flattened patches; written as one (it is several times
+        faster than the CPU conv kernel and equal to it up to float summation order).
+        """
+        if x.ndim != 5:
+            raise ValueError(f"expected a video tensor (B, 3, T, H, W), found shape {tuple(x.shape)}")
+        b, c, t_in, h, w = x.shape
+        self._check(t_in, h, w)
+        p, tub = self.patch_size, self.tubelet_size
+        grid = (t_in // tub, h // p, w // p)
+        # (B, C, T, kt, Hp, p, Wp, p) -> (B, T, Hp, Wp, C, kt, p, p): the weight's [D, C, kt, p, p] order.
+        patches = x.reshape(b, c, grid[0], tub, grid[1], p, grid[2], p).permute(0, 2, 4, 6, 1, 3, 5, 7)
+        patches = patches.reshape(b, grid[0] * grid[1] * grid[2], c * tub * p * p)
+        weight = self.proj.weight.reshape(self.proj.out_channels, -1)
+        return F.linear(patches, weight, self.proj.bias), grid
+
+    def forward_image(self, x: torch.Tensor) -> torch.Tensor:
+        """An image as a duplicated tubelet (spec §1.8): (B, 3, H, W) -> (B, Hp*Wp, D).
+
+        Both tubelet frames are the same image, so the kernel's two time slices are summed once and the
+        patch embedding costs half (equal to embedding the duplicated video up to summation order).
+        """
+        b, c, h, w = x.shape
+        self._check(self.tubelet_size, h, w)
+        p = self.patch_size
+        patches = x.reshape(b, c, h // p, p, w // p, p).permute(0, 2, 4, 1, 3, 5).reshape(b, -1, c * p * p)
+        return F.linear(patches, self._summed_kernel(), self.proj.bias)
+
+    def _summed_kernel(self) -> torch.Tensor:
+        # Cached while the weight tensor is unchanged (same storage, version counter, dtype, device).
+        w = self.proj.weight
+        ident = (w.data_ptr(), w._version, w.dtype, w.device, w.requires_grad and torch.is_grad_enabled())
+        if self._image_weight is None or self._image_weight[0] != ident or ident[-1]:
+            self._image_weight = (ident, w.sum(dim=2).reshape(w.shape[0], -1))
+        return self._image_weight[1]
 
 
 class VJEPA2Encoder(nn.Module):
@@ -112,5 +145,8 @@ class VJEPA2Encoder(nn.Module):
         """Each image as its own duplicated 2-frame tubelet (spec §1.8): (B, 3, H, W) -> (B, Hp*Wp, D)."""
         if frames.ndim != 4:
             raise ValueError(f"expected images (B, 3, H, W), found shape {tuple(frames.shape)}")
-        video = frames[:, :, None].expand(-1, -1, self.tubelet_size, -1, -1)
-        return self(video)
+        tokens = self.patch_embed.forward_image(frames)
+        hp, wp = frames.shape[-2] // self.patch_size, frames.shape[-1] // self.patch_size
+        positions = grid_positions(1, hp, wp, device=frames.device)
+        cos, sin = rope_tables(positions, self.head_dim, table_dtype(tokens.dtype))
+        return self._run(tokens, cos[None, None], sin[None, None])

@@ -38,9 +38,11 @@ def table_dtype(dtype: torch.dtype) -> torch.dtype:
 def rope_tables(
     positions: torch.Tensor, head_dim: int, dtype: torch.dtype = torch.float32
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Cos/sin tables over a full head for (t, row, col) positions: (..., N, 3) -> 2 x (..., N, hd).
+    """Cos and *signed* sin tables over a full head for (t, row, col) positions: (..., N, 3) -> 2 x (..., N, hd).
 
     Dims [0, c) use the time position, [c, 2c) the row, [2c, 3c) the column; [3c, hd) get cos 1, sin 0.
+    The sin table carries the partner's sign (-sin on even dims), so applying it needs no negation:
+    x*cos + swap(x)*sin_signed == x*cos + r(x)*sin bit for bit (IEEE negation is exact).
     """
     c = rope_chunk_size(head_dim)
     if c == 0:
@@ -58,7 +60,11 @@ def rope_tables(
         shape = (*pos.shape[:-1], rest)
         cos_parts.append(torch.ones(shape, dtype=dtype, device=pos.device))
         sin_parts.append(torch.zeros(shape, dtype=dtype, device=pos.device))
-    return torch.cat(cos_parts, dim=-1), torch.cat(sin_parts, dim=-1)
+    cos = torch.cat(cos_parts, dim=-1)
+    sin = torch.cat(sin_parts, dim=-1)
+    sign = torch.ones(head_dim, dtype=dtype, device=pos.device)
+    sign[0::2] = -1.0
+    return cos, sin * sign
 
 
 def rotate_pairs(x: torch.Tensor) -> torch.Tensor:
@@ -67,14 +73,19 @@ def rotate_pairs(x: torch.Tensor) -> torch.Tensor:
     return torch.stack((-pairs[..., 1], pairs[..., 0]), dim=-1).flatten(-2)
 
 
-def apply_rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
-    """Rotate queries or keys with precomputed tables: (..., N, hd), (..., N, hd) -> (..., N, hd) in x's dtype.
+def swap_pairs(x: torch.Tensor) -> torch.Tensor:
+    """Adjacent pairs swapped, (x_2i+1, x_2i): (..., d) -> (..., d)."""
+    return x.unflatten(-1, (-1, 2)).flip(-1).flatten(-2)
+
+
+def apply_rope(x: torch.Tensor, cos: torch.Tensor, sin_signed: torch.Tensor) -> torch.Tensor:
+    """Rotate queries or keys with tables from rope_tables: (..., N, hd), (..., N, hd) -> (..., N, hd) in x's dtype.
 
     The product is taken in the table dtype (fp32 under bf16 autocast) and cast back, so low-precision
     activations never meet low-precision angles.
     """
     xt = x.to(cos.dtype)
-    return (xt * cos + rotate_pairs(xt) * sin).to(x.dtype)
+    return (xt * cos + swap_pairs(xt) * sin_signed).to(x.dtype)
 
 
 def rotate_chunk(x: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
@@ -83,7 +94,8 @@ def rotate_chunk(x: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
     omega = rope_frequencies(d, table_dtype(x.dtype), x.device)
     angles = pos.to(omega.dtype)[:, None] * omega
     angles = torch.cat((angles, angles), dim=-1)
-    return apply_rope(x, angles.cos(), angles.sin())
+    xt = x.to(angles.dtype)
+    return (xt * angles.cos() + rotate_pairs(xt) * angles.sin()).to(x.dtype)
 
 
 def grid_positions(
