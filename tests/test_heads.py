@@ -17,6 +17,15 @@ D = 12
 HEADS = DETECTORS.names()
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    # Two shared cores: intra-op threads only contend with the other test processes.
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 def make(name: str, **kw) -> DetectorHead:
     torch.manual_seed(0)
     return DETECTORS.create(name, input_dim=D, **kw).eval()
