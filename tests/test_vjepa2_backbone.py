@@ -155,3 +155,26 @@ def test_bad_inputs_raise_named_errors():
         VJEPA2Backbone(use_state=True)
     with pytest.raises(ConfigError, match="action_token"):
         VJEPA2Backbone(action_token="mean")
+
+
+def test_lightning_style_config_builds_the_backbone():
+    # LightningCLI configs say backbone: {class_path: ..., init_args: {...}}; jsonargparse checks the types.
+    from jsonargparse import ArgumentError, ArgumentParser
+
+    from foresight_pl.backbones.base import Backbone
+
+    parser = ArgumentParser(exit_on_error=False)
+    parser.add_subclass_arguments(Backbone, "backbone")
+    path = "foresight_pl.backbones.vjepa2.backbone.VJEPA2Backbone"
+    cfg = parser.parse_object({"backbone": {"class_path": path, "init_args": {
+        "preset": "tiny", "action_dim": 7, "chunk_len": 2, "action_token": "sum", "exec_horizon": 1}}})
+    bb = parser.instantiate(cfg).backbone
+    assert isinstance(bb, VJEPA2Backbone)
+    assert (bb.action_dim, bb.chunk_len, bb.exec_horizon, bb.predictor.action_encoder.in_features) == (7, 2, 1, 7)
+    desc = bb.describe()
+    assert desc["class_path"] == path and desc["init_args"]["action_token"] == "sum"
+    # The description rebuilds the same architecture.
+    again = VJEPA2Backbone(**desc["init_args"])
+    assert {k: v.shape for k, v in again.state_dict().items()} == {k: v.shape for k, v in bb.state_dict().items()}
+    with pytest.raises(ArgumentError, match="action_token"):
+        parser.parse_object({"backbone": {"class_path": path, "init_args": {"action_token": "mean"}}})

@@ -97,6 +97,15 @@ class VJEPA2Backbone(Backbone):
         if not 0 < crop_ratio <= 1:
             raise ConfigError(f"crop_ratio must be in (0, 1], found {crop_ratio}")
 
+        # Plain constructor arguments, for feature-shard metadata and reproducible configs (see describe()).
+        self.init_args = dict(
+            preset=preset, predictor_preset=predictor_preset, action_dim=action_dim, chunk_len=chunk_len,
+            action_token=action_token, exec_horizon=exec_horizon, use_state=use_state, state_dim=state_dim,
+            use_extrinsics=use_extrinsics, extrinsics_dim=extrinsics_dim, context_len=context_len, img_size=size,
+            crop_ratio=crop_ratio, checkpoint=checkpoint, checkpoint_key=checkpoint_key,
+            predictor_checkpoint=predictor_checkpoint, predictor_checkpoint_key=predictor_checkpoint_key,
+            predictor_depth=predictor_depth, predictor_width=predictor_width, predictor_heads=predictor_heads,
+        )
         self.preset = preset
         self.predictor_preset = predictor_preset
         self.action_dim = action_dim
@@ -152,6 +161,14 @@ class VJEPA2Backbone(Backbone):
         """Tiny encoder + predictor at 64x64 (16 tokens per frame), state token on, 4-step window."""
         return cls(preset="tiny", predictor_preset="tiny", action_dim=4, chunk_len=3, use_state=True,
                    state_dim=5, context_len=4)
+
+    def describe(self) -> dict:
+        """JSON-ready description: {"backbone": "vjepa2", "class_path", "init_args"} (no file hashing)."""
+        return {
+            "backbone": "vjepa2",
+            "class_path": f"{type(self).__module__}.{type(self).__qualname__}",
+            "init_args": dict(self.init_args),
+        }
 
     # -- module state ---------------------------------------------------------------------------------
     def train(self, mode: bool = True) -> VJEPA2Backbone:
