@@ -2,7 +2,13 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
+
+# One intra-op thread per process: the tests start many small processes (console script, 2-rank DDP) on
+# 2 cores, and oversubscribed OpenMP threads made a tiny training step ~20x slower. Child processes
+# inherit this; a value set by the caller wins.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import pytest
 
