@@ -123,6 +123,16 @@ def test_frames_show_where_the_objects_are():
         assert all(on_pad) == (r.label == 0), r.episode_id
 
 
+def test_outcome_is_visible_in_the_last_frame():
+    """From pixels alone: success iff every pad's centre shows its object's colour in the last frame."""
+    for r in S.simulate_rollouts(20, seed=7):
+        last = S.render_frames(r, 64)[-1]
+        placed = [
+            np.linalg.norm(_colour_at(last, *pad) - r.scene.colours[j]) < 40 for j, pad in enumerate(r.scene.pads[:-1])
+        ]
+        assert all(placed) == (r.label == 0), (r.episode_id, r.failure_kind, placed)
+
+
 def test_missed_grasp_leaves_the_object_in_the_frames():
     found = 0
     for r in S.simulate_rollouts(60, seed=2):
