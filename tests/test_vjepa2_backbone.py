@@ -85,26 +85,32 @@ def test_shapes_and_frozen_encoder():
     torch.testing.assert_close(feats2["predicted"], feats["predicted"])
 
 
-def test_encode_is_the_per_frame_duplicate_encoding_of_the_fixture():
+@pytest.mark.parametrize(("dtype", "tol"), [(torch.float32, 1e-5), (torch.float64, 1e-10)])
+def test_backbone_api_reproduces_the_fixture(dtype, tol):
     ref = torch.load(FIXTURE, weights_only=False)
+    s = ref if dtype == torch.float32 else ref["fp64"]
     bb = VJEPA2Backbone(preset="tiny_ref", predictor_preset="tiny_ref", action_dim=7, chunk_len=1,
                         action_token="sum", use_state=True, state_dim=7, context_len=4)
     bb.encoder.load_state_dict(ref["encoder_state_dict"], strict=True)
     sd = {k: v for k, v in ref["predictor_state_dict"].items() if not k.startswith("extrinsics_encoder.")}
     bb.predictor.load_state_dict(sd, strict=True)
-    frames = ref["video"].permute(0, 2, 1, 3, 4)  # (B, K, 3, H, W)
+    bb.to(dtype)
+    frames = s["video"].permute(0, 2, 1, 3, 4)  # (B, K, 3, H, W)
     tokens = bb.encode(frames)
-    expected = ref["ac_encoded_frames_layernormed"].view(2, 4, 16, 192)
-    assert (tokens - expected).abs().max() <= 1e-5
+    assert tokens.dtype == dtype
+    expected = s["ac_encoded_frames_layernormed"].view(2, 4, 16, 192)
+    assert (tokens - expected).abs().max() <= tol
     # "sum" over a 1-action chunk is the official 7-D action itself.
-    pred = bb.predict(tokens, ref["actions"][:, :, None], ref["states"])
-    expected_pred = F.layer_norm(ref["predictor_output"], (192,)).view(2, 4, 16, 192)
-    assert (pred - expected_pred).abs().max() <= 1e-5
-    out = bb.training_losses(tokens, ref["actions"][:, :-1, None], ref["states"], rollout_steps=2)
-    assert (out["z_tf"].flatten(1, 2) - ref["train_z_tf"]).abs().max() <= 1e-5
-    assert (out["z_ar"].flatten(1, 2) - ref["train_z_ar"]).abs().max() <= 1e-5
-    assert abs(out["loss_tf"].item() - ref["train_jloss"].item()) <= 1e-5
-    assert abs(out["loss_ar"].item() - ref["train_sloss"].item()) <= 1e-5
+    pred = bb.predict(tokens, s["actions"][:, :, None], s["states"])
+    expected_pred = F.layer_norm(s["predictor_output"], (192,)).view(2, 4, 16, 192)
+    assert (pred - expected_pred).abs().max() <= tol
+    out = bb.training_losses(tokens, s["actions"][:, :-1, None], s["states"], rollout_steps=2)
+    assert (out["z_tf"].flatten(1, 2) - s["train_z_tf"]).abs().max() <= tol
+    assert (out["z_ar"].flatten(1, 2) - s["train_z_ar"]).abs().max() <= tol
+    assert abs(out["loss_tf"].item() - s["train_jloss"].item()) <= tol
+    assert abs(out["loss_ar"].item() - s["train_sloss"].item()) <= tol
+    feats = bb.features(frames, s["actions"][:, :, None], s["states"])
+    assert (feats["predicted"] - expected_pred[:, -1].mean(1)).abs().max() <= tol
 
 
 def test_action_tokens_flatten_and_sum():

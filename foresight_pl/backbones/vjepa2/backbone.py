@@ -203,7 +203,13 @@ class VJEPA2Backbone(Backbone):
                 f"expected preprocessed frames {lead}3, {self.img_size}, {self.img_size}) or uint8 frames "
                 f"{lead}H, W, 3), found shape {tuple(frames.shape)} dtype {frames.dtype}"
             )
-        return frames
+        return self._cast(frames)
+
+    def _cast(self, x: torch.Tensor) -> torch.Tensor:
+        # Match the weights' dtype (e.g. after .double()); under autocast the autocast dtype rules instead.
+        if x.dtype == self.dtype or torch.is_autocast_enabled(x.device.type):
+            return x
+        return x.to(self.dtype)
 
     def action_vectors(self, chunks: torch.Tensor) -> torch.Tensor:
         """One action token input per step: chunks (B, K, Hc, A) -> (B, K, Hc*A) ("flatten") or (B, K, A) ("sum")."""
@@ -287,6 +293,7 @@ class VJEPA2Backbone(Backbone):
         Output step k depends on tokens, chunks and states of steps <= k only (step-causal mask).
         """
         self._check_tokens(tokens)
+        tokens = self._cast(tokens)
         b, k = tokens.shape[:2]
         actions = self.action_vectors(chunks)
         if actions.shape[:2] != (b, k):
@@ -343,6 +350,7 @@ class VJEPA2Backbone(Backbone):
          "z_ar" (B, rollout_steps, N, D)}.
         """
         self._check_tokens(tokens)
+        tokens = self._cast(tokens)
         b, k = tokens.shape[:2]
         if chunks.ndim == 4 and chunks.shape[:2] == (b, k):
             chunks = chunks[:, :-1]
