@@ -288,6 +288,8 @@ class _World:
 # ------------------------------------------------------------------------------------------------ episodes
 @dataclass
 class _Injection:
+    """Which failure to inject into one episode, where, and its random parameters."""
+
     kind: str | None
     subgoal: int | None = None
     fraction: float = 0.5  # drop: fraction of the transport; stall: fraction of the nominal duration
@@ -303,6 +305,7 @@ def _run(
     rng: np.random.Generator,
     max_calls: int,
 ) -> dict[str, Any]:
+    """Run the policy in the world for one episode; per-call chunks, states, features, object poses, onset."""
     world = _World(scene, style.z_travel)
     idx = cnt = 0
     step = 0
