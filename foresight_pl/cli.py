@@ -17,6 +17,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "evaluate": ("foresight_pl.evaluation.cli:main", "3-fold protocol: train, calibrate, test, α sweep, report"),
     "demo": ("foresight_pl.demo:main", "run the whole pipeline on generated demo data"),
     "cache-tokens": ("foresight_pl.predictor:cache_tokens_main", "precompute encoder tokens for AC training"),
+    "monitor": ("foresight_pl.monitor_cli:main", "replay an episode through the online FailureMonitor"),
 }
 
 # Verbs that go to LightningCLI (each is a Trainer method).

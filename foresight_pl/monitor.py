@@ -1,0 +1,489 @@
+"""FailureMonitor: the online, incremental form of the Foresight pipeline, one step per action-chunk boundary.
+
+At call t the monitor receives the new frame I_t, the chunk A_t the policy is about to execute and
+(optionally) the proprioceptive state. It encodes only I_t (the tokens of the last K calls stay in a
+ring buffer), runs the AC predictor over the window [max(0, t-K+1), t] (the same window the offline
+extraction in :mod:`foresight_pl.features` uses), pools the last step into z_p(t) (or z_h(t) for a
+detector trained on hidden latents), advances the detector head by one step with its incremental
+state (LSTM (h, c), Transformer key/value cache, nothing for the MLP), and compares the score with
+the conformal band δ_t, held at its last value beyond the calibrated horizon. The first crossing
+raises the alarm, which then stays on (latched) until :meth:`FailureMonitor.reset`.
+
+Every input is checked before any state changes, so a rejected call leaves the monitor exactly as it
+was and the next valid call continues the episode (docs/monitor.md).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from foresight_pl.backbones.base import Backbone
+from foresight_pl.conformal.functional import Band
+from foresight_pl.detectors.base import DetectorHead
+from foresight_pl.errors import CheckpointError, ConfigError, DataError
+
+FEATURE_KINDS = ("predicted", "hidden")
+COMPONENTS = ("encoder", "predictor", "head")
+
+
+@dataclass(frozen=True)
+class MonitorStep:
+    """What one call of :meth:`FailureMonitor.step` reports.
+
+    Attributes:
+        t: index of this call in the episode (0-based).
+        score: failure score s_t = sigmoid(logit) in [0, 1].
+        threshold: δ_t of the band (its last value beyond the calibrated horizon; +inf without a band).
+        crossed: s_t ≥ δ_t at this call (not latched).
+        alarm: the latched alarm: True from the first crossing on.
+        first_alarm_call: the call t* of the first crossing, or None while there has been none.
+    """
+
+    t: int
+    score: float
+    threshold: float
+    crossed: bool
+    alarm: bool
+    first_alarm_call: int | None
+
+    def to_dict(self) -> dict[str, Any]:
+        """The fields as a JSON-ready dict (an infinite threshold becomes the string 'inf')."""
+        d = asdict(self)
+        if not math.isfinite(d["threshold"]):
+            d["threshold"] = str(d["threshold"])
+        return d
+
+
+class _Ring:
+    """The last `capacity` items of a stream in one preallocated buffer (capacity, *shape)."""
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity = capacity
+        self.buf: torch.Tensor | None = None
+        self.next = 0  # slot the next push writes
+        self.count = 0  # items held (≤ capacity)
+
+    def clear(self) -> None:
+        """Forget every item (the buffer is kept for reuse)."""
+        self.next = 0
+        self.count = 0
+
+    def window_with(self, item: torch.Tensor) -> torch.Tensor:
+        """The last capacity-1 items in call order, then `item`, without changing the ring: -> (n, *shape)."""
+        old = min(self.count, self.capacity - 1)
+        if old == 0 or self.buf is None:
+            return item[None]
+        idx = (torch.arange(old, device=self.buf.device) + (self.next - old)) % self.capacity
+        return torch.cat([self.buf[idx], item[None].to(self.buf.dtype)])
+
+    def push(self, item: torch.Tensor) -> None:
+        """Store `item` as the newest one, overwriting the oldest when full."""
+        if self.buf is None or self.buf.shape[1:] != item.shape or self.buf.dtype != item.dtype:
+            self.buf = item.new_empty((self.capacity, *item.shape))
+        self.buf[self.next] = item
+        self.next = (self.next + 1) % self.capacity
+        self.count = min(self.count + 1, self.capacity)
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+class FailureMonitor:
+    """Streaming failure monitor over one episode at a time: ``reset()``, then ``step(frame, chunk, state)``.
+
+    Args:
+        backbone: the world model (its encoder, AC predictor and pooling), e.g. a VJEPA2Backbone.
+        head: the detector head (a :class:`DetectorHead` with ``init_state`` / ``step``).
+        band: the conformal band δ_t (a :class:`Band` or a 1-D array of thresholds); None never alarms.
+        feature_kind: detector input, "predicted" (z_p, the paper's) or "hidden" (z_h; no predictor call).
+        device: where the models and the buffers live ("cpu", "cuda", ...).
+        dtype: floating dtype of the models and buffers (float32 reproduces the offline pipeline to 1e-5).
+        frame_size: expected (H, W) of every frame; None takes it from the first frame after each reset.
+        record_timings: measure encoder / predictor / head time per step into ``last_timings`` (seconds),
+            synchronising CUDA around each part (costs a little on a GPU; free on a CPU).
+    """
+
+    def __init__(
+        self,
+        backbone: Backbone,
+        head: DetectorHead,
+        band: Band | Sequence[float] | np.ndarray | None = None,
+        *,
+        feature_kind: str = "predicted",
+        device: str | torch.device = "cpu",
+        dtype: torch.dtype = torch.float32,
+        frame_size: tuple[int, int] | None = None,
+        record_timings: bool = False,
+    ) -> None:
+        if feature_kind not in FEATURE_KINDS:
+            raise ConfigError(
+                f"FailureMonitor feature_kind: expected one of {list(FEATURE_KINDS)} (the monitor computes "
+                f"world-model latents; policy embeddings come from the policy), found {feature_kind!r}"
+            )
+        if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
+            raise ConfigError(f"FailureMonitor dtype: expected a floating torch dtype, found {dtype!r}")
+        if getattr(head, "input_dim", None) != backbone.feature_dim:
+            raise ConfigError(
+                f"the detector head takes features of width {getattr(head, 'input_dim', None)}, but the "
+                f"backbone's latents have width {backbone.feature_dim} (feature_dim): the detector was trained "
+                "on another backbone's features"
+            )
+        if frame_size is not None and (len(frame_size) != 2 or min(frame_size) < 1):
+            raise ConfigError(f"FailureMonitor frame_size: expected (H, W) of positive ints, found {frame_size!r}")
+        self.device = torch.device(device)
+        self.dtype = dtype
+        self.backbone = backbone.to(device=self.device, dtype=dtype).eval()
+        self.head = head.to(device=self.device, dtype=dtype).eval()
+        self.feature_kind = feature_kind
+        self.delta = self._as_delta(band)
+        self.band = band if isinstance(band, Band) else None
+        self.frame_size = None if frame_size is None else (int(frame_size[0]), int(frame_size[1]))
+        self.record_timings = record_timings
+        self.context_len = int(backbone.context_len)
+        self.chunk_shape = (int(backbone.chunk_len), int(backbone.action_dim))
+        self.state_dim = None if backbone.state_dim is None else int(backbone.state_dim)
+        #: Seconds spent in each part by the last step (filled when record_timings is on).
+        self.last_timings: dict[str, float] = {}
+        self._tokens = _Ring(self.context_len)
+        self._chunks = _Ring(self.context_len)
+        self._states = _Ring(self.context_len)
+        self.reset()
+
+    @staticmethod
+    def _as_delta(band: Band | Sequence[float] | np.ndarray | None) -> np.ndarray | None:
+        if band is None:
+            return None
+        delta = np.asarray(band.delta if isinstance(band, Band) else band, dtype=np.float64)
+        if delta.ndim != 1 or delta.size == 0 or np.isnan(delta).any():
+            raise ConfigError(f"FailureMonitor band: expected a non-empty 1-D array of thresholds, found {delta.shape}")
+        return delta
+
+    # -- construction from files -------------------------------------------------------------------------
+
+    @classmethod
+    def from_checkpoints(
+        cls,
+        predictor_ckpt: str | Path | None,
+        detector_ckpt: str | Path,
+        alpha: float | None = 0.1,
+        *,
+        backbone: Backbone | Mapping[str, Any] | str | Path | None = None,
+        bands: str | Path | None = None,
+        feature_kind: str | None = None,
+        device: str | torch.device = "cpu",
+        dtype: torch.dtype = torch.float32,
+        frame_size: tuple[int, int] | None = None,
+        record_timings: bool = False,
+    ) -> FailureMonitor:
+        """Build a monitor from an ACPredictorModule checkpoint, a FailureDetectorModule checkpoint and an α.
+
+        Args:
+            predictor_ckpt: Lightning checkpoint of ``foresight fit`` on a predictor config; None uses
+                ``backbone`` as given (e.g. a backbone already pointing at official weight files).
+            detector_ckpt: Lightning checkpoint of ``foresight fit`` on a detector config (bands inside).
+            alpha: significance level of the band to use (one of the calibrated grid); None: no band.
+            backbone: how to build the backbone when the checkpoint does not say (it does when it was
+                trained through ``foresight fit``): a Backbone, a {class_path, init_args} dict, or a
+                predictor YAML config whose model.init_args.backbone is used. Its weights are replaced by
+                the checkpoint's.
+            bands: a bands.json (or another checkpoint) to take the band from instead of detector_ckpt.
+            feature_kind: override the detector input recorded with the bands ("predicted" / "hidden").
+            device, dtype, frame_size, record_timings: see :class:`FailureMonitor`.
+        """
+        bb = load_backbone(predictor_ckpt, backbone)
+        head, payload = load_detector(detector_ckpt)
+        from foresight_pl.conformal.callback import BandSet, load_bands
+
+        band: Band | None = None
+        if bands is not None:
+            band_set = load_bands(bands)
+            payload = band_set.payload
+        elif payload is not None:
+            band_set = BandSet(payload, str(detector_ckpt))
+        else:
+            band_set = None
+        if alpha is not None:
+            if band_set is None:
+                raise CheckpointError(
+                    f"{detector_ckpt}: the detector checkpoint holds no conformal bands (was it trained with the "
+                    "ConformalCalibration callback?); pass bands=<bands.json> or alpha=None for scores only"
+                )
+            band = band_set.for_alpha(alpha)
+        kind = feature_kind or (payload or {}).get("feature_kind") or "predicted"
+        return cls(bb, head, band, feature_kind=kind, device=device, dtype=dtype, frame_size=frame_size,
+                   record_timings=record_timings)
+
+    # -- the stream ------------------------------------------------------------------------------------
+
+    def reset(self, episode_id: str | None = None) -> None:
+        """Start a new episode: empty ring buffers and detector state, alarm off, t = 0."""
+        self.episode_id = episode_id
+        self._tokens.clear()
+        self._chunks.clear()
+        self._states.clear()
+        self._head_state = self.head.init_state(1, device=self.device, dtype=self.dtype)
+        self._t = 0
+        self._first_alarm: int | None = None
+        self._frame_size = self.frame_size
+        self.last_timings = {}
+
+    @property
+    def t(self) -> int:
+        """Number of calls seen since the last reset (= index of the next call)."""
+        return self._t
+
+    @property
+    def first_alarm_call(self) -> int | None:
+        """The call of the first crossing of the band in this episode, or None."""
+        return self._first_alarm
+
+    def threshold_at(self, t: int) -> float:
+        """δ_t of the band, held at its last value beyond the calibrated horizon (+inf without a band)."""
+        if self.delta is None:
+            return math.inf
+        return float(self.delta[min(t, self.delta.size - 1)])
+
+    def _where(self) -> str:
+        ep = f" (episode {self.episode_id})" if self.episode_id is not None else ""
+        return f"FailureMonitor.step at call t={self._t}{ep}"
+
+    def _check_frame(self, frame: Any) -> torch.Tensor:
+        if not isinstance(frame, (np.ndarray, torch.Tensor)):
+            raise DataError(
+                f"{self._where()}: expected the frame as a uint8 array (H, W, 3), found {type(frame).__name__}"
+            )
+        dtype = frame.dtype
+        if not (dtype == torch.uint8 if isinstance(frame, torch.Tensor) else dtype == np.uint8):
+            raise DataError(
+                f"{self._where()}: expected a uint8 frame (H, W, 3) with values 0..255, found dtype {dtype}"
+            )
+        shape = tuple(frame.shape)
+        if len(shape) != 3 or shape[-1] != 3:
+            raise DataError(
+                f"{self._where()}: expected one RGB frame of shape (H, W, 3) (channels last), found shape {shape}"
+            )
+        if self._frame_size is not None and shape[:2] != self._frame_size:
+            origin = "frame_size" if self.frame_size is not None else "the first frame of this episode"
+            raise DataError(
+                f"{self._where()}: expected a frame of size (H, W) = {self._frame_size} ({origin}), found {shape[:2]}"
+            )
+        t = torch.from_numpy(np.array(frame, copy=True)) if isinstance(frame, np.ndarray) else frame.detach().clone()
+        return t.to(self.device)
+
+    def _check_vector(self, x: Any, shape: tuple[int, ...], what: str, names: str) -> torch.Tensor:
+        if not isinstance(x, (np.ndarray, torch.Tensor)):
+            try:
+                x = np.asarray(x, dtype=np.float32)
+            except (TypeError, ValueError) as err:
+                raise DataError(f"{self._where()}: expected the {what} as a float array {names}, found "
+                                f"{type(x).__name__}") from err
+        arr = x.detach().cpu() if isinstance(x, torch.Tensor) else torch.from_numpy(np.array(x, copy=True))
+        if arr.dtype == torch.bool or arr.is_complex() or not (arr.is_floating_point() or arr.dtype in (
+                torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)):
+            raise DataError(f"{self._where()}: expected a real-valued {what} {names}, found dtype {arr.dtype}")
+        if tuple(arr.shape) != shape:
+            raise DataError(
+                f"{self._where()}: expected the {what} of shape {names} = {shape}, found {tuple(arr.shape)}"
+            )
+        arr = arr.to(torch.float32)
+        if not bool(torch.isfinite(arr).all()):
+            bad = torch.nonzero(~torch.isfinite(arr))[0].tolist()
+            raise DataError(
+                f"{self._where()}: the {what} has a non-finite value {arr[tuple(bad)].item()} at index {tuple(bad)}"
+            )
+        return arr.to(self.device)
+
+    @torch.no_grad()
+    def step(self, frame: Any, chunk: Any, state: Any = None) -> MonitorStep:
+        """One policy call: frame uint8 (H, W, 3), chunk (Hc, A), state (S,) | None -> MonitorStep.
+
+        Raises a DataError (and changes nothing) on a frame of the wrong dtype or size, a chunk or state of
+        the wrong shape, or a non-finite chunk or state. ``state`` is required iff the backbone conditions on
+        states (backbone.state_dim is not None); a backbone without a state token ignores it, as offline.
+        """
+        # 1. Check every input before anything is computed or stored.
+        frame_t = self._check_frame(frame)
+        chunk_t = self._check_vector(chunk, self.chunk_shape, "action chunk", "(chunk_len, action_dim)")
+        state_t = None
+        if self.state_dim is not None:
+            if state is None:
+                raise DataError(f"{self._where()}: the backbone conditions on a proprioceptive state of width "
+                                f"{self.state_dim}, but no state was given")
+            state_t = self._check_vector(state, (self.state_dim,), "state", "(state_dim,)")
+        timings: dict[str, float] = {}
+        clock = self.record_timings
+
+        # 2. Compute without touching the stored state.
+        if clock:
+            _sync(self.device)
+            t0 = time.perf_counter()
+        tokens = self.backbone.encode_frame(frame_t[None])[0]  # (N, D)
+        if clock:
+            _sync(self.device)
+            t1 = time.perf_counter()
+            timings["encoder"] = t1 - t0
+        if self.feature_kind == "hidden":
+            x = self.backbone.pool(tokens[None])  # (1, D)
+        else:
+            window = self._tokens.window_with(tokens)[None]  # (1, n, N, D), n = min(t + 1, K)
+            chunks = self._chunks.window_with(chunk_t)[None]  # (1, n, Hc, A)
+            states = None if state_t is None else self._states.window_with(state_t)[None]  # (1, n, S)
+            predicted = self.backbone.predict(window, chunks, states)  # (1, n, N, D)
+            x = self.backbone.pool(predicted[:, -1])  # (1, D)
+        if clock:
+            _sync(self.device)
+            t2 = time.perf_counter()
+            timings["predictor"] = t2 - t1
+        logit, head_state = self.head.step(x.to(self.dtype), self._head_state)
+        score = float(torch.sigmoid(logit.float())[0])
+        if clock:
+            _sync(self.device)
+            timings["head"] = time.perf_counter() - t2
+
+        # 3. Commit: the call is accepted.
+        t = self._t
+        self._tokens.push(tokens)
+        if self.feature_kind != "hidden":
+            self._chunks.push(chunk_t)
+            if state_t is not None:
+                self._states.push(state_t)
+        self._head_state = head_state
+        if self._frame_size is None:
+            self._frame_size = (int(frame_t.shape[0]), int(frame_t.shape[1]))
+        self._t = t + 1
+        threshold = self.threshold_at(t)
+        crossed = score >= threshold
+        if crossed and self._first_alarm is None:
+            self._first_alarm = t
+        self.last_timings = timings
+        return MonitorStep(t=t, score=score, threshold=threshold, crossed=crossed,
+                           alarm=self._first_alarm is not None, first_alarm_call=self._first_alarm)
+
+    def run_episode(
+        self, frames: Any, chunks: Any, states: Any = None, episode_id: str | None = None
+    ) -> list[MonitorStep]:
+        """Reset, then step through a whole episode: frames (T, H, W, 3), chunks (T, Hc, A), states (T, S)."""
+        if len(frames) != len(chunks) or (states is not None and len(states) != len(frames)):
+            raise DataError(
+                f"FailureMonitor.run_episode: expected one chunk{' and state' if states is not None else ''} per "
+                f"frame, found {len(frames)} frames, {len(chunks)} chunks"
+                + ("" if states is None else f", {len(states)} states")
+            )
+        self.reset(episode_id)
+        return [self.step(frames[i], chunks[i], None if states is None else states[i]) for i in range(len(frames))]
+
+    def _advance_head_only(self, features: torch.Tensor) -> None:
+        """Benchmark aid, not for deployment: feed T calls of given features (T, D) to the detector only.
+
+        Advances the call counter and the detector state (KV cache, LSTM state) as T real calls would,
+        without the encoder and predictor; the ring buffers keep the last real calls. Lets a benchmark
+        time a real step at call 850 of a large backbone without encoding 850 frames first.
+        """
+        with torch.no_grad():
+            for x in features.to(device=self.device, dtype=self.dtype):
+                _, self._head_state = self.head.step(x[None], self._head_state)
+                self._t += 1
+
+
+# -- loading ---------------------------------------------------------------------------------------------
+
+
+def _backbone_from_spec(spec: Backbone | Mapping[str, Any] | str | Path, where: str) -> Backbone:
+    from foresight_pl.predictor import build_backbone_from_config
+
+    if isinstance(spec, Backbone):
+        return spec
+    if isinstance(spec, (str, Path)):
+        import yaml
+
+        try:
+            config = yaml.safe_load(Path(spec).read_text())
+        except (OSError, yaml.YAMLError) as err:
+            raise ConfigError(f"cannot read backbone config {spec}: {err}") from err
+        return build_backbone_from_config(config)
+    if isinstance(spec, Mapping) and "class_path" in spec:
+        return build_backbone_from_config({"model": {"init_args": {"backbone": dict(spec)}}})
+    raise ConfigError(f"{where}: expected a Backbone, a {{class_path, init_args}} dict or a YAML config path, "
+                      f"found {type(spec).__name__}")
+
+
+def load_backbone(
+    predictor_ckpt: str | Path | None, backbone: Backbone | Mapping[str, Any] | str | Path | None = None
+) -> Backbone:
+    """The backbone of an ACPredictorModule checkpoint, with its trained predictor (and saved encoder) weights.
+
+    The backbone is built from ``backbone`` if given, else from the checkpoint's hyper-parameters (present
+    when it was trained through ``foresight fit``). Every ``backbone.*`` weight of the checkpoint is loaded
+    strictly; a checkpoint saved without the encoder gets the configured encoder's weights after the digest
+    check of :meth:`ACPredictorModule.on_load_checkpoint`.
+    """
+    if predictor_ckpt is None:
+        if backbone is None:
+            raise ConfigError("FailureMonitor: give a predictor checkpoint, or a backbone to use as it is")
+        return _backbone_from_spec(backbone, "backbone")
+    from foresight_pl.backbones.vjepa2.checkpoint import read_checkpoint
+    from foresight_pl.predictor import ACPredictorModule
+
+    path = Path(predictor_ckpt)
+    ckpt = read_checkpoint(path)
+    state = ckpt.get("state_dict")
+    if not isinstance(state, Mapping):
+        raise CheckpointError(
+            f"{path}: not a Lightning checkpoint of ACPredictorModule (no 'state_dict'; found keys "
+            f"{sorted(ckpt)[:8]}); for an official V-JEPA 2 file pass predictor_ckpt=None and a backbone whose "
+            "config points at it"
+        )
+    if backbone is None:
+        spec = (ckpt.get("hyper_parameters") or {}).get("backbone")
+        if not isinstance(spec, Mapping) or "class_path" not in spec:
+            raise CheckpointError(
+                f"{path}: the checkpoint does not record how its backbone was built (it was trained from Python, "
+                "not `foresight fit`); pass backbone=<Backbone | {class_path, init_args} | predictor config.yaml> "
+                "(CLI: --backbone-config)"
+            )
+        backbone = spec
+    bb = _backbone_from_spec(backbone, str(path))
+    module = ACPredictorModule(bb)
+    checkpoint = {"state_dict": dict(state), "encoder_digest": ckpt.get("encoder_digest")}
+    module.on_load_checkpoint(checkpoint)  # re-inserts a dropped encoder after checking its digest
+    own = module.state_dict()
+    found = checkpoint["state_dict"]
+    missing = sorted(set(own) - set(found))
+    unexpected = sorted(set(found) - set(own))
+    shapes = [f"{k}: checkpoint {tuple(found[k].shape)} vs model {tuple(own[k].shape)}"
+              for k in own if k in found and tuple(found[k].shape) != tuple(own[k].shape)]
+    if missing or unexpected or shapes:
+        raise CheckpointError(
+            f"{path}: the checkpoint's weights do not match the backbone "
+            f"({type(bb).__name__}): missing {missing[:5]}, unexpected {unexpected[:5]}, shape mismatches {shapes[:5]}"
+        )
+    module.load_state_dict(found, strict=True)
+    return module.backbone.eval()
+
+
+def load_detector(detector_ckpt: str | Path) -> tuple[DetectorHead, dict[str, Any] | None]:
+    """The trained head of a FailureDetectorModule checkpoint and its stored bands payload (or None)."""
+    from foresight_pl.detectors.module import FailureDetectorModule
+
+    path = Path(detector_ckpt)
+    if not path.is_file():
+        raise CheckpointError(f"detector checkpoint {str(path)!r} does not exist")
+    try:
+        module = FailureDetectorModule.load_from_checkpoint(path, map_location="cpu")
+    except (KeyError, RuntimeError, TypeError, ValueError, EOFError) as err:
+        raise CheckpointError(
+            f"{path}: cannot load a FailureDetectorModule checkpoint: {type(err).__name__}: {err}"
+        ) from err
+    if module.head is None:
+        raise CheckpointError(f"{path}: the checkpoint records no input_dim, so its detector head cannot be built")
+    return module.head.eval(), module.bands
