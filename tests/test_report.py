@@ -123,7 +123,8 @@ def _independent(episodes, bands):
 def test_table_values_equal_an_independent_recomputation(hand_made):
     results = compute_results(*hand_made)
     reference = _independent(*hand_made)
-    assert [m["method"] for m in results["methods"]] == ["mlp/hidden", "transformer/predicted"]
+    # Paper layout: predicted-latent rows first, then hidden.
+    assert [m["method"] for m in results["methods"]] == ["transformer/predicted", "mlp/hidden"]
     for name, ref in reference.items():
         m = _method(results, name)
         assert m["chosen_alpha"] == ref["chosen"]
@@ -154,8 +155,8 @@ def test_files_are_written_and_results_json_recomputes_from_scores(tmp_path, han
     assert "## ROC-AUC by feature kind" in md  # hidden and predicted both present
 
     rows = list(csv.DictReader(paths["csv"].open()))
-    assert [r["method"] for r in rows] == ["mlp/hidden", "transformer/predicted"]
-    assert float(rows[0]["auroc_mean"]) == pytest.approx(reference["mlp/hidden"]["auroc"][0])
+    assert [r["method"] for r in rows] == ["transformer/predicted", "mlp/hidden"]
+    assert float(rows[1]["auroc_mean"]) == pytest.approx(reference["mlp/hidden"]["auroc"][0])
     sweep = list(csv.DictReader(paths["sweep"].open()))
     assert len(sweep) == 2 * 3 * len(ALPHAS)  # method × fold × α
 

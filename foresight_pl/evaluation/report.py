@@ -193,10 +193,17 @@ def compute_results(episodes: Sequence[EpisodeScores], bands: Sequence[Band]) ->
     )
 
 
+HEAD_ORDER = ("mlp", "lstm", "transformer")
+KIND_ORDER = ("predicted", "hidden", "policy")
+
+
 def _method_order(method: str, grouped: dict) -> tuple:
-    # Rows in config order would need the config; sort by head then feature kind, which groups ablations.
+    # The paper's layout, independent of file order: predicted-latent rows first (its main table), then
+    # hidden, then policy features; inside each, MLP, LSTM, Transformer, then other heads by name.
     head, _, kind = method.partition("/")
-    return (head, kind)
+    kind_rank = KIND_ORDER.index(kind) if kind in KIND_ORDER else len(KIND_ORDER)
+    head_rank = HEAD_ORDER.index(head) if head in HEAD_ORDER else len(HEAD_ORDER)
+    return (kind_rank, head_rank, method)
 
 
 def _at(fold_row: dict[str, Any], alpha: float) -> dict[str, float]:
@@ -270,7 +277,7 @@ def _ablation_lines(methods: list[dict]) -> list[str]:
         if sep and kind in FEATURE_KINDS:
             cells[(kind, head)] = m["summary"]["auroc"]
     kinds = [k for k in FEATURE_KINDS if any(c[0] == k for c in cells)]
-    heads = sorted({h for _, h in cells})
+    heads = sorted({h for _, h in cells}, key=lambda h: (HEAD_ORDER.index(h) if h in HEAD_ORDER else 9, h))
     if len(kinds) < 2:
         return []
     lines = [
