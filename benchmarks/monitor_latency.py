@@ -8,11 +8,13 @@ calls), per backbone preset, with the share of the monitor step spent in encoder
 and the head step alone at each t (constant-cost check for the LSTM state and the Transformer KV cache).
 
 How each number is obtained (printed next to it):
-* monitor (b): real ``FailureMonitor.step`` calls at t .. t+repeats-1, median. For presets whose step is
-  cheap the monitor is stepped through every earlier call too ("real"); for large ones it is stepped
-  through the first K calls (the ring buffer is then full, so encoder and predictor work no longer
-  depends on t) and the detector alone is fed the remaining calls ("ff", fast-forward), so a call at
-  t = 850 of a ViT-B backbone does not need 850 encoded frames first.
+* monitor (b): a real ``FailureMonitor.step`` at call t, repeated from a ``snapshot()`` of the monitor
+  taken at t (``restore()`` before each), round-robin over the t's, median. To reach call t, a preset
+  whose step is cheap is stepped through every earlier call ("real"); a large one is stepped through the
+  first K calls (the ring buffer is then full, so encoder and predictor work no longer depends on t) and
+  the detector alone is fed the remaining calls ("ff", fast-forward), so a call at t = 850 of a ViT-B
+  backbone does not need 850 encoded frames first. Shares of encoder / predictor / head / other (input
+  checks, buffers, Python) are sums over the timed calls.
 * offline (a): ``extract_episode_features`` + the head's forward on the prefix, timed directly when the
   expected time is within --offline-budget-s ("direct"); otherwise it is the sum of the measured per-frame
   encoding cost x (t+1), the measured per-window predictor cost x the number of windows, and a directly
@@ -154,7 +156,7 @@ def bench_preset(name: str, args: argparse.Namespace, device: torch.device, dtyp
     backbone = VJEPA2Backbone(**cfg, **COMMON).to(device=device, dtype=dtype).eval()
     dim, k = backbone.feature_dim, backbone.context_len
     calls = sorted(args.calls)
-    ep = make_episode(max(calls) + MAX_REPEATS + 1, cfg["img_size"])
+    ep = make_episode(max(calls) + 1, cfg["img_size"])
     head = HEADS["transformer"](dim).to(device=device, dtype=dtype).eval()
     band = np.full(64, 0.5)  # a flat band: the threshold look-up is part of the step
     monitor = FailureMonitor(backbone, head, band, device=device, dtype=dtype, record_timings=True)
@@ -172,8 +174,8 @@ def bench_preset(name: str, args: argparse.Namespace, device: torch.device, dtyp
     mode = "real" if step_cost * max(calls) <= args.real_budget_s else "ff"
     # Cheap steps are timed over more calls (the machine is shared; medians of few short timings are noisy).
     repeats = args.repeats or int(min(MAX_REPEATS, max(5, 1.0 / max(step_cost, 1e-6))))
-    monitor_rows: dict[int, dict[str, float]] = {}
     gen = torch.Generator().manual_seed(1)
+    snapshots = {}
     for t in calls:
         if t < monitor.t:
             raise SystemExit(f"call {t} < K={k}: choose calls >= K (the ring buffer fills in the first K calls)")
@@ -182,8 +184,22 @@ def bench_preset(name: str, args: argparse.Namespace, device: torch.device, dtyp
                 real_step()
         else:
             monitor._advance_head_only(torch.randn(t - monitor.t, dim, generator=gen))
-        rows = [real_step() for _ in range(repeats)]
+        snapshots[t] = monitor.snapshot()
+    # The same call t again and again (restored from its snapshot), round-robin over t, so that a change of
+    # machine load during the run hits every t alike.
+    timed: dict[int, list[dict[str, float]]] = {t: [] for t in calls}
+    for _ in range(repeats):
+        for t in calls:
+            monitor.restore(snapshots[t])
+            timed[t].append(real_step())
+    monitor_rows: dict[int, dict[str, Any]] = {}
+    for t in calls:
+        rows = timed[t]
         monitor_rows[t] = {key: _median([r[key] for r in rows]) for key in ("encoder", "predictor", "head", "total")}
+        # Shares from sums over the same calls, so that they add up with the rest (checks, buffers, Python).
+        total = sum(r["total"] for r in rows)
+        share = {key: sum(r[key] for r in rows) / total for key in ("encoder", "predictor", "head")}
+        monitor_rows[t]["share"] = {**share, "other": 1.0 - sum(share.values())}
         print(f"[{name}] monitor t={t}: {1e3 * monitor_rows[t]['total']:.2f} ms ({mode})", flush=True)
 
     # (a) the offline pipeline on the prefix.
@@ -223,16 +239,16 @@ def markdown(result: dict[str, Any]) -> str:
     out = [f"**{name}** (encoder `{cfg['preset']}`, predictor `{cfg['predictor_preset']}`, {cfg['img_size']} px = "
            f"{result['tokens_per_frame']} tokens/frame, D = {result['feature_dim']}, K = {cfg['context_len']}; "
            f"monitor head: Transformer 256x2; monitor calls: {result['monitor_mode']}, median of "
-           f"{result['monitor_repeats']} calls from t on)", "",
-           "| t | offline (a) ms | how | monitor (b) ms | (a)/(b) | encoder | predictor | head |",
-           "|---:|---:|:---|---:|---:|---:|---:|---:|"]
+           f"{result['monitor_repeats']} repeats of call t)", "",
+           "| t | offline (a) ms | how | monitor (b) ms | (a)/(b) | encoder | predictor | head | other |",
+           "|---:|---:|:---|---:|---:|---:|---:|---:|---:|"]
     for t in calls:
         a, b = result["offline"][t], result["monitor"][t]
         how = a["how"] if a["how"] == "model" else f"direct (model {a['model_total'] / a['total']:.2f}x)"
-        parts = b["encoder"] + b["predictor"] + b["head"]
-        share = {key: 100 * b[key] / parts for key in ("encoder", "predictor", "head")}
+        share = {key: 100 * v for key, v in b["share"].items()}
         out.append(f"| {t} | {1e3 * a['total']:.1f} | {how} | {1e3 * b['total']:.2f} | {a['total'] / b['total']:.1f} | "
-                   f"{share['encoder']:.0f} % | {share['predictor']:.0f} % | {share['head']:.1f} % |")
+                   f"{share['encoder']:.0f} % | {share['predictor']:.0f} % | {share['head']:.1f} % | "
+                   f"{share['other']:.0f} % |")
     first, last = calls[0], calls[-1]
     out += ["", f"monitor step at t={last} / t={first}: "
             f"{result['monitor'][last]['total'] / result['monitor'][first]['total']:.2f}x", "",
@@ -256,7 +272,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16", "float16"])
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1: the machine is shared)")
     p.add_argument("--repeats", type=int, default=0,
-                   help=f"timed monitor calls t, t+1, ... per t (median); 0: about 1 s worth, 5 to {MAX_REPEATS}")
+                   help=f"timed repeats of call t (median); 0: about 1 s worth per t, 5 to {MAX_REPEATS}")
     p.add_argument("--head-repeats", type=int, default=500, help="timed head steps per t, round-robin (median)")
     p.add_argument("--real-budget-s", type=float, default=120.0,
                    help="step the monitor through every call when that takes at most this long, else fast-forward")

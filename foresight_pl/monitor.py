@@ -15,6 +15,7 @@ was and the next valid call continues the episode (docs/monitor.md).
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from collections.abc import Mapping, Sequence
@@ -381,6 +382,24 @@ class FailureMonitor:
             )
         self.reset(episode_id)
         return [self.step(frames[i], chunks[i], None if states is None else states[i]) for i in range(len(frames))]
+
+    def snapshot(self) -> dict[str, Any]:
+        """A copy of the stream state (t, ring buffers, detector state, alarm), for :meth:`restore`."""
+        rings = {name: (None if r.buf is None else r.buf.clone(), r.next, r.count)
+                 for name, r in (("tokens", self._tokens), ("chunks", self._chunks), ("states", self._states))}
+        return {"t": self._t, "first_alarm": self._first_alarm, "frame_size": self._frame_size,
+                "episode_id": self.episode_id, "rings": rings, "head_state": copy.deepcopy(self._head_state)}
+
+    def restore(self, snapshot: dict[str, Any]) -> None:
+        """Go back to a :meth:`snapshot` of this monitor (the snapshot stays valid for another restore)."""
+        for name, ring in (("tokens", self._tokens), ("chunks", self._chunks), ("states", self._states)):
+            buf, ring.next, ring.count = snapshot["rings"][name]
+            ring.buf = None if buf is None else buf.clone()
+        self._t = snapshot["t"]
+        self._first_alarm = snapshot["first_alarm"]
+        self._frame_size = snapshot["frame_size"]
+        self.episode_id = snapshot["episode_id"]
+        self._head_state = copy.deepcopy(snapshot["head_state"])
 
     def _advance_head_only(self, features: torch.Tensor) -> None:
         """Benchmark aid, not for deployment: feed T calls of given features (T, D) to the detector only.

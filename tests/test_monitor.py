@@ -147,9 +147,20 @@ def test_monitor_scores_and_alarms_equal_offline_pipeline(pipeline, head):
         np.testing.assert_array_equal(thresholds, band_at(band.delta, ep.num_calls))
         expected_alarm = first_alarm(ref32, band)
         assert monitor.first_alarm_call == expected_alarm
+        print(f"{head} {ep_id}: max |online - offline| = {np.abs(scores - ref32).max():.2e} (fp32), "
+              f"{np.abs(scores - ref16).max():.2e} (float16 shards); first alarm {expected_alarm}")
         assert [s.alarm for s in steps] == [expected_alarm is not None and t >= expected_alarm
                                             for t in range(ep.num_calls)]  # fmt: skip
         assert [s.crossed for s in steps] == exceedances(scores, band).tolist()
+    # The calibrated band may not fire on these two episodes: also a band the offline scores cross first at
+    # mid-episode (1e-3 margins, far above the numerical differences), with the same trained models.
+    ep = pipeline["episodes"][EPISODES[0]]
+    t0 = ep.num_calls // 2
+    delta = offline32[0] + 1e-3
+    delta[t0] = offline32[0][t0] - 1e-3
+    assert first_alarm(offline32[0], delta) == t0
+    steps = _replay(FailureMonitor(monitor.backbone, monitor.head, delta), ep)
+    assert [s.first_alarm_call for s in steps] == [None] * t0 + [t0] * (ep.num_calls - t0)
 
 
 def test_loaded_weights_are_the_checkpoints(pipeline):
@@ -204,6 +215,16 @@ def test_hidden_latents_need_no_predictor_and_match_offline(pipeline):
     assert all(s.threshold == float("inf") and not s.alarm for s in steps)
 
 
+def test_dtype_option(pipeline):
+    ep = pipeline["episodes"]["ep00002"]
+    ref = _offline_scores(pipeline["detectors"]["lstm"], [pipeline["records"]["ep00002"]["predicted"][:10]])[0]
+    for dtype, tol in ((torch.float64, 1e-5), (torch.bfloat16, 0.05)):
+        monitor = FailureMonitor.from_checkpoints(pipeline["predictor"], pipeline["detectors"]["lstm"], dtype=dtype)
+        assert next(monitor.backbone.parameters()).dtype == dtype and monitor.head.out.weight.dtype == dtype
+        scores = [s.score for s in _replay(monitor, ep, 10)]
+        np.testing.assert_allclose(scores, ref, atol=tol, rtol=0)
+
+
 # -- bad input -------------------------------------------------------------------------------------------
 
 
@@ -232,13 +253,47 @@ def test_bad_inputs_raise_and_leave_the_state_unchanged(pipeline):
     online = []
     for t in range(n):
         if t == bad_at:
+            before = monitor.snapshot()
             for args, message in bad_calls:
                 with pytest.raises(DataError, match=message) as info:
                     monitor.step(*args)
                 assert f"call t={bad_at} (episode {ep.episode_id})" in str(info.value)
                 assert monitor.t == bad_at and monitor.first_alarm_call is None
+                _assert_same(monitor.snapshot(), before)  # ring buffers, KV cache, t, alarm: untouched
         online.append(monitor.step(ep.frames[t], ep.chunks[t], ep.states[t]).score)
     np.testing.assert_allclose(online, clean, atol=1e-7, rtol=0)
+
+
+def _assert_same(a, b) -> None:
+    if isinstance(a, torch.Tensor):
+        assert torch.equal(a, b)
+    elif isinstance(a, dict):
+        assert a.keys() == b.keys()
+        for k in a:
+            _assert_same(a[k], b[k])
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b)
+        for x, y in zip(a, b):
+            _assert_same(x, y)
+    elif hasattr(a, "__dataclass_fields__"):  # the Transformer's KVCache
+        _assert_same(vars(a), vars(b))
+    else:
+        assert a == b
+
+
+def test_snapshot_restore_replays_the_same_calls(pipeline):
+    ep = pipeline["episodes"]["ep00005"]
+    monitor = FailureMonitor.from_checkpoints(pipeline["predictor"], pipeline["detectors"]["transformer"], alpha=0.5)
+    first = _replay(monitor, ep, 16)
+    monitor.reset(ep.episode_id)
+    for t in range(6):
+        monitor.step(ep.frames[t], ep.chunks[t], ep.states[t])
+    snap = monitor.snapshot()
+    for _ in range(2):  # a snapshot can be restored more than once
+        monitor.restore(snap)
+        again = [monitor.step(ep.frames[t], ep.chunks[t], ep.states[t]) for t in range(6, 16)]
+        assert [s.t for s in again] == list(range(6, 16))
+        np.testing.assert_allclose([s.score for s in again], [s.score for s in first[6:]], atol=1e-7, rtol=0)
 
 
 def test_frame_size_and_configuration_errors(pipeline):
