@@ -29,7 +29,7 @@ import torch
 from foresight_pl.backbones.base import Backbone
 from foresight_pl.conformal.functional import Band
 from foresight_pl.detectors.base import DetectorHead
-from foresight_pl.errors import CheckpointError, ConfigError, DataError
+from foresight_pl.errors import CheckpointError, ConfigError, DataError, ForesightError
 
 FEATURE_KINDS = ("predicted", "hidden")
 COMPONENTS = ("encoder", "predictor", "head")
@@ -499,7 +499,9 @@ def load_detector(detector_ckpt: str | Path) -> tuple[DetectorHead, dict[str, An
         raise CheckpointError(f"detector checkpoint {str(path)!r} does not exist")
     try:
         module = FailureDetectorModule.load_from_checkpoint(path, map_location="cpu")
-    except (KeyError, RuntimeError, TypeError, ValueError, EOFError) as err:
+    except ForesightError:
+        raise
+    except Exception as err:  # any unreadable or foreign file is reported as a checkpoint problem
         raise CheckpointError(
             f"{path}: cannot load a FailureDetectorModule checkpoint: {type(err).__name__}: {err}"
         ) from err
