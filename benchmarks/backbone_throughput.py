@@ -3,7 +3,8 @@
 For each preset and dtype the script builds the official module (cc-vjepa2, the reference implementation),
 copies its weights into ours (strict load), checks the outputs agree, and times both in interleaved rounds
 (so background load hits both alike). It reports frames/s, achieved GFLOP/s (analytic FLOP counts, below),
-the share of a measured matmul peak, and the headline ratio ours/official (> 1 means we are faster).
+the share of a matmul peak timed in the same interleaved rounds, and the headline ratio ours/official
+(> 1 means we are faster).
 
     python benchmarks/backbone_throughput.py              # tiny + vit_base, fp32 + bf16, on CPU
     python benchmarks/backbone_throughput.py --quick      # fewer rounds, smaller batches (a smoke run)
@@ -102,13 +103,21 @@ def time_interleaved(
     return {k: {"best": min(v), "median": statistics.median(v)} for k, v in times.items()}
 
 
-def matmul_peak(device: torch.device, dtype: str, size: int, rounds: int) -> float:
-    """Best GFLOP/s of a square matmul (bf16 as a direct bf16 matmul)."""
+def matmul_fn(device: torch.device, dtype: str, size: int) -> Callable[[], object]:
+    """A square matmul in the row's dtype (bf16 as a direct bf16 matmul); 2*size**3 FLOPs per call."""
     dt = torch.bfloat16 if dtype == "bf16" else torch.float32
     a = torch.randn(size, size, device=device, dtype=dt)
     b = torch.randn(size, size, device=device, dtype=dt)
-    best = time_interleaved({"mm": lambda: a @ b}, rounds, 3, device, "fp32")["mm"]["best"]
-    return 2 * size**3 / best / 1e9
+    return lambda: a @ b
+
+
+def timed_row(fns: dict, args, device: torch.device, dtype: str, inner: int) -> tuple[dict, float]:
+    """Time ours and official with the matmul peak interleaved in the same rounds (same background load)."""
+    size = args.peak_size
+    fns = {**fns, "peak": matmul_fn(device, dtype, size)}
+    t = time_interleaved(fns, args.rounds, inner, device, dtype)
+    peak = 2 * size**3 / t.pop("peak")["best"] / 1e9
+    return t, peak
 
 
 def official_encoder(preset: str):
@@ -137,7 +146,14 @@ def official_predictor(enc: str, pred: str, steps: int):
     )
 
 
-def run_preset(name: str, args, device: torch.device, peaks: dict[str, float]) -> list[dict]:
+def progress(row: dict) -> None:
+    """One line per measurement as it finishes (the table comes at the end)."""
+    t = row["times"]
+    print(f"  {row['preset']} {row['part']} {row['dtype']}: ours {1e3 * t['ours']['best']:.1f} ms, "
+          f"official {1e3 * t['official']['best']:.1f} ms, matmul peak {row['peak']:.0f} GFLOP/s", flush=True)
+
+
+def run_preset(name: str, args, device: torch.device) -> list[dict]:
     """Time encoder and predictor of one preset, ours vs official, for every requested dtype."""
     enc_name, pred_name, frames, steps, quick = CONFIGS[name]
     if args.quick:
@@ -159,9 +175,10 @@ def run_preset(name: str, args, device: torch.device, peaks: dict[str, float]) -
     }
     flops = encoder_flops(enc_name, frames)
     for dtype in args.dtypes:
-        t = time_interleaved(fns, args.rounds, args.inner, device, dtype)
+        t, peak = timed_row(fns, args, device, dtype, args.inner)
         rows.append(dict(preset=name, part=f"encoder ({enc_name}, {frames} frames)", dtype=dtype, flops=flops,
-                         frames=frames, times=t, diff=diff, peak=peaks[dtype]))
+                         frames=frames, times=t, diff=diff, peak=peak))
+        progress(rows[-1])
     del fns
 
     theirs_pred = official_predictor(enc_name, pred_name, steps).to(device).eval()
@@ -179,9 +196,10 @@ def run_preset(name: str, args, device: torch.device, peaks: dict[str, float]) -
     fns = {"ours": lambda: ours_pred(x, actions, states), "official": lambda: theirs_pred(x, actions, states)}
     flops = predictor_flops(enc_name, pred_name, steps, cond=2)
     for dtype in args.dtypes:
-        t = time_interleaved(fns, args.rounds, max(1, args.inner // 2), device, dtype)
+        t, peak = timed_row(fns, args, device, dtype, max(1, args.inner // 2))
         rows.append(dict(preset=name, part=f"predictor ({pred_name}, {steps} steps)", dtype=dtype, flops=flops,
-                         frames=steps, times=t, diff=diff, peak=peaks[dtype]))
+                         frames=steps, times=t, diff=diff, peak=peak))
+        progress(rows[-1])
     return rows
 
 
@@ -211,6 +229,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rounds", type=int, default=None, help="interleaved timing rounds (default 7, quick 3)")
     parser.add_argument("--inner", type=int, default=None, help="calls per timed round (default 4, quick 2)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
+    parser.add_argument("--peak-size", type=int, default=None,
+                        help="matmul size for the peak, timed inside every row's rounds (default 2048, cuda 8192)")
     args = parser.parse_args(argv)
     device = torch.device(args.device)
     if args.threads:
@@ -218,23 +238,21 @@ def main(argv: list[str] | None = None) -> int:
     args.rounds = args.rounds or (3 if args.quick else 7)
     args.inner = args.inner or (2 if args.quick else 4)
     presets = args.presets or (["vit_giant"] if device.type == "cuda" else ["tiny", "vit_base"])
-    print(f"machine: {describe_machine(device)}")
-    size = 1024 if args.quick else 2048
-    peaks = {dt: matmul_peak(device, dt, size if device.type == "cpu" else 8192, args.rounds) for dt in args.dtypes}
-    print("matmul peak: " + ", ".join(f"{dt} {v:.0f} GFLOP/s" for dt, v in peaks.items()))
+    print(f"machine: {describe_machine(device)}", flush=True)
+    args.peak_size = args.peak_size or (8192 if device.type == "cuda" else 1024 if args.quick else 2048)
     rows = []
     for name in presets:
-        rows += run_preset(name, args, device, peaks)
+        rows += run_preset(name, args, device)
     print()
     print("| preset | part | dtype | ours frames/s | official frames/s | ours GFLOP/s (% peak) | "
-          "official GFLOP/s (% peak) | ours ms/call | **ours/official** | max abs diff |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "official GFLOP/s (% peak) | matmul peak GFLOP/s | ours ms/call | **ours/official** | max abs diff |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         ours, off = r["times"]["ours"]["best"], r["times"]["official"]["best"]
         g_ours, g_off = r["flops"] / ours / 1e9, r["flops"] / off / 1e9
         print(f"| {r['preset']} | {r['part']} | {r['dtype']} | {r['frames'] / ours:.1f} | {r['frames'] / off:.1f} | "
               f"{g_ours:.1f} ({100 * g_ours / r['peak']:.0f}%) | {g_off:.1f} ({100 * g_off / r['peak']:.0f}%) | "
-              f"{1e3 * ours:.1f} | **{off / ours:.2f}** | {r['diff']:.1e} |")
+              f"{r['peak']:.0f} | {1e3 * ours:.1f} | **{off / ours:.2f}** | {r['diff']:.1e} |")
     print("\nratio = official best time / our best time over interleaved rounds (medians: "
           + "; ".join(f"{r['preset']} {r['part'].split()[0]} {r['dtype']} "
                       f"{r['times']['official']['median'] / r['times']['ours']['median']:.2f}" for r in rows) + ")")
