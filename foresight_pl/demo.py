@@ -1,20 +1,38 @@
-"""`foresight demo`: run the pipeline end to end on generated data (stages arrive issue by issue)."""
+"""`foresight demo`: the whole pipeline on generated data, on a CPU, in minutes.
+
+Stages (each reads what the previous one wrote under --out, so any of them can be re-run alone with
+``--stages``):
+
+1-4. data      synthesise rollouts, validate, inspect, split into 3 folds (6:1:1 inside the non-test folds)
+5.   predictor fit the tiny AC predictor (configs/predictor/tiny.yaml + configs/demo/predictor.yaml) on
+               separately generated rollouts (another seed), so it has never seen a frame of the
+               evaluation episodes
+6.   extract   z_h and z_p of every evaluation episode (configs/extract/tiny.yaml + configs/demo/extract.yaml)
+7.   evaluate  mlp / lstm / transformer on predicted and on hidden latents, 3-fold protocol, α sweep
+               (configs/eval/tiny.yaml + configs/demo/eval.yaml); prints the results table
+"""
 
 from __future__ import annotations
 
 import argparse
+import shutil
 import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-# Stages that later issues add after the data stages, in pipeline order (DESIGN.md §1).
+from foresight_pl.errors import ConfigError
+
+# Shown by the data-only run (`run_demo`), in pipeline order (DESIGN.md §1).
 LATER_STAGES = (
     "train the action-conditioned predictor (foresight fit --config configs/predictor/...)",
     "extract world-model features (foresight extract)",
     "fit failure detectors + conformal band (foresight fit --config configs/detector/...)",
     "evaluate with 3-fold cross-validation (foresight evaluate)",
 )
+STAGES = ("data", "predictor", "extract", "evaluate")
+TOTAL = 7  # numbered steps of the full demo
+MIN_EPISODES = 30
 
 
 def _step(n: int, total: int, text: str) -> float:
@@ -22,7 +40,9 @@ def _step(n: int, total: int, text: str) -> float:
     return time.perf_counter()
 
 
-def run_demo(out_dir: str | Path, episodes: int = 150, seed: int = 0, size: int = 64) -> dict[str, Any]:
+def run_demo(
+    out_dir: str | Path, episodes: int = 150, seed: int = 0, size: int = 64, *, total: int = 4, show_next: bool = True
+) -> dict[str, Any]:
     """Synthesise rollouts into out_dir/rollouts, validate, inspect and split them; returns what was made."""
     from foresight_pl.data.inspection import format_inspection, inspect_dataset
     from foresight_pl.data.splits import make_splits
@@ -31,7 +51,6 @@ def run_demo(out_dir: str | Path, episodes: int = 150, seed: int = 0, size: int 
 
     out = Path(out_dir)
     rollouts = out / "rollouts"
-    total = 4
     t0 = _step(1, total, f"synthesising {episodes} rollouts (seed {seed}, {size}x{size} px) -> {rollouts}")
     # the demo owns its output folder, so a re-run replaces the previous shards
     index = write_synthetic(rollouts, episodes, seed, size, overwrite=True)
@@ -54,20 +73,191 @@ def run_demo(out_dir: str | Path, episodes: int = 150, seed: int = 0, size: int 
         print(f"      round {r}: {sizes}")
     print(f"      wrote {splits_file}")
 
-    print("\nnext stages (added by later releases; not run yet):")
-    for text in LATER_STAGES:
-        print(f"  - {text}")
+    if show_next:
+        print("\nnext stages (foresight demo --stages all runs them):")
+        for text in LATER_STAGES:
+            print(f"  - {text}")
     return {"rollouts": rollouts, "index": index, "splits": splits, "splits_file": splits_file, "inspection": info}
+
+
+def configs_root(explicit: str | Path | None = None) -> Path:
+    """The `configs/` folder: --configs, else the source checkout's (beside the package)."""
+    root = Path(explicit) if explicit else Path(__file__).resolve().parents[1] / "configs"
+    needed = ["predictor/tiny.yaml", "extract/tiny.yaml", "eval/tiny.yaml", "demo/predictor.yaml",
+              "demo/extract.yaml", "demo/eval.yaml"]  # fmt: skip
+    missing = [n for n in needed if not (root / n).is_file()]
+    if missing:
+        raise ConfigError(
+            f"foresight demo: config files {missing} not found under {root}; run from a source checkout "
+            "of foresight-pl or pass --configs <repo>/configs"
+        )
+    return root
+
+
+def _show(cmd: list[str]) -> None:
+    print("      $ foresight " + " ".join(cmd), flush=True)
+
+
+def fit_predictor(out: Path, cfg: Path, pretrain_episodes: int, seed: int, size: int, epochs: int | None) -> Path:
+    """Stage 5: generate the predictor's own rollouts, split them, fit the tiny AC predictor: -> best.ckpt."""
+    from foresight_pl.data.splits import make_splits
+    from foresight_pl.data.synthetic import write_synthetic
+    from foresight_pl.lightning_cli import run_lightning_cli
+
+    if pretrain_episodes < 6:
+        raise ConfigError(
+            f"foresight demo: --pretrain-episodes must be at least 6 (train + val), found {pretrain_episodes}"
+        )
+    pretrain = out / "pretrain"
+    t0 = time.perf_counter()
+    index = write_synthetic(pretrain, pretrain_episodes, seed, size, overwrite=True)
+    # The predictor never reads a test fold: with 10 folds round 0 leaves only 10 % of these rollouts unused.
+    make_splits(index, n_folds=10 if pretrain_episodes >= 30 else 3, seed=seed).to_path(pretrain)
+    print(f"      {pretrain_episodes} rollouts (seed {seed}) -> {pretrain} ({time.perf_counter() - t0:.1f} s)")
+    run_dir = out / "predictor"
+    if run_dir.exists():
+        shutil.rmtree(run_dir)  # best.ckpt of an earlier demo must not survive a failed fit
+    args = [
+        "fit", "--config", str(cfg / "predictor/tiny.yaml"), "--config", str(cfg / "demo/predictor.yaml"),
+        "--data.init_args.shards", str(pretrain),
+        "--trainer.default_root_dir", str(run_dir),
+        "--trainer.logger.init_args.save_dir", str(run_dir),
+        "--trainer.callbacks.init_args.dirpath", str(run_dir / "checkpoints"),
+    ]  # fmt: skip
+    if epochs is not None:
+        args += ["--trainer.max_epochs", str(epochs)]
+    _show(args)
+    cli = run_lightning_cli(args)
+    ckpt = cli.trainer.checkpoint_callback
+    best = Path(ckpt.best_model_path or ckpt.last_model_path) if ckpt is not None else None
+    if best is None or not best.is_file():
+        raise ConfigError(f"foresight demo: the predictor fit wrote no checkpoint under {run_dir}")
+    return best
+
+
+def extract_features(out: Path, cfg: Path, checkpoint: Path) -> Path:
+    """Stage 6: z_h, z_p of every evaluation episode with the fitted predictor: -> the feature directory."""
+    from foresight_pl.extraction import extract_main
+
+    features = out / "features"
+    if features.exists():
+        shutil.rmtree(features)  # extraction skips finished episodes: features of an older predictor must go
+    args = [
+        "--config", str(cfg / "extract/tiny.yaml"), "--config", str(cfg / "demo/extract.yaml"),
+        "--data.init_args.shards", str(out / "rollouts"),
+        "--model.init_args.predictor_checkpoint", str(checkpoint),
+        "--trainer.callbacks.init_args.out_dir", str(features),
+    ]  # fmt: skip
+    _show(["extract", *args])
+    extract_main(args)
+    return features
+
+
+def evaluate(out: Path, cfg: Path, epochs: int | None, extra: Sequence[str] = ()):
+    """Stage 7: the 3-fold protocol over the six demo methods; prints and returns the report."""
+    from foresight_pl.evaluation.cli import print_summary
+    from foresight_pl.evaluation.config import parse_eval_config
+    from foresight_pl.evaluation.protocol import run_evaluation
+
+    args = [
+        "--config", str(cfg / "eval/tiny.yaml"), "--config", str(cfg / "demo/eval.yaml"),
+        "--features", str(out / "features"),
+        "--splits", str(out / "rollouts" / "splits.json"),
+        "--rollouts", str(out / "rollouts"),
+        "--output_dir", str(out / "eval"),
+    ]  # fmt: skip
+    if epochs is not None:
+        args += ["--detector.max_epochs", str(epochs)]
+    args += list(extra)
+    _show(["evaluate", *args])
+    outputs = run_evaluation(parse_eval_config(args))
+    print_summary(outputs)
+    return outputs
+
+
+def run_full_demo(
+    out_dir: str | Path,
+    episodes: int = 150,
+    seed: int = 0,
+    size: int = 64,
+    *,
+    stages: Sequence[str] = STAGES,
+    pretrain_episodes: int = 100,
+    configs: str | Path | None = None,
+    predictor_epochs: int | None = None,
+    detector_epochs: int | None = None,
+    eval_args: Sequence[str] = (),
+) -> dict[str, Any]:
+    """Run the chosen stages in order; returns what each produced and its wall time in seconds."""
+    bad = [s for s in stages if s not in STAGES]
+    if bad:
+        raise ConfigError(f"foresight demo --stages: expected some of {list(STAGES)} (or 'all'), found {bad}")
+    if "data" in stages and set(stages) - {"data"} and episodes < MIN_EPISODES:
+        # Fail before minutes of predictor training: 3 folds need failures and successes in every val part
+        # and successes in every calibration part.
+        raise ConfigError(
+            f"foresight demo: the pipeline stages need at least {MIN_EPISODES} episodes (3 folds, each with "
+            f"train/val/calib parts holding both outcomes), found --episodes {episodes}; use --stages data for fewer"
+        )
+    out = Path(out_dir)
+    cfg = configs_root(configs) if set(stages) - {"data"} else None
+    result: dict[str, Any] = {"seconds": {}}
+    if "data" in stages:
+        t0 = time.perf_counter()
+        result["data"] = run_demo(out, episodes, seed, size, total=TOTAL, show_next=False)
+        result["seconds"]["data"] = time.perf_counter() - t0
+    checkpoint = out / "predictor" / "checkpoints" / "best.ckpt"
+    if "predictor" in stages:
+        t0 = _step(5, TOTAL, f"fitting the tiny AC predictor on {pretrain_episodes} separately generated rollouts")
+        checkpoint = fit_predictor(out, cfg, pretrain_episodes, seed + 1, size, predictor_epochs)
+        result["seconds"]["predictor"] = time.perf_counter() - t0
+        print(f"      predictor checkpoint {checkpoint} ({result['seconds']['predictor']:.1f} s)")
+    if "extract" in stages:
+        if not checkpoint.is_file():
+            raise ConfigError(f"foresight demo: no predictor checkpoint at {checkpoint}; run --stages predictor first")
+        t0 = _step(6, TOTAL, "extracting z_h (encoder) and z_p (AC predictor) for every call of every episode")
+        result["features"] = extract_features(out, cfg, checkpoint)
+        result["seconds"]["extract"] = time.perf_counter() - t0
+        print(f"      features -> {result['features']} ({result['seconds']['extract']:.1f} s)")
+    if "evaluate" in stages:
+        t0 = _step(7, TOTAL, "evaluating mlp / lstm / transformer on z_p and z_h: 3 folds, α sweep")
+        result["eval"] = evaluate(out, cfg, detector_epochs, eval_args)
+        result["seconds"]["evaluate"] = time.perf_counter() - t0
+    return result
 
 
 def main(argv: Sequence[str] = ()) -> int:
     """Entry point of `foresight demo`."""
-    parser = argparse.ArgumentParser(prog="foresight demo", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="foresight demo", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--out", default="foresight-demo", help="output folder (default ./foresight-demo)")
-    parser.add_argument("--episodes", type=int, default=150, help="number of synthetic episodes")
+    parser.add_argument("--episodes", type=int, default=150, help="number of synthetic evaluation episodes")
     parser.add_argument("--seed", type=int, default=0, help="seed of the data and the splits")
+    parser.add_argument(
+        "--stages", default="all", help=f"comma-separated subset of {','.join(STAGES)}, or 'all' (default)"
+    )
+    parser.add_argument(
+        "--pretrain-episodes", type=int, default=100, help="rollouts generated for the AC predictor (seed + 1)"
+    )
+    parser.add_argument("--configs", default=None, help="configs/ folder (default: the source checkout's)")
+    parser.add_argument("--predictor-epochs", type=int, default=None, help="override configs/demo/predictor.yaml")
+    parser.add_argument("--detector-epochs", type=int, default=None, help="override configs/demo/eval.yaml")
     args = parser.parse_args(list(argv))
+    stages = list(STAGES) if args.stages == "all" else [s.strip() for s in args.stages.split(",") if s.strip()]
     start = time.perf_counter()
-    run_demo(args.out, args.episodes, args.seed)
-    print(f"\ndemo finished in {time.perf_counter() - start:.1f} s; outputs in {args.out}")
+    result = run_full_demo(
+        args.out,
+        args.episodes,
+        args.seed,
+        stages=stages,
+        pretrain_episodes=args.pretrain_episodes,
+        configs=args.configs,
+        predictor_epochs=args.predictor_epochs,
+        detector_epochs=args.detector_epochs,
+    )
+    times = ", ".join(f"{k} {v:.0f} s" for k, v in result["seconds"].items())
+    print(f"\ndemo finished in {time.perf_counter() - start:.1f} s ({times}); outputs in {args.out}")
+    if "eval" in result:
+        print(f"report: {result['eval'].files['md']} (figures in {result['eval'].output_dir / 'figures'})")
     return 0

@@ -23,6 +23,7 @@ detector:                           # training of every detector (FailureDetecto
   module_args: {}                   # more FailureDetectorModule arguments, e.g. {early_weight: ramp}
   accelerator: cpu                  # cpu | gpu | auto (one device per detector run)
   num_workers: 0                    # DataLoader workers; features are in memory, 0 is fastest
+  num_threads: 1                    # torch threads per fit: small heads on a shared CPU are fastest with 1
   seed: 0                           # same seed in every fold and method
 predictor:                          # where the features come from
   mode: checkpoint                  # checkpoint: `features` was extracted once | per_fold: refit + re-extract per round

@@ -1,0 +1,9 @@
+# `foresight demo` stage 6, on top of configs/extract/tiny.yaml (what differs for the demo):
+#   foresight extract --config configs/extract/tiny.yaml --config configs/demo/extract.yaml \
+#       --data.init_args.shards OUT/rollouts --model.init_args.predictor_checkpoint OUT/predictor/checkpoints/best.ckpt \
+#       --trainer.callbacks.init_args.out_dir OUT/features
+trainer:
+  enable_progress_bar: true        # episodes/s while it runs
+data:
+  init_args:
+    num_workers: 0                 # decode in the main process: on 2 cores a worker only competes with the model

@@ -1,0 +1,91 @@
+"""`foresight demo`: the stages run from the shipped configs and chain through files on disk.
+
+The full default demo (150 episodes) takes minutes; here the data/predictor/extract stages run on a
+handful of episodes, and the evaluate stage on a small rollout set with features written by features_io.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from foresight_pl.cli import main as foresight
+from foresight_pl.data.shards import read_index
+from foresight_pl.demo import run_demo
+from foresight_pl.errors import ConfigError
+from foresight_pl.evaluation.report import recompute_results
+from foresight_pl.features_io import read_feature_index, write_feature_shards
+
+
+def test_data_stage_only(tmp_path, capsys):
+    assert foresight(["demo", "--out", str(tmp_path / "d"), "--episodes", "3", "--stages", "data"]) == 0
+    out = capsys.readouterr().out
+    assert "[1/7] synthesising 3 rollouts" in out and "[4/7] splitting" in out and "demo finished" in out
+    assert "[5/7]" not in out  # later stages were not asked for
+    assert (tmp_path / "d" / "rollouts" / "splits.json").is_file()
+
+
+@pytest.mark.slow
+def test_predictor_and_extract_stages_chain_through_disk(tmp_path, capsys):
+    out = tmp_path / "demo"
+    argv = ["demo", "--out", str(out), "--episodes", "4", "--pretrain-episodes", "6", "--predictor-epochs", "1",
+            "--stages", "data,predictor,extract"]  # fmt: skip
+    assert foresight(argv) == 0
+    printed = capsys.readouterr().out
+    assert "$ foresight fit --config" in printed and "$ foresight extract --config" in printed  # the commands
+    assert (out / "predictor" / "checkpoints" / "best.ckpt").is_file()
+    # The predictor trained on its own rollouts: none of them is an evaluation episode.
+    pretrain, evaluation = read_index(out / "pretrain"), read_index(out / "rollouts")
+    assert {e.extra["seed"] for e in pretrain.episodes} == {1} and {e.extra["seed"] for e in evaluation.episodes} == {0}
+    eval_ids = set(evaluation.episode_ids)
+    index = read_feature_index(out / "features")
+    assert sorted(e.episode_id for e in index.episodes) == sorted(eval_ids)
+    assert {"hidden", "predicted"} <= set(index.feature_dims)
+    assert index.backbone["predictor_checkpoint"]["path"].endswith("best.ckpt")
+
+
+def test_evaluate_stage_from_prepared_features(tmp_path, capsys):
+    out = tmp_path / "demo"
+    data = run_demo(out, episodes=36, seed=0, size=32, show_next=False)
+    rng = np.random.default_rng(0)
+    records = []
+    for rec in data["index"].episodes:
+        drift = np.linspace(0, 2.0 * rec.label, rec.num_calls)[:, None]
+        base = rng.normal(size=(rec.num_calls, 6)).astype(np.float32)
+        records.append({"episode_id": rec.episode_id, "label": rec.label, "task": rec.task, "policy": rec.policy,
+                        "exec_horizon": rec.exec_horizon, "failure_onset": rec.failure_onset,
+                        "predicted": base + drift, "hidden": base + 0.5 * drift})  # fmt: skip
+    write_feature_shards(records, out / "features", backbone_info={"name": "test"})
+    capsys.readouterr()
+
+    assert foresight(["demo", "--out", str(out), "--stages", "evaluate", "--detector-epochs", "1"]) == 0
+    printed = capsys.readouterr().out
+    assert "[7/7] evaluating" in printed and "[18/18] fold 2" in printed
+    rows = [line for line in printed.splitlines() if line.startswith("| ") and "/" in line.split("|")[1]]
+    assert [r.split("|")[1].strip() for r in rows[:6]] == [
+        "mlp/predicted", "lstm/predicted", "transformer/predicted", "mlp/hidden", "lstm/hidden", "transformer/hidden",
+    ]  # fmt: skip
+    results = json.loads((out / "eval" / "results.json").read_text())
+    assert results == recompute_results(out / "eval" / "scores.jsonl")
+    run = json.loads((out / "eval" / "run.json").read_text())
+    # configs/demo/eval.yaml: width-64 heads, 1 epoch from --detector-epochs.
+    assert run["config"]["detector"]["max_epochs"] == 1
+    assert all(m["head_args"]["hidden_dim"] == 64 for m in run["config"]["methods"])
+    assert list((out / "eval" / "figures").glob("curve_*.png"))
+
+
+def test_bad_stage_names_and_missing_checkpoint(tmp_path):
+    with pytest.raises(ConfigError, match=r"expected some of \['data', 'predictor', 'extract', 'evaluate'\]"):
+        foresight_demo_raises(["demo", "--out", str(tmp_path), "--stages", "data,train"])
+    with pytest.raises(ConfigError, match=r"need at least 30 episodes .* found --episodes 3"):
+        foresight_demo_raises(["demo", "--out", str(tmp_path), "--episodes", "3"])
+    with pytest.raises(ConfigError, match="no predictor checkpoint"):
+        foresight_demo_raises(["demo", "--out", str(tmp_path), "--stages", "extract"])
+
+
+def foresight_demo_raises(argv):
+    from foresight_pl.demo import main
+
+    main(argv[1:])
