@@ -161,6 +161,8 @@ def test_bad_inputs_raise_named_errors():
         VJEPA2Backbone(use_state=True)
     with pytest.raises(ConfigError, match="action_token"):
         VJEPA2Backbone(action_token="mean")
+    with pytest.raises(ConfigError, match=r"head dim 21\.3"):
+        VJEPA2Backbone(predictor_width=64, predictor_heads=3)
 
 
 def test_lightning_style_config_builds_the_backbone():

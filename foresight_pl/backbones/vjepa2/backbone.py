@@ -105,6 +105,7 @@ class VJEPA2Backbone(Backbone):
             crop_ratio=crop_ratio, checkpoint=checkpoint, checkpoint_key=checkpoint_key,
             predictor_checkpoint=predictor_checkpoint, predictor_checkpoint_key=predictor_checkpoint_key,
             predictor_depth=predictor_depth, predictor_width=predictor_width, predictor_heads=predictor_heads,
+            activation_checkpointing=activation_checkpointing, encode_batch_frames=encode_batch_frames,
         )
         self.preset = preset
         self.predictor_preset = predictor_preset
@@ -150,6 +151,13 @@ class VJEPA2Backbone(Backbone):
                             ("num_heads", predictor_heads)):
             if value is not None:
                 pred_kwargs[name] = value
+        width = pred_kwargs.get("predictor_embed_dim", pred_cfg.embed_dim)
+        heads = pred_kwargs.get("num_heads", pred_cfg.num_heads)
+        if width % heads or width // heads < 6 or (width // heads) % 2:
+            raise ConfigError(
+                f"predictor width {width} with {heads} heads gives head dim {width / heads:g}; 3D RoPE needs an "
+                "even head dim of at least 6 that divides the width"
+            )
         with torch.device("meta") if predictor_checkpoint else nullcontext():
             predictor = ACPredictor.from_config(pred_cfg, **pred_kwargs)
         if predictor_checkpoint:
