@@ -69,3 +69,8 @@ def test_round_configs_point_every_output_into_the_round_folder(tmp_path):
 def test_missing_round_config_is_a_config_error(tmp_path):
     with pytest.raises(ConfigError, match=r"predictor\.fit_config 'nope\.yaml' does not exist"):
         fit_config_for_round("nope.yaml", "r", tmp_path / "s.json", 0, tmp_path, None)
+
+
+def test_figure_methods_must_be_configured_methods():
+    with pytest.raises(ConfigError, match=r"figure_methods \['lstm/hidden'\] are not among the methods"):
+        parse_eval_config(["--features", "x", "--figure_methods", "[lstm/hidden]"])

@@ -14,3 +14,4 @@ detector:
   max_epochs: 20                   # epochs per fit; the best val/auroc epoch is kept
   batch_size: 16                   # episodes per batch (about 75 training episodes per fold)
   lr: 1.0e-3                       # Adam; larger than the paper's 1e-4 because 20 epochs replace its 300
+figure_methods: [transformer/predicted]  # the paper's qualitative figure: Transformer on predicted latents

@@ -34,4 +34,5 @@ predictor:
   extract_config: configs/extract/vjepa2_vitg.yaml  # ViT-g extraction; action/chunk/preset keys follow fit_config
   max_epochs: null                  # keep the predictor config's 200 epochs
 figures: true                       # ROC, BalAcc vs α, T-det vs BalAcc, score curves over frame strips
+figure_methods: [transformer/predicted]  # score-curve figures for these methods (null: the best balanced accuracy)
 progress: true                      # one line per (fold, method)

@@ -31,4 +31,5 @@ predictor:                          # where the features come from
   extract_config: null              # per_fold: extraction config (e.g. configs/extract/tiny.yaml)
   max_epochs: null                  # per_fold: override the predictor's epochs (null: keep the fit config's)
 figures: true                       # ROC, BalAcc vs α, T-det vs BalAcc, score curves over frame strips
+figure_methods: null                # score-curve figures for these methods (null: the best balanced accuracy)
 progress: true                      # one line per (fold, method) while it runs

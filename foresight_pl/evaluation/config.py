@@ -97,6 +97,8 @@ class EvalConfig:
     """Source of the features (given checkpoint or per-fold retraining)."""
     figures: bool = True
     """Draw the figures (ROC, balanced accuracy vs α, detection time vs balanced accuracy, score curves)."""
+    figure_methods: list[str] | None = None
+    """Methods whose score curves over frame strips are drawn (None: the one with the best balanced accuracy)."""
     progress: bool = True
     """Print one progress line per (method, fold)."""
 
@@ -116,6 +118,9 @@ class EvalConfig:
                     f"evaluate config: method {m.label!r} asks for features {m.features!r}; "
                     f"expected one of {list(FEATURE_KINDS)}"
                 )
+        unknown = [m for m in self.figure_methods or [] if m not in labels]
+        if unknown:
+            raise ConfigError(f"evaluate config: figure_methods {unknown} are not among the methods {labels}")
         if not self.folds or len(set(self.folds)) != len(self.folds) or any(f < 0 for f in self.folds):
             raise ConfigError(f"evaluate config: `folds` must be distinct non-negative rounds, found {self.folds}")
         if self.detector.num_threads is not None and self.detector.num_threads < 1:

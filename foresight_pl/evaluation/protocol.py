@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import math
 import shutil
 import time
 import warnings
@@ -187,7 +188,8 @@ def run_fold(
 
 
 def _finite_or_str(x: float) -> float | str:
-    return x if x == x and abs(x) != float("inf") else str(x)
+    # q̂ is +inf when the calibration successes are too few for α; JSON gets the string "inf".
+    return x if math.isfinite(x) else str(x)
 
 
 def fold_features(cfg: EvalConfig, fold: int, splits_file: Path, say: Callable[[str], None]) -> Path:
@@ -231,7 +233,9 @@ def run_evaluation(cfg: EvalConfig, say: Callable[[str], None] | None = None) ->
         from foresight_pl.evaluation.figures import draw_report_figures
 
         episodes, bands = read_scores(scores_path)
-        figures = draw_report_figures(results, episodes, bands, out / "figures", rollouts=cfg.rollouts)
+        figures = draw_report_figures(
+            results, episodes, bands, out / "figures", rollouts=cfg.rollouts, methods=cfg.figure_methods
+        )
     run_info = {
         "config": _config_dict(cfg),
         "splits": str(splits_file),
