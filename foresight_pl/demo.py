@@ -241,9 +241,26 @@ def main(argv: Sequence[str] = ()) -> int:
         "--pretrain-episodes", type=int, default=100, help="rollouts generated for the AC predictor (seed + 1)"
     )
     parser.add_argument("--configs", default=None, help="configs/ folder (default: the source checkout's)")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch intra-op threads for every stage (default 1: tiny models on a CPU shared with anything "
+        "else run several times faster with one thread than with one per core; 0 keeps torch's default)",
+    )
     parser.add_argument("--predictor-epochs", type=int, default=None, help="override configs/demo/predictor.yaml")
     parser.add_argument("--detector-epochs", type=int, default=None, help="override configs/demo/eval.yaml")
     args = parser.parse_args(list(argv))
+    if args.threads < 0:
+        raise ConfigError(
+            f"foresight demo --threads: expected 0 (torch default) or a positive count, found {args.threads}"
+        )
+    if args.threads:
+        import torch
+
+        # Measured on 2 shared cores: extraction 112 calls/s with 1 thread, 22 calls/s with 2 (OpenMP workers
+        # spin-wait for a core that another process holds).
+        torch.set_num_threads(args.threads)
     stages = list(STAGES) if args.stages == "all" else [s.strip() for s in args.stages.split(",") if s.strip()]
     start = time.perf_counter()
     result = run_full_demo(
