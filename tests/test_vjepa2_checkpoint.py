@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -16,6 +14,7 @@ from foresight_pl.backbones.vjepa2.backbone import VJEPA2Backbone
 from foresight_pl.backbones.vjepa2.checkpoint import (
     clean_key,
     file_digest,
+    load_encoder_checkpoint,
     load_predictor_checkpoint,
 )
 from foresight_pl.backbones.vjepa2.encoder import VJEPA2Encoder
@@ -165,32 +164,26 @@ def test_file_digest_is_sha256(tmp_path):
     assert file_digest(f) == hashlib.sha256(b"abc" * 1000).hexdigest()
 
 
-_RSS_SCRIPT = r"""
-import sys, torch
-from foresight_pl.backbones.vjepa2.encoder import VJEPA2Encoder
-from foresight_pl.backbones.vjepa2.checkpoint import load_encoder_checkpoint
-def rss():
+def _rss() -> int:
     with open("/proc/self/statm") as f:
-        return int(f.read().split()[1]) * 4096
-with torch.device("meta"):
-    enc = VJEPA2Encoder(embed_dim=512, depth=8, num_heads=8, mlp_hidden=2048)
-before = rss()
-load_encoder_checkpoint(enc, sys.argv[1])
-print(rss() - before)
-"""
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
 
 
 @pytest.mark.skipif(not Path("/proc/self/statm").exists(), reason="needs /proc to read the resident set size")
 def test_loading_is_memory_mapped_not_copied(tmp_path):
-    # ~100 MB of weights: building on meta + mmap + assign must not make the process hold a copy
-    # (a plain torch.load + load_state_dict grows the RSS by the whole file, ~104 MB, measured).
+    # ~60 MB of weights: building on meta + mmap + assign must not make the process hold a copy
+    # (a plain torch.load + load_state_dict grows the RSS by the whole file, measured).
     with torch.device("meta"):
-        meta = VJEPA2Encoder(embed_dim=512, depth=8, num_heads=8, mlp_hidden=2048)
+        meta = VJEPA2Encoder(embed_dim=384, depth=8, num_heads=6, mlp_hidden=1536)
     shapes = {k: v.shape for k, v in meta.state_dict().items()}
     path = save({"encoder": {k: torch.zeros(s) for k, s in shapes.items()}}, tmp_path / "big.pt")
     size = os.path.getsize(path)
-    out = subprocess.run([sys.executable, "-c", _RSS_SCRIPT, path], capture_output=True, text=True, timeout=120,
-                         check=True)
-    grown = int(out.stdout.strip().splitlines()[-1])
-    assert size > 90e6
+    with torch.device("meta"):
+        enc = VJEPA2Encoder(embed_dim=384, depth=8, num_heads=6, mlp_hidden=1536)
+    before = _rss()
+    load_encoder_checkpoint(enc, path)
+    grown = _rss() - before
+    assert size > 55e6 and not any(p.is_meta for p in enc.parameters())
     assert grown < 0.25 * size, f"loading a {size / 1e6:.0f} MB file grew the RSS by {grown / 1e6:.0f} MB"
+    # Touching the weights faults the file's pages in: the parameters really are the mapped file.
+    assert float(sum(p.sum() for p in enc.parameters())) == 0.0
