@@ -192,12 +192,13 @@ def run_full_demo(
     bad = [s for s in stages if s not in STAGES]
     if bad:
         raise ConfigError(f"foresight demo --stages: expected some of {list(STAGES)} (or 'all'), found {bad}")
-    if "data" in stages and set(stages) - {"data"} and episodes < MIN_EPISODES:
+    if "data" in stages and "evaluate" in stages and episodes < MIN_EPISODES:
         # Fail before minutes of predictor training: 3 folds need failures and successes in every val part
         # and successes in every calibration part.
         raise ConfigError(
-            f"foresight demo: the pipeline stages need at least {MIN_EPISODES} episodes (3 folds, each with "
-            f"train/val/calib parts holding both outcomes), found --episodes {episodes}; use --stages data for fewer"
+            f"foresight demo: the evaluate stage needs at least {MIN_EPISODES} episodes (3 folds, each with "
+            f"train/val/calib parts holding both outcomes), found --episodes {episodes}; leave out evaluate "
+            "(e.g. --stages data) for fewer"
         )
     out = Path(out_dir)
     cfg = configs_root(configs) if set(stages) - {"data"} else None

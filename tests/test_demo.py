@@ -79,7 +79,7 @@ def test_evaluate_stage_from_prepared_features(tmp_path, capsys):
 def test_bad_stage_names_and_missing_checkpoint(tmp_path):
     with pytest.raises(ConfigError, match=r"expected some of \['data', 'predictor', 'extract', 'evaluate'\]"):
         foresight_demo_raises(["demo", "--out", str(tmp_path), "--stages", "data,train"])
-    with pytest.raises(ConfigError, match=r"need at least 30 episodes .* found --episodes 3"):
+    with pytest.raises(ConfigError, match=r"evaluate stage needs at least 30 episodes .* found --episodes 3"):
         foresight_demo_raises(["demo", "--out", str(tmp_path), "--episodes", "3"])
     with pytest.raises(ConfigError, match="no predictor checkpoint"):
         foresight_demo_raises(["demo", "--out", str(tmp_path), "--stages", "extract"])
