@@ -322,8 +322,8 @@ class ACPredictorModule(LightningModule):
         values = dict(zip(names, means))
         values["val/clips"] = float(sums[-1])
         # Identical on every rank after the reduce: no further syncing needed.
+        self.log("val/loss", values.pop("val/loss"), prog_bar=True, sync_dist=False)
         self.log_dict(values, prog_bar=False, sync_dist=False)
-        self.log("val/loss", values["val/loss"], prog_bar=True, sync_dist=False)
 
     # ------------------------------------------------------------------ optimiser
     def configure_optimizers(self) -> dict[str, Any]:
@@ -444,41 +444,36 @@ def frame_preprocessor(backbone: Backbone) -> Any:
 
 
 class TrainingTrace(Callback):
-    """Write ``<dirpath>/rank<r>.json``: clip keys per epoch, batches per epoch, LR per step, final weight digest."""
+    """Write ``<dirpath>/rank<r>.json``: clip keys and batches per epoch, LR per step, final weight digest."""
 
     def __init__(self, dirpath: str) -> None:
         self.dirpath = Path(dirpath)
-        self.keys: list[list[str]] = []
+        self.keys: dict[int, list[str]] = {}
+        self.batches: dict[int, int] = {}
         self.lrs: list[tuple[int, float]] = []
 
-    def on_train_epoch_start(self, trainer: Trainer, pl_module: LightningModule) -> None:
-        """Open the key list of a new epoch."""
-        self.keys.append([])
-
     def on_train_batch_start(self, trainer: Trainer, pl_module: LightningModule, batch: Any, batch_idx: int) -> None:
-        """Record the clip keys of the batch and the LR its step uses."""
-        self.keys[-1].extend(batch["key"])
+        """Record the clip keys of the batch and the LR its step uses (keyed by epoch: resuming mid-epoch works)."""
+        epoch = int(trainer.current_epoch)
+        self.keys.setdefault(epoch, []).extend(batch["key"])
+        self.batches[epoch] = self.batches.get(epoch, 0) + 1
         self.lrs.append((int(trainer.global_step), float(trainer.optimizers[0].param_groups[0]["lr"])))
 
     def on_fit_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
         """Write this rank's record."""
         self.dirpath.mkdir(parents=True, exist_ok=True)
+        epochs = sorted(self.batches)
         record = {
             "rank": trainer.global_rank,
             "world_size": trainer.world_size,
             "global_step": trainer.global_step,
-            "batches_per_epoch": [len(k) // max(1, _batch_size(trainer)) for k in self.keys],
-            "clips_per_epoch": [len(k) for k in self.keys],
-            "keys": self.keys,
+            "epochs": epochs,
+            "batches_per_epoch": [self.batches[e] for e in epochs],
+            "keys": [self.keys[e] for e in epochs],
             "lrs": self.lrs,
             "predictor_digest": state_dict_digest(pl_module.backbone.predictor),
         }
         (self.dirpath / f"rank{trainer.global_rank}.json").write_text(json.dumps(record))
-
-
-def _batch_size(trainer: Trainer) -> int:
-    dm = getattr(trainer, "datamodule", None)
-    return int(getattr(dm, "batch_size", 1))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -503,12 +498,14 @@ def build_backbone_from_config(config: dict[str, Any]) -> Backbone:
         spec = config["model"]["init_args"]["backbone"]
     except (KeyError, TypeError):
         raise ConfigError("the config has no model.init_args.backbone (is it a configs/predictor/ file?)") from None
-    if config.get("seed_everything") not in (None, False, True):
-        # The same seed as `foresight fit`, so a randomly initialised (tiny) encoder is the same one.
-        seed_everything(int(config["seed_everything"]), verbose=False)
     parser = ArgumentParser(exit_on_error=False)
     parser.add_argument("--backbone", type=Backbone)
     namespace = parser.parse_object({"backbone": spec})
+    seed = config.get("seed_everything")
+    if seed is not None and not isinstance(seed, bool):  # (0 == False, so test the type, not the value)
+        # The same seed as `foresight fit` right before instantiation (parsing itself draws random numbers),
+        # so a randomly initialised (tiny) encoder is the same one; the cache's digest check confirms it.
+        seed_everything(int(seed), verbose=False)
     return parser.instantiate_classes(namespace).backbone
 
 

@@ -432,6 +432,7 @@ class RolloutDataModule(LightningDataModule):
             # Splits are deterministic from (episode ids, seed), so the default split is reproducible.
             log.warning("no split file at %s: using make_splits(index) with its defaults", self.split_file)
             splits = make_splits(self.index)
+        splits.check_against(self.index)
         train = [e for part in self.train_parts for e in splits.episodes(self.round, part)]
         val = [e for part in self.val_parts for e in splits.episodes(self.round, part)]
         if not train:

@@ -22,16 +22,16 @@ trainer:
   logger:
     class_path: lightning.pytorch.loggers.CSVLogger   # metrics.csv under save_dir/name/version_N
     init_args:
-      save_dir: runs/predictor/real_reactorx
-      name: logs
+      save_dir: runs/predictor/real_reactorx   # the logger's directory
+      name: logs                       # metrics in save_dir/logs/version_N/metrics.csv
   callbacks:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
         monitor: val/loss          # keep the checkpoint with the lowest held-out loss ...
-        mode: min
-        save_top_k: 1
+        mode: min                  # lower val/loss is better
+        save_top_k: 1              # keep one best checkpoint
         save_last: true            # ... and last.ckpt, which --ckpt_path resumes from
-        filename: best
+        filename: best             # best.ckpt
 model:
   class_path: foresight_pl.predictor.ACPredictorModule
   init_args:

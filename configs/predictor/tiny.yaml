@@ -21,17 +21,17 @@ trainer:
   logger:
     class_path: lightning.pytorch.loggers.CSVLogger   # metrics.csv under save_dir/name/version_N
     init_args:
-      save_dir: runs/predictor_tiny
-      name: logs
+      save_dir: runs/predictor_tiny   # the logger's directory
+      name: logs                       # metrics in save_dir/logs/version_N/metrics.csv
   callbacks:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
         dirpath: runs/predictor_tiny/checkpoints   # fixed place: best.ckpt and last.ckpt
         monitor: val/loss          # keep the checkpoint with the lowest held-out loss ...
-        mode: min
-        save_top_k: 1
+        mode: min                  # lower val/loss is better
+        save_top_k: 1              # keep one best checkpoint
         save_last: true            # ... and last.ckpt, which --ckpt_path resumes from
-        filename: best
+        filename: best             # best.ckpt
         enable_version_counter: false   # overwrite best.ckpt of an earlier run in the same dirpath
 model:
   class_path: foresight_pl.predictor.ACPredictorModule

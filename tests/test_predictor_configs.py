@@ -1,0 +1,75 @@
+"""Every shipped predictor config parses through the real CLI and carries the paper's hyper-parameters."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import yaml
+
+from foresight_pl.lightning_cli import run_lightning_cli
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "predictor"
+
+# Paper appendix "Action-conditioned predictor training" and the benchmark appendices:
+# name -> (action dim, GPUs, batch per GPU, peak LR, warm-up start LR)
+PAPER = {
+    "libero_long": (7, 1, 256, 2e-4, 2.5e-5),
+    "maniskill_long": (8, 2, 256, 2e-4, 2.5e-5),
+    "behavior1k": (23, 2, 256, 2e-4, 2.5e-5),
+    "real_reactorx": (7, 2, 16, 5e-5, 5e-6),
+    "real_franka": (10, 2, 16, 5e-5, 5e-6),
+}
+
+
+def _parse(path: Path, capsys) -> dict:
+    """Resolve a config with `fit --print_config` (full jsonargparse validation, no instantiation)."""
+    with pytest.raises(SystemExit) as exit_info:
+        run_lightning_cli(["fit", "--config", str(path), "--print_config"])
+    assert exit_info.value.code in (0, None)
+    return yaml.safe_load(capsys.readouterr().out)
+
+
+def test_every_config_is_tested():
+    assert {p.stem for p in CONFIGS.glob("*.yaml")} == set(PAPER) | {"tiny"}
+
+
+@pytest.mark.parametrize("name", sorted(PAPER))
+def test_benchmark_config_parses_with_paper_values(name, capsys):
+    cfg = _parse(CONFIGS / f"{name}.yaml", capsys)
+    action_dim, gpus, batch, lr, start_lr = PAPER[name]
+    model, data, trainer = cfg["model"]["init_args"], cfg["data"]["init_args"], cfg["trainer"]
+    backbone = model["backbone"]["init_args"]
+    assert cfg["model"]["class_path"] == "foresight_pl.predictor.ACPredictorModule"
+    assert cfg["data"]["class_path"] == "foresight_pl.rollout_datamodule.RolloutDataModule"
+    assert backbone["action_dim"] == action_dim
+    assert backbone["preset"] == "vit_giant" and backbone["predictor_preset"] == "ac_vitg"
+    assert backbone["predictor_checkpoint"] is None  # trained from scratch
+    assert trainer["devices"] == gpus and data["batch_size"] == batch
+    assert trainer["max_epochs"] == 200 and model["warmup_epochs"] == 10
+    assert model["lr"] == pytest.approx(lr) and model["start_lr"] == pytest.approx(start_lr)
+    assert model["final_lr"] == 0 and model["weight_decay"] == pytest.approx(0.04)
+    assert list(model["betas"]) == [0.9, 0.999] and model["rollout_steps"] == 2
+    assert trainer["precision"] == "bf16-mixed" and data["clip_len"] == 8
+    assert "test" not in data["train_parts"] + data["val_parts"]
+
+
+def test_tiny_config_parses(capsys):
+    cfg = _parse(CONFIGS / "tiny.yaml", capsys)
+    backbone = cfg["model"]["init_args"]["backbone"]["init_args"]
+    assert backbone["preset"] == "tiny" and backbone["action_dim"] == 4 and backbone["chunk_len"] == 8
+    assert cfg["trainer"]["accelerator"] == "cpu"
+
+
+@pytest.mark.parametrize("path", sorted(CONFIGS.glob("*.yaml")), ids=lambda p: p.stem)
+def test_every_key_is_commented(path):
+    # "Configs are documentation": every line that sets a value carries a comment, except list items and
+    # class_path/init_args plumbing under an already commented key.
+    for number, line in enumerate(path.read_text().splitlines(), 1):
+        stripped = line.strip()
+        if not stripped or stripped.startswith("#") or stripped.startswith("- class_path"):
+            continue
+        key = stripped.split(":", 1)[0]
+        if key in {"init_args", "class_path", "trainer", "model", "data", "callbacks", "logger", "backbone"}:
+            continue
+        assert "#" in line, f"{path.name}:{number}: {line!r} has no comment"
