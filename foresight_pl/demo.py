@@ -256,24 +256,23 @@ def main(argv: Sequence[str] = ()) -> int:
         raise ConfigError(
             f"foresight demo --threads: expected 0 (torch default) or a positive count, found {args.threads}"
         )
-    if args.threads:
-        import torch
-
-        # Measured on 2 shared cores: extraction 112 calls/s with 1 thread, 22 calls/s with 2 (OpenMP workers
-        # spin-wait for a core that another process holds).
-        torch.set_num_threads(args.threads)
     stages = list(STAGES) if args.stages == "all" else [s.strip() for s in args.stages.split(",") if s.strip()]
     start = time.perf_counter()
-    result = run_full_demo(
-        args.out,
-        args.episodes,
-        args.seed,
-        stages=stages,
-        pretrain_episodes=args.pretrain_episodes,
-        configs=args.configs,
-        predictor_epochs=args.predictor_epochs,
-        detector_epochs=args.detector_epochs,
-    )
+    from foresight_pl.evaluation.protocol import torch_threads
+
+    # Measured on 2 shared cores: extraction 112 calls/s with 1 thread, 22 calls/s with 2 (OpenMP workers
+    # spin-wait for a core that another process holds). Restored afterwards for callers in the same process.
+    with torch_threads(args.threads or None):
+        result = run_full_demo(
+            args.out,
+            args.episodes,
+            args.seed,
+            stages=stages,
+            pretrain_episodes=args.pretrain_episodes,
+            configs=args.configs,
+            predictor_epochs=args.predictor_epochs,
+            detector_epochs=args.detector_epochs,
+        )
     times = ", ".join(f"{k} {v:.0f} s" for k, v in result["seconds"].items())
     print(f"\ndemo finished in {time.perf_counter() - start:.1f} s ({times}); outputs in {args.out}")
     if "eval" in result:

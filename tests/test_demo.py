@@ -20,11 +20,15 @@ from foresight_pl.features_io import read_feature_index, write_feature_shards
 
 
 def test_data_stage_only(tmp_path, capsys):
+    import torch
+
+    before = torch.get_num_threads()
     assert foresight(["demo", "--out", str(tmp_path / "d"), "--episodes", "3", "--stages", "data"]) == 0
     out = capsys.readouterr().out
     assert "[1/7] synthesising 3 rollouts" in out and "[4/7] splitting" in out and "demo finished" in out
     assert "[5/7]" not in out  # later stages were not asked for
     assert (tmp_path / "d" / "rollouts" / "splits.json").is_file()
+    assert torch.get_num_threads() == before  # --threads 1 is undone for the rest of this process
 
 
 @pytest.mark.slow
