@@ -44,10 +44,6 @@ class _EpisodeStream(IterableDataset):
         self.shards = shards
         self.episode_ids = episode_ids
 
-    def __len__(self) -> int:
-        # Lets the progress bar show a total (episodes, so its rate reads episodes/s).
-        return len(self.episode_ids)
-
     def __iter__(self) -> Iterator[dict[str, Any]]:
         if not self.episode_ids:
             return
@@ -64,6 +60,13 @@ class _EpisodeStream(IterableDataset):
                 "states": ep.states,
                 "policy_features": ep.policy_features,
             }
+
+
+class _SizedEpisodeStream(_EpisodeStream):
+    """An episode stream with a length, so the progress bar shows a total (its rate reads episodes/s)."""
+
+    def __len__(self) -> int:
+        return len(self.episode_ids)
 
 
 class RolloutEpisodesDataModule(pl.LightningDataModule):
@@ -122,8 +125,13 @@ class RolloutEpisodesDataModule(pl.LightningDataModule):
         rank, world = (trainer.global_rank, trainer.world_size) if trainer is not None else (0, 1)
         # Round-robin by episode: disjoint across ranks, every episode exactly once (no sampler padding).
         mine = todo[rank::world]
+        # With fewer episodes left than ranks some rank has none. Lightning refuses a zero-length loader
+        # under DDP, and sums the lengths with a collective only when every rank's loader is sized, so
+        # then all ranks (they all know `todo`) use the unsized stream, which simply yields nothing.
+        sized = len(todo) >= world
+        stream = (_SizedEpisodeStream if sized else _EpisodeStream)(self.shards, mine)
         return DataLoader(
-            _EpisodeStream(self.shards, mine),
+            stream,
             batch_size=None,
             num_workers=self.num_workers,
             collate_fn=lambda item: item,

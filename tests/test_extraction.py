@@ -30,52 +30,52 @@ def _extract(shards: Path, out: Path, *extra: str, timeout: float = 300) -> subp
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
 
 
+def _part_ids(path: Path) -> list[str]:
+    return [e["episode_id"] for e in json.loads(path.read_text())["episodes"]]
+
+
 @pytest.mark.slow
-def test_ddp_extraction_writes_every_episode_once_and_resume_skips(tiny_rollouts, tmp_path):
+def test_ddp_extraction_writes_every_episode_once_and_resumes(tiny_rollouts, tmp_path):
     out = tmp_path / "features"
-    result = _extract(tiny_rollouts, out, "--trainer.devices=2", "--trainer.strategy=ddp")
-    assert result.returncode == 0, result.stderr[-3000:]
+    expected = read_index(tiny_rollouts).episode_ids  # 6 episodes
+    ddp = ("--trainer.devices=2", "--trainer.strategy=ddp")
+
+    # Run 1, two ranks, interrupted after 2 episodes each: round-robin, disjoint, merged by rank 0.
+    first = _extract(tiny_rollouts, out, *ddp, "--trainer.limit_predict_batches=2")
+    assert first.returncode == 0, first.stderr[-3000:]
+    assert _part_ids(out / "features-run000-rank00.part.json") == [expected[0], expected[2]]
+    assert _part_ids(out / "features-run000-rank01.part.json") == [expected[1], expected[3]]
+    assert sorted(r.episode_id for r in read_feature_index(out).episodes) == sorted(expected[:4])
+
+    # Run 2, one process, one more episode; it skips the four finished ones.
+    second = _extract(tiny_rollouts, out, "--trainer.limit_predict_batches=0.5")  # 1 of the 2 left
+    assert second.returncode == 0, second.stderr[-3000:]
+    assert "skipping 4 episodes" in second.stdout
+    assert _part_ids(out / "features-run001-rank00.part.json") == [expected[4]]
+
+    # Run 3, two ranks, one episode left: rank 1 gets none (Lightning skips its predict loop) and the
+    # file hand-over must still let rank 0 merge instead of waiting on a collective.
+    third = _extract(tiny_rollouts, out, *ddp)
+    assert third.returncode == 0, third.stderr[-3000:]
+    assert _part_ids(out / "features-run002-rank00.part.json") == [expected[5]]
+    assert _part_ids(out / "features-run002-rank01.part.json") == []
     index = read_feature_index(out)
-    expected = read_index(tiny_rollouts).episode_ids
     written = [row.episode_id for row in index.episodes]
     assert sorted(written) == sorted(expected) and len(written) == len(set(written))
-    # Each rank wrote its own part, and the two parts are disjoint and round-robin.
-    parts = sorted(out.glob("*.part.json"))
-    assert [p.name for p in parts] == ["features-run000-rank00.part.json", "features-run000-rank01.part.json"]
-    per_rank = [[e["episode_id"] for e in json.loads(p.read_text())["episodes"]] for p in parts]
-    assert per_rank == [expected[0::2], expected[1::2]]
+    assert not list(out.glob("*.done")) and not list(out.glob("*.tmp"))
     assert index.backbone["preset"] == "tiny" and index.feature_dims["predicted"] == 96
 
     # Stored features equal an in-process extraction with the same (seeded) backbone, to float16 precision.
     torch.manual_seed(0)
     backbone = VJEPA2Backbone(preset="tiny", predictor_preset="tiny", action_dim=4, chunk_len=8,
                               context_len=8, img_size=64).eval()
-    episode = next(iter_episodes(tiny_rollouts, [expected[1]]))
-    ref = extract_episode_features(backbone, episode.frames, episode.chunks, episode.states)
-    stored = next(iter_feature_episodes(out, [expected[1]]))
-    assert stored["label"] == episode.label and stored["num_calls"] == episode.num_calls
-    for kind in ("hidden", "predicted"):
-        np.testing.assert_allclose(stored["features"][kind], ref[kind].numpy(), atol=2e-3, rtol=2e-3)
-
-    # A second run finds everything done: nothing new is written and the index is unchanged.
-    again = _extract(tiny_rollouts, out)
-    assert again.returncode == 0, again.stderr[-3000:]
-    assert f"skipping {len(expected)} episodes" in again.stdout
-    assert sorted(r.episode_id for r in read_feature_index(out).episodes) == sorted(expected)
-    assert len(list(out.glob("*.tar"))) == len(index.shards)
-
-
-def test_resume_after_partial_extraction_adds_only_missing_episodes(tiny_rollouts, tmp_path):
-    out = tmp_path / "features"
-    ids = read_index(tiny_rollouts).episode_ids
-    first = _extract(tiny_rollouts, out, "--trainer.limit_predict_batches=2")
-    assert first.returncode == 0, first.stderr[-3000:]
-    assert [r.episode_id for r in read_feature_index(out).episodes] == ids[:2]
-    second = _extract(tiny_rollouts, out)
-    assert second.returncode == 0, second.stderr[-3000:]
-    assert "skipping 2 episodes" in second.stdout
-    rows = read_feature_index(out).episodes
-    assert sorted(r.episode_id for r in rows) == sorted(ids) and len(rows) == len(ids)
+    for episode_id in (expected[1], expected[5]):
+        episode = next(iter_episodes(tiny_rollouts, [episode_id]))
+        ref = extract_episode_features(backbone, episode.frames, episode.chunks, episode.states)
+        stored = next(iter_feature_episodes(out, [episode_id]))
+        assert stored["label"] == episode.label and stored["num_calls"] == episode.num_calls
+        for kind in ("hidden", "predicted"):
+            np.testing.assert_allclose(stored["features"][kind], ref[kind].numpy(), atol=2e-3, rtol=2e-3)
 
 
 def test_mismatched_predictor_checkpoint_is_a_clear_error(tmp_path):
