@@ -24,5 +24,5 @@ def test_run_demo_makes_valid_shards_and_splits(tmp_path, capsys):
 
 
 def test_demo_command(tmp_path, capsys):
-    assert foresight_main(["demo", "--out", str(tmp_path / "d"), "--episodes", "3"]) == 0
+    assert foresight_main(["demo", "--out", str(tmp_path / "d"), "--episodes", "3", "--stages", "data"]) == 0
     assert "demo finished" in capsys.readouterr().out
