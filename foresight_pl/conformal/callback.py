@@ -13,11 +13,8 @@ import torch
 
 from foresight_pl.conformal.functional import Band, check_alpha, fit_bands, successes_only
 from foresight_pl.errors import CheckpointError, ConfigError, DataError
+from foresight_pl.evaluation.alpha import PAPER_ALPHAS  # the paper's α grid, one list for every stage
 
-#: The paper's α grid (appendix "Selection of α").
-PAPER_ALPHAS: tuple[float, ...] = (
-    0.02, 0.05, 0.10, 0.15, 0.20, 0.25, 0.30, 0.35, 0.40, 0.45, 0.50, 0.60, 0.70, 0.80, 0.90,
-)  # fmt: skip
 BANDS_KEY = "foresight_bands"
 BANDS_FILE = "bands.json"
 BANDS_FORMAT = "foresight-bands"
