@@ -13,7 +13,7 @@ import hashlib
 import json
 import math
 import warnings
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -479,11 +479,6 @@ class TrainingTrace(Callback):
 # --------------------------------------------------------------------------------------------------
 # `foresight cache-tokens`: precompute the frozen encoder's targets once
 # --------------------------------------------------------------------------------------------------
-
-
-def _chunks(items: Sequence[Any], size: int) -> Iterator[Sequence[Any]]:
-    for start in range(0, len(items), size):
-        yield items[start : start + size]
 
 
 TOKENS_FORMAT = "foresight-tokens"

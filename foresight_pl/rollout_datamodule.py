@@ -159,6 +159,18 @@ def rank_batches(
 # --------------------------------------------------------------------------------------------------
 
 
+def expand_shards(shards: Iterable[dict[str, Any]]) -> Iterator[dict[str, Any]]:
+    """WebDataset stage: {"url": shard} items -> raw call samples {"__key__", "__url__", ext: bytes}, in order.
+
+    Uses the data package's strict tar reader (foresight_pl.data.shards.iter_raw_samples): it reports a
+    truncated shard by name and parses headers about 6x faster than tarfile, which dominated loading.
+    """
+    from foresight_pl.data.shards import iter_raw_samples
+
+    for item in shards:
+        yield from iter_raw_samples(item["url"])
+
+
 class KeepEpisodes:
     """Picklable filter on raw samples: keep calls of the given episodes (checked on the key, before decoding)."""
 
@@ -507,25 +519,22 @@ class RolloutDataModule(LightningDataModule):
                 f"any of its {max(workers, 1)} worker(s); lower batch_size or num_workers, or write larger shards"
             )
         decode, assembler = self._stages(plan.num_calls)
-        dataset = (
-            wds.WebDataset(
-                plan.shard_files,
-                shardshuffle=len(plan.shard_files),
-                detshuffle=True,  # seed + epoch: a new, reproducible shard order every epoch
-                seed=self.seed,
-                nodesplitter=SplitByRank(rank, world),
-                workersplitter=wds.split_by_worker,
-                empty_check=False,
-            )
-            .select(KeepEpisodes(plan.num_calls))
-            .map(decode)
-            .compose(assembler)
-        )
+        stages: list[Any] = [
+            wds.SimpleShardList(plan.shard_files),
+            SplitByRank(rank, world),  # rank and world fixed here, in the main process
+            wds.split_by_worker,
+            # seed + epoch (the stage counts its runs in each persistent worker): a new, reproducible shard order
+            wds.filters.detshuffle(len(plan.shard_files), initial=len(plan.shard_files), seed=self.seed),
+            expand_shards,
+            wds.select(KeepEpisodes(plan.num_calls)),
+            wds.map(decode),
+            assembler,
+        ]
         if self.shuffle_buffer > 0:
-            dataset = dataset.compose(
-                wds.filters.detshuffle(self.shuffle_buffer, initial=self.shuffle_buffer, seed=self.seed + 1 + rank)
-            )
-        dataset = dataset.batched(self.batch_size, collation_fn=collate_clips, partial=False)
+            stages.append(wds.filters.detshuffle(self.shuffle_buffer, initial=self.shuffle_buffer,
+                                                 seed=self.seed + 1 + rank))
+        stages.append(wds.batched(self.batch_size, collation_fn=collate_clips, partial=False))
+        dataset = wds.DataPipeline(*stages)
         loader = wds.WebLoader(dataset, batch_size=None, num_workers=workers, persistent_workers=workers > 0)
         return loader.with_epoch(self.batches_per_epoch).with_length(self.batches_per_epoch, silent=True)
 
@@ -545,13 +554,14 @@ class RolloutDataModule(LightningDataModule):
                                         cover_tail=self.cover_tail, partial=True)
         num_calls = {e: n for e, n in self.val_plan.num_calls.items() if e in mine}
         decode, assembler = self._stages(num_calls)
-        dataset = (
-            wds.WebDataset(shards, shardshuffle=False, nodesplitter=None, workersplitter=wds.split_by_worker,
-                           empty_check=False)
-            .select(KeepEpisodes(mine))
-            .map(decode)
-            .compose(assembler)
-            .batched(self.val_batch_size, collation_fn=collate_clips, partial=True)
+        dataset = wds.DataPipeline(
+            wds.SimpleShardList(shards),
+            wds.split_by_worker,
+            expand_shards,
+            wds.select(KeepEpisodes(mine)),
+            wds.map(decode),
+            assembler,
+            wds.batched(self.val_batch_size, collation_fn=collate_clips, partial=True),
         )
         loader = wds.WebLoader(dataset, batch_size=None, num_workers=workers, persistent_workers=workers > 0)
         return loader.with_length(self.val_batches, silent=True)

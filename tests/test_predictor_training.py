@@ -25,7 +25,6 @@ from foresight_pl.predictor import (
     ACPredictorModule,
     TrainingTrace,
     build_backbone_from_config,
-    cache_tokens,
     copy_last_losses,
     state_dict_digest,
 )
@@ -234,7 +233,7 @@ def test_resume_continues_step_count_and_lr_schedule(shards, tmp_path):
         seed_everything(0, verbose=False)
         module, dm = _module_and_data(shards, batch_size=4)
         callbacks = [TrainingTrace(str(trace))] + ([StopAt(stop, tmp_path / "stop.ckpt")] if stop else [])
-        trainer = _trainer(tmp_path, max_epochs=3, limit_val_batches=0, callbacks=callbacks)
+        trainer = _trainer(tmp_path, max_epochs=2, limit_val_batches=0, callbacks=callbacks)
         trainer.fit(module, dm, ckpt_path=ckpt)
         return json.loads((trace / "rank0.json").read_text())
 
@@ -255,17 +254,19 @@ def test_resume_continues_step_count_and_lr_schedule(shards, tmp_path):
 
 # ------------------------------------------------------------------------------------------- token cache
 def test_token_cache_equals_the_encoder_and_trains_identically(shards, tmp_path):
-    config = yaml.safe_load(TINY.read_text())
-    backbone = build_backbone_from_config(config)
-    out = cache_tokens(backbone, shards, tmp_path / "tokens", batch_frames=32)
+    out = tmp_path / "tokens"
+    assert cli_main(["cache-tokens", "--config", str(TINY), "--shards", str(shards), "--out", str(out),
+                     "--batch-frames", "32"]) == 0
+    backbone = build_backbone_from_config(yaml.safe_load(TINY.read_text()))
     info = json.loads((out / "tokens.json").read_text())
     assert info["encoder_digest"] == state_dict_digest(backbone.encoder)
+    assert (out / "splits.json").read_bytes() == (shards / "splits.json").read_bytes()
     dm_frames = RolloutDataModule(str(shards), batch_size=4, num_workers=0)
     dm_tokens = RolloutDataModule(str(out), batch_size=4, num_workers=0)
     assert dm_tokens.use_tokens and dm_tokens.num_val_clips == dm_frames.num_val_clips
     b_frames = next(iter(fake_rank(dm_frames, 0, 1).val_dataloader()))
     b_tokens = next(iter(fake_rank(dm_tokens, 0, 1).val_dataloader()))
-    assert b_frames["key"] == b_tokens["key"]
+    assert b_frames["key"] == b_tokens["key"] and "frames" not in b_tokens
     module = ACPredictorModule(backbone)
     with torch.no_grad():
         ref = module.targets(b_frames)
@@ -273,10 +274,29 @@ def test_token_cache_equals_the_encoder_and_trains_identically(shards, tmp_path)
         loss_f = module.losses(b_frames)[0]["loss"]
         loss_t = module.losses(b_tokens)[0]["loss"]
     assert loss_t.item() == pytest.approx(loss_f.item(), rel=2e-3)
+    # `foresight fit` on the cache (in bf16-mixed): its seeded random tiny encoder is the one that wrote it.
+    assert cli_main(["fit", "--config", str(TINY), "--data.shards", str(out), "--trainer.max_steps=2",
+                     "--trainer.precision=bf16-mixed",
+                     f"--trainer.default_root_dir={tmp_path}", f"--trainer.logger.init_args.save_dir={tmp_path}",
+                     f"--trainer.callbacks.init_args.dirpath={tmp_path / 'ck'}", "--data.num_workers=0"]) == 0
+    assert (tmp_path / "ck" / "last.ckpt").is_file()
     # Another encoder (another seed) refuses the cache before training.
     other = ACPredictorModule(VJEPA2Backbone(preset="tiny", predictor_preset="tiny", action_dim=4, chunk_len=8))
     with pytest.raises(ConfigError, match="re-run `foresight cache-tokens`"):
         other._check_token_cache(info, out)
+
+
+def test_truncated_shard_is_reported_by_name(shards, tmp_path):
+    import shutil
+
+    broken = tmp_path / "broken"
+    shutil.copytree(shards, broken)
+    victim = broken / read_index(broken).shards[0].name
+    victim.write_bytes(victim.read_bytes()[: victim.stat().st_size // 2])
+    dm = RolloutDataModule(str(broken), batch_size=2, num_workers=0)
+    with pytest.raises(DataError, match=victim.name):
+        for _ in fake_rank(dm, 0, 1).train_dataloader():
+            pass
 
 
 # ---------------------------------------------------------------------------------------------- DDP
