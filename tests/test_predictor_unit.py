@@ -161,3 +161,39 @@ def test_collate_clips_stacks_tensors_and_lists_strings():
     assert batch["key"] == ["e@0", "e@1", "e@2"]
     assert batch["frames"].shape == (3, 2, 3) and batch["frames"][2, 0, 0] == 2.0
     assert batch["states"] is None
+
+
+def test_init_from_copies_predictor_weights_and_checks_every_key(tmp_path):
+    from foresight_pl.errors import CheckpointError
+
+    trained = ACPredictorModule(_tiny_backbone())
+    with torch.no_grad():
+        trained.predictor.predictor_proj.bias.fill_(0.5)
+    path = tmp_path / "pred.ckpt"
+    torch.save({"state_dict": trained.state_dict()}, path)
+    torch.manual_seed(1)
+    fresh = ACPredictorModule(VJEPA2Backbone(preset="tiny", predictor_preset="tiny", action_dim=4, chunk_len=8),
+                              init_from=str(path))
+    assert state_dict_digest(fresh.predictor) == state_dict_digest(trained.predictor)
+    assert state_dict_digest(fresh.encoder) != state_dict_digest(trained.encoder)  # encoder weights not taken
+    wider = VJEPA2Backbone(preset="tiny", predictor_preset="tiny", action_dim=4, chunk_len=8, predictor_width=96,
+                           predictor_heads=3)
+    with pytest.raises(CheckpointError, match=r"shape mismatches \['predictor_embed.weight: checkpoint \(64, 96\)"):
+        ACPredictorModule(wider, init_from=str(path))
+
+
+def test_predictor_only_checkpoints_restore_the_encoder_after_a_digest_check():
+    from foresight_pl.errors import CheckpointError
+
+    module = ACPredictorModule(_tiny_backbone(), save_encoder=False)
+    ckpt = {"state_dict": module.state_dict()}
+    module.on_save_checkpoint(ckpt)
+    assert not any(k.startswith("backbone.encoder.") for k in ckpt["state_dict"])
+    same = ACPredictorModule(_tiny_backbone(), save_encoder=False)  # same seed, same encoder
+    restored = {"state_dict": dict(ckpt["state_dict"]), "encoder_digest": ckpt["encoder_digest"]}
+    same.on_load_checkpoint(restored)
+    same.load_state_dict(restored["state_dict"])  # strict: every key is there again
+    torch.manual_seed(5)
+    other = ACPredictorModule(VJEPA2Backbone(preset="tiny", predictor_preset="tiny", action_dim=4, chunk_len=8))
+    with pytest.raises(CheckpointError, match="encoder of digest"):
+        other.on_load_checkpoint({"state_dict": dict(ckpt["state_dict"]), "encoder_digest": ckpt["encoder_digest"]})
