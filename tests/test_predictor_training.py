@@ -314,6 +314,9 @@ def test_ddp_two_cpu_ranks_uneven_shards(shards, tmp_path):
     ranks = [json.loads((trace / f"rank{r}.json").read_text()) for r in range(2)]
     dm = RolloutDataModule(str(shards), batch_size=2, num_workers=0)
     n = dm.num_train_clips // (2 * 2)
+    per_rank = [sum(dm.train_plan.clips_in(dm.train_plan.shard_episodes[s], K, K, True)
+                    for s in split_round_robin(dm.train_plan.shard_files, r, 2)) for r in range(2)]
+    assert per_rank[0] != per_rank[1]  # uneven on purpose: without equalisation one rank would wait forever
     assert [r["world_size"] for r in ranks] == [2, 2]
     assert ranks[0]["batches_per_epoch"] == ranks[1]["batches_per_epoch"] == [n, n]
     assert ranks[0]["global_step"] == ranks[1]["global_step"] == 2 * n
