@@ -186,3 +186,33 @@ def test_lightning_style_config_builds_the_backbone():
     assert {k: v.shape for k, v in again.state_dict().items()} == {k: v.shape for k, v in bb.state_dict().items()}
     with pytest.raises(ArgumentError, match="action_token"):
         parser.parse_object({"backbone": {"class_path": path, "init_args": {"action_token": "mean"}}})
+
+
+@pytest.mark.parametrize("width", [96, 128])
+def test_copy_last_init_predicts_the_input_frame(width):
+    torch.manual_seed(0)
+    bb = VJEPA2Backbone(preset="tiny", predictor_width=width, predictor_heads=width // 32, use_state=True,
+                        state_dim=4, predictor_init="copy_last")
+    tokens = F.layer_norm(torch.randn(2, 5, bb.tokens_per_frame, bb.feature_dim), (bb.feature_dim,))
+    chunks, states = torch.randn(2, 5, 8, 4), torch.randn(2, 5, 4)
+    pred = bb.predict(tokens, chunks, states)
+    # Output step t is frame t itself, whatever the actions and states: the copy-last-frame predictor.
+    torch.testing.assert_close(pred, tokens, atol=2e-5, rtol=0)
+    out = bb.training_losses(tokens, chunks, states, rollout_steps=2)
+    err_copy = (tokens[:, :-1] - tokens[:, 1:]).abs().mean() + (tokens[:, :1] - tokens[:, 1:3]).abs().mean()
+    assert out["loss"].item() == pytest.approx(err_copy.item(), abs=1e-5)
+    # Only the branch outputs start at zero; the rest keeps the random init, so every block gets gradients.
+    out["loss"].backward()
+    for block in bb.predictor.predictor_blocks:
+        assert block.attn.proj.weight.grad.abs().sum() > 0 and block.mlp.fc2.weight.grad.abs().sum() > 0
+        assert block.attn.qkv.weight.std() > 0.01
+
+
+def test_copy_last_init_errors():
+    with pytest.raises(ConfigError, match="width 64 < encoder width 96"):
+        VJEPA2Backbone(preset="tiny", predictor_init="copy_last")
+    with pytest.raises(ConfigError, match="cannot be combined with predictor_checkpoint"):
+        VJEPA2Backbone(preset="tiny", predictor_width=96, predictor_heads=3, predictor_init="copy_last",
+                       predictor_checkpoint="ac.pt")
+    with pytest.raises(ConfigError, match="'random' or 'copy_last', found 'identity'"):
+        VJEPA2Backbone(preset="tiny", predictor_init="identity")

@@ -161,3 +161,32 @@ class ACPredictor(nn.Module):
         out = seq.view(b, steps, k + hw, -1)[:, :, k:]  # drop the conditioning tokens
         out = self.predictor_proj(self.predictor_norm(out))
         return out.flatten(1, 2) if flat else out
+
+
+@torch.no_grad()
+def copy_last_init_(predictor: ACPredictor) -> ACPredictor:
+    """Initialise so that output step t equals input frame t (the copy-last-frame predictor); returns predictor.
+
+    predictor_embed = [I; 0] and predictor_proj = [I, 0] carry each patch token through the first D of the P
+    residual dimensions; the last linear layer of every attention and MLP branch starts at zero, so the blocks
+    add nothing until training moves them (their other weights keep the official random init, so gradients
+    reach them from the first step). For layer-normed input tokens (B, T, N, D) the prediction after the
+    feature layer norm is then the input up to the layer norms' eps: training starts *at* the copy-last
+    baseline instead of having to learn identity through a random bottleneck first. Needs P >= D. Not the
+    paper's from-scratch init (that is the default): an option for small predictors and short runs.
+    """
+    p, d = predictor.predictor_embed_dim, predictor.embed_dim
+    if p < d:
+        raise ValueError(f"copy_last init needs predictor width >= encoder width, found {p} < {d}")
+    eye = torch.eye(d, dtype=predictor.predictor_embed.weight.dtype, device=predictor.predictor_embed.weight.device)
+    predictor.predictor_embed.weight.zero_()
+    predictor.predictor_embed.weight[:d] = eye
+    predictor.predictor_embed.bias.zero_()
+    predictor.predictor_proj.weight.zero_()
+    predictor.predictor_proj.weight[:, :d] = eye
+    predictor.predictor_proj.bias.zero_()
+    for block in predictor.predictor_blocks:
+        for branch_out in (block.attn.proj, block.mlp.fc2):
+            branch_out.weight.zero_()
+            branch_out.bias.zero_()
+    return predictor

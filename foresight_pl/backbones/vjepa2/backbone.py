@@ -15,7 +15,7 @@ import torch
 
 from foresight_pl.backbones.base import Backbone
 from foresight_pl.backbones.vjepa2 import presets
-from foresight_pl.backbones.vjepa2.ac_predictor import ACPredictor
+from foresight_pl.backbones.vjepa2.ac_predictor import ACPredictor, copy_last_init_
 from foresight_pl.backbones.vjepa2.checkpoint import load_encoder_checkpoint, load_predictor_checkpoint
 from foresight_pl.backbones.vjepa2.encoder import VJEPA2Encoder
 from foresight_pl.backbones.vjepa2.losses import ac_training_losses, normalize_tokens
@@ -47,6 +47,9 @@ class VJEPA2Backbone(Backbone):
         predictor_checkpoint: AC predictor weights (vjepa2-ac-vitg.pt or a Lightning checkpoint).
         predictor_checkpoint_key: top-level key holding them ("predictor"; "state_dict" for Lightning).
         predictor_depth / predictor_width / predictor_heads: override the predictor preset.
+        predictor_init: "random" is the official from-scratch init (the paper's); "copy_last" starts the
+            predictor as the copy-last-frame predictor (`copy_last_init_`, needs predictor width >= encoder
+            width), for small predictors trained briefly (docs/predictor.md, "Starting from copy-last").
         activation_checkpointing: recompute predictor blocks in backward (saves memory when training).
         encode_batch_frames: encode at most this many frames at once (bounds memory for large models).
     """
@@ -74,6 +77,7 @@ class VJEPA2Backbone(Backbone):
         predictor_depth: int | None = None,
         predictor_width: int | None = None,
         predictor_heads: int | None = None,
+        predictor_init: Literal["random", "copy_last"] = "random",
         activation_checkpointing: bool = False,
         encode_batch_frames: int | None = None,
     ) -> None:
@@ -89,6 +93,11 @@ class VJEPA2Backbone(Backbone):
         exec_horizon = chunk_len if exec_horizon is None else exec_horizon
         if not 1 <= exec_horizon <= chunk_len:
             raise ConfigError(f"exec_horizon must be in [1, chunk_len={chunk_len}], found {exec_horizon}")
+        if predictor_init not in ("random", "copy_last"):
+            raise ConfigError(f"predictor_init must be 'random' or 'copy_last', found {predictor_init!r}")
+        if predictor_init == "copy_last" and predictor_checkpoint:
+            raise ConfigError("predictor_init='copy_last' initialises a predictor trained from scratch; it cannot be "
+                              f"combined with predictor_checkpoint={predictor_checkpoint!r}")
         if use_state and (state_dim is None or state_dim < 1):
             raise ConfigError(f"use_state=True needs a positive state_dim, found {state_dim}")
         size = enc_cfg.img_size if img_size is None else img_size
@@ -105,7 +114,7 @@ class VJEPA2Backbone(Backbone):
             crop_ratio=crop_ratio, checkpoint=checkpoint, checkpoint_key=checkpoint_key,
             predictor_checkpoint=predictor_checkpoint, predictor_checkpoint_key=predictor_checkpoint_key,
             predictor_depth=predictor_depth, predictor_width=predictor_width, predictor_heads=predictor_heads,
-            activation_checkpointing=activation_checkpointing, encode_batch_frames=encode_batch_frames,
+            predictor_init=predictor_init, activation_checkpointing=activation_checkpointing, encode_batch_frames=encode_batch_frames,
         )
         self.preset = preset
         self.predictor_preset = predictor_preset
@@ -162,6 +171,13 @@ class VJEPA2Backbone(Backbone):
             predictor = ACPredictor.from_config(pred_cfg, **pred_kwargs)
         if predictor_checkpoint:
             load_predictor_checkpoint(predictor, predictor_checkpoint, key=predictor_checkpoint_key)
+        if predictor_init == "copy_last":
+            if width < enc_cfg.embed_dim:
+                raise ConfigError(
+                    f"predictor_init='copy_last' needs a predictor at least as wide as the encoder, found width "
+                    f"{width} < encoder width {enc_cfg.embed_dim}; set predictor_width >= {enc_cfg.embed_dim}"
+                )
+            copy_last_init_(predictor)
         self.predictor = predictor
 
     @classmethod
