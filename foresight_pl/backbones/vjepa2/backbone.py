@@ -114,7 +114,8 @@ class VJEPA2Backbone(Backbone):
             crop_ratio=crop_ratio, checkpoint=checkpoint, checkpoint_key=checkpoint_key,
             predictor_checkpoint=predictor_checkpoint, predictor_checkpoint_key=predictor_checkpoint_key,
             predictor_depth=predictor_depth, predictor_width=predictor_width, predictor_heads=predictor_heads,
-            predictor_init=predictor_init, activation_checkpointing=activation_checkpointing, encode_batch_frames=encode_batch_frames,
+            predictor_init=predictor_init, activation_checkpointing=activation_checkpointing,
+            encode_batch_frames=encode_batch_frames,
         )
         self.preset = preset
         self.predictor_preset = predictor_preset
