@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 import yaml
 
+from foresight_pl.cli import main as foresight_main
 from foresight_pl.lightning_cli import run_lightning_cli
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "predictor"
@@ -45,6 +46,7 @@ def test_benchmark_config_parses_with_paper_values(name, capsys):
     assert backbone["action_dim"] == action_dim
     assert backbone["preset"] == "vit_giant" and backbone["predictor_preset"] == "ac_vitg"
     assert backbone["predictor_checkpoint"] is None  # trained from scratch
+    assert backbone["predictor_init"] == "random"  # ... with the paper's (official) initialisation
     assert trainer["devices"] == gpus and data["batch_size"] == batch
     assert trainer["max_epochs"] == 200 and model["warmup_epochs"] == 10
     assert model["lr"] == pytest.approx(lr) and model["start_lr"] == pytest.approx(start_lr)
@@ -59,6 +61,27 @@ def test_tiny_config_parses(capsys):
     backbone = cfg["model"]["init_args"]["backbone"]["init_args"]
     assert backbone["preset"] == "tiny" and backbone["action_dim"] == 4 and backbone["chunk_len"] == 8
     assert cfg["trainer"]["accelerator"] == "cpu"
+    assert backbone["predictor_init"] == "random"
+
+
+def test_copy_last_init_through_the_cli(tmp_path, capsys):
+    prefix = "--model.init_args.backbone.init_args."
+    argv = ["fit", "--config", str(CONFIGS / "tiny.yaml"), f"{prefix}predictor_init=copy_last",
+            f"--data.init_args.shards={tmp_path}", f"--trainer.default_root_dir={tmp_path}"]
+    # The tiny predictor (64 wide) is narrower than its encoder (96): a clear message, no traceback.
+    assert foresight_main(argv) == 2
+    err = capsys.readouterr().err
+    assert "width 64 < encoder width 96" in err and "Traceback" not in err
+    # Widened to the encoder, the same option parses and resolves.
+    cfg = _parse_args([*argv[1:], f"{prefix}predictor_width=96", f"{prefix}predictor_heads=3"], capsys)
+    assert cfg["model"]["init_args"]["backbone"]["init_args"]["predictor_init"] == "copy_last"
+
+
+def _parse_args(argv: list[str], capsys) -> dict:
+    with pytest.raises(SystemExit) as exit_info:
+        run_lightning_cli(["fit", *argv, "--print_config"])
+    assert exit_info.value.code in (0, None)
+    return yaml.safe_load(capsys.readouterr().out)
 
 
 @pytest.mark.parametrize("path", sorted(CONFIGS.glob("*.yaml")), ids=lambda p: p.stem)

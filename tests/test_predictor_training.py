@@ -211,8 +211,9 @@ def test_learning_lowers_the_validation_loss(shards, tmp_path, record_property):
     assert after["val/loss"] < 0.8 * before["val/loss"]
     for step in (1, 2):
         assert after[f"val/err_step{step}"] < before[f"val/err_step{step}"]
-    # Copy-last is reported, not asserted: on the near-static synthetic scenes it is a strong baseline that a
-    # from-scratch predictor only approaches after far longer training (docs/predictor.md, "How good").
+    # Copy-last is reported, not asserted here: on the near-static synthetic scenes it is a strong baseline
+    # (an oracle gains 13 % on it); passing it takes ~2,400 steps from the copy_last init, about 10 minutes on
+    # 2 cores, measured by benchmarks/predictor_learning.py (docs/predictor.md, "How good").
     assert 0 < after["val/copy_loss"] < before["val/loss"]
 
 
