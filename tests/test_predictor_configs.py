@@ -23,12 +23,17 @@ PAPER = {
 }
 
 
-def _parse(path: Path, capsys) -> dict:
-    """Resolve a config with `fit --print_config` (full jsonargparse validation, no instantiation)."""
+def _parse_args(argv: list[str], capsys) -> dict:
+    """Resolve `fit ARGV --print_config` (full jsonargparse validation, no instantiation)."""
     with pytest.raises(SystemExit) as exit_info:
-        run_lightning_cli(["fit", "--config", str(path), "--print_config"])
+        run_lightning_cli(["fit", *argv, "--print_config"])
     assert exit_info.value.code in (0, None)
     return yaml.safe_load(capsys.readouterr().out)
+
+
+def _parse(path: Path, capsys) -> dict:
+    """Resolve one config file."""
+    return _parse_args(["--config", str(path)], capsys)
 
 
 def test_every_config_is_tested():
@@ -75,13 +80,6 @@ def test_copy_last_init_through_the_cli(tmp_path, capsys):
     # Widened to the encoder, the same option parses and resolves.
     cfg = _parse_args([*argv[1:], f"{prefix}predictor_width=96", f"{prefix}predictor_heads=3"], capsys)
     assert cfg["model"]["init_args"]["backbone"]["init_args"]["predictor_init"] == "copy_last"
-
-
-def _parse_args(argv: list[str], capsys) -> dict:
-    with pytest.raises(SystemExit) as exit_info:
-        run_lightning_cli(["fit", *argv, "--print_config"])
-    assert exit_info.value.code in (0, None)
-    return yaml.safe_load(capsys.readouterr().out)
 
 
 @pytest.mark.parametrize("path", sorted(CONFIGS.glob("*.yaml")), ids=lambda p: p.stem)
