@@ -15,6 +15,18 @@ import pytest
 from foresight_pl.data.synthetic import write_synthetic
 
 
+@pytest.fixture(scope="module")
+def one_thread():
+    """One torch thread for a test module: on the shared 2-core machine two threads per process run many
+    times slower (OMP_NUM_THREADS above only applies when torch is not yet imported, or the caller set it)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.fixture(scope="session")
 def tiny_rollouts(tmp_path_factory) -> Path:
     """Six synthetic episodes at 64 px (seed 0), in two shards of uneven size."""

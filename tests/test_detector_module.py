@@ -23,13 +23,7 @@ from foresight_pl.errors import CheckpointError, ConfigError, DataError
 SMALL = {"hidden_dim": 16, "num_layers": 1, "num_heads": 2, "ff_dim": 32}
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    # Two shared cores: intra-op threads only contend with the other test processes.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")  # conftest: one torch thread per module
 
 
 @pytest.fixture(scope="module")

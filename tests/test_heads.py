@@ -17,13 +17,7 @@ D = 12
 HEADS = DETECTORS.names()
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    # Two shared cores: intra-op threads only contend with the other test processes.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_thread")  # conftest: one torch thread per module
 
 
 def make(name: str, **kw) -> DetectorHead:
