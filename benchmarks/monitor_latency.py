@@ -44,8 +44,8 @@ from foresight_pl.backbones.vjepa2.backbone import VJEPA2Backbone
 from foresight_pl.detectors.lstm import LSTMHead
 from foresight_pl.detectors.mlp import MLPHead
 from foresight_pl.detectors.transformer import TransformerHead
-from foresight_pl.features import encode_episode, predicted_latents
-from foresight_pl.monitor import FailureMonitor
+from foresight_pl.features.latents import encode_episode, predicted_latents
+from foresight_pl.monitor.failure_monitor import FailureMonitor
 
 # Backbone presets: encoder, predictor, frame size. vit_base keeps ViT-B widths and depths (768 x 12 for both)
 # at 64 px (16 tokens per frame) so that a 2-core CPU finishes; --img-size 256 gives the full-size grid.

@@ -13,11 +13,11 @@ from foresight_pl.errors import ForesightError
 COMMANDS: dict[str, tuple[str, str]] = {
     "data": ("foresight_pl.data.cli:main", "make, convert, validate, inspect and split rollout shards"),
     "plugins": ("foresight_pl.cli:plugins_main", "list registered backbones and detector heads"),
-    "extract": ("foresight_pl.extraction:extract_main", "extract world-model features (LightningCLI predict)"),
+    "extract": ("foresight_pl.features.extraction:extract_main", "extract world-model features (LightningCLI predict)"),
     "evaluate": ("foresight_pl.evaluation.cli:main", "3-fold protocol: train, calibrate, test, α sweep, report"),
     "demo": ("foresight_pl.demo:main", "run the whole pipeline on generated demo data"),
-    "cache-tokens": ("foresight_pl.predictor:cache_tokens_main", "precompute encoder tokens for AC training"),
-    "monitor": ("foresight_pl.monitor_cli:main", "replay an episode through the online FailureMonitor"),
+    "cache-tokens": ("foresight_pl.predictor.module:cache_tokens_main", "precompute encoder tokens for AC training"),
+    "monitor": ("foresight_pl.monitor.cli:main", "replay an episode through the online FailureMonitor"),
 }
 
 # Verbs that go to LightningCLI (each is a Trainer method).
@@ -66,7 +66,7 @@ def plugins_main(argv: Sequence[str] = ()) -> int:
 
 def lightning_main(argv: Sequence[str]) -> None:
     """Run LightningCLI on `argv` (the verb first)."""
-    from foresight_pl.lightning_cli import run_lightning_cli
+    from foresight_pl.trainer.cli import run_lightning_cli
 
     run_lightning_cli(list(argv))
 

@@ -102,7 +102,7 @@ def fit_predictor(out: Path, cfg: Path, pretrain_episodes: int, seed: int, size:
     """Stage 5: generate the predictor's own rollouts, split them, fit the tiny AC predictor: -> best.ckpt."""
     from foresight_pl.data.splits import make_splits
     from foresight_pl.data.synthetic import write_synthetic
-    from foresight_pl.lightning_cli import run_lightning_cli
+    from foresight_pl.trainer.cli import run_lightning_cli
 
     if pretrain_episodes < 6:
         raise ConfigError(
@@ -137,7 +137,7 @@ def fit_predictor(out: Path, cfg: Path, pretrain_episodes: int, seed: int, size:
 
 def extract_features(out: Path, cfg: Path, checkpoint: Path) -> Path:
     """Stage 6: z_h, z_p of every evaluation episode with the fitted predictor: -> the feature directory."""
-    from foresight_pl.extraction import extract_main
+    from foresight_pl.features.extraction import extract_main
 
     features = out / "features"
     if features.exists():

@@ -16,7 +16,7 @@ from foresight_pl.data.shards import read_index
 from foresight_pl.demo import run_demo
 from foresight_pl.errors import ConfigError
 from foresight_pl.evaluation.report import recompute_results
-from foresight_pl.features_io import read_feature_index, write_feature_shards
+from foresight_pl.features.shards import read_feature_index, write_feature_shards
 
 
 def test_data_stage_only(tmp_path, capsys):

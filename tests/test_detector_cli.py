@@ -22,7 +22,7 @@ from foresight_pl.detectors.datamodule import FeatureDataModule
 from foresight_pl.detectors.module import FailureDetectorModule
 from foresight_pl.detectors.synthetic import write_synthetic_features
 from foresight_pl.evaluation.metrics import band_metrics, rollout_roc_auc
-from foresight_pl.lightning_cli import ForesightCLI
+from foresight_pl.trainer.cli import ForesightCLI
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs" / "detector"

@@ -12,7 +12,7 @@ import pytest
 import webdataset as wds
 
 from foresight_pl.errors import DataError
-from foresight_pl.features_io import (
+from foresight_pl.features.shards import (
     FeatureShardWriter,
     checkpoint_hash,
     iter_feature_episodes,

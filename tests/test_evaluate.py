@@ -17,7 +17,7 @@ from foresight_pl.cli import main as foresight
 from foresight_pl.data.splits import Splits, make_splits
 from foresight_pl.evaluation.records import read_scores
 from foresight_pl.evaluation.report import recompute_results
-from foresight_pl.features_io import write_feature_shards
+from foresight_pl.features.shards import write_feature_shards
 
 N_EPISODES, DIM = 48, 8
 

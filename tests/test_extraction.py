@@ -14,9 +14,9 @@ import torch
 from foresight_pl.backbones.vjepa2.backbone import VJEPA2Backbone
 from foresight_pl.data.shards import iter_episodes, read_index
 from foresight_pl.errors import CheckpointError
-from foresight_pl.extraction import FeatureExtractor
-from foresight_pl.features import extract_episode_features
-from foresight_pl.features_io import iter_feature_episodes, read_feature_index
+from foresight_pl.features.extraction import FeatureExtractor
+from foresight_pl.features.latents import extract_episode_features
+from foresight_pl.features.shards import iter_feature_episodes, read_feature_index
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "extract" / "tiny.yaml"
 
@@ -91,7 +91,7 @@ def test_mismatched_predictor_checkpoint_is_a_clear_error(tmp_path):
 
 
 def test_extraction_with_a_trained_predictor_checkpoint_uses_its_weights(tiny_rollouts, tiny_predictor_checkpoint):
-    from foresight_pl.predictor import ACPredictorModule
+    from foresight_pl.predictor.module import ACPredictorModule
 
     trained = ACPredictorModule.load_from_checkpoint(tiny_predictor_checkpoint, map_location="cpu").backbone.eval()
     # Rebuilt from the checkpoint alone, and loaded into an explicitly configured backbone: same weights.

@@ -8,7 +8,7 @@ import torch
 
 from foresight_pl.backbones.vjepa2.backbone import VJEPA2Backbone
 from foresight_pl.errors import DataError
-from foresight_pl.features import extract_episode_features
+from foresight_pl.features.latents import extract_episode_features
 
 
 def _episode(t: int, rng: np.random.Generator, backbone: VJEPA2Backbone):

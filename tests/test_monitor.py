@@ -27,12 +27,12 @@ from foresight_pl.detectors.datamodule import FeatureDataModule
 from foresight_pl.detectors.mlp import MLPHead
 from foresight_pl.detectors.module import FailureDetectorModule
 from foresight_pl.errors import CheckpointError, ConfigError, DataError
-from foresight_pl.extraction import FeatureExtractor
-from foresight_pl.features import extract_episode_features
-from foresight_pl.features_io import iter_feature_episodes, write_feature_shards
-from foresight_pl.lightning_cli import run_lightning_cli
-from foresight_pl.monitor import FailureMonitor, MonitorStep
-from foresight_pl.predictor import ACPredictorModule, state_dict_digest
+from foresight_pl.features.extraction import FeatureExtractor
+from foresight_pl.features.latents import extract_episode_features
+from foresight_pl.features.shards import iter_feature_episodes, write_feature_shards
+from foresight_pl.monitor.failure_monitor import FailureMonitor, MonitorStep
+from foresight_pl.predictor.module import ACPredictorModule, state_dict_digest
+from foresight_pl.trainer.cli import run_lightning_cli
 
 ROOT = Path(__file__).resolve().parents[1]
 HEADS = {

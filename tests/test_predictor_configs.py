@@ -8,7 +8,7 @@ import pytest
 import yaml
 
 from foresight_pl.cli import main as foresight_main
-from foresight_pl.lightning_cli import run_lightning_cli
+from foresight_pl.trainer.cli import run_lightning_cli
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs" / "predictor"
 
@@ -46,8 +46,8 @@ def test_benchmark_config_parses_with_paper_values(name, capsys):
     action_dim, gpus, batch, lr, start_lr = PAPER[name]
     model, data, trainer = cfg["model"]["init_args"], cfg["data"]["init_args"], cfg["trainer"]
     backbone = model["backbone"]["init_args"]
-    assert cfg["model"]["class_path"] == "foresight_pl.predictor.ACPredictorModule"
-    assert cfg["data"]["class_path"] == "foresight_pl.rollout_datamodule.RolloutDataModule"
+    assert cfg["model"]["class_path"] == "foresight_pl.predictor.module.ACPredictorModule"
+    assert cfg["data"]["class_path"] == "foresight_pl.predictor.datamodule.RolloutDataModule"
     assert backbone["action_dim"] == action_dim
     assert backbone["preset"] == "vit_giant" and backbone["predictor_preset"] == "ac_vitg"
     assert backbone["predictor_checkpoint"] is None  # trained from scratch

@@ -21,14 +21,14 @@ from foresight_pl.data.shards import iter_episodes, read_index, write_rollout_sh
 from foresight_pl.data.splits import make_splits
 from foresight_pl.data.synthetic import generate_episodes
 from foresight_pl.errors import ConfigError, DataError
-from foresight_pl.predictor import (
+from foresight_pl.predictor.datamodule import RolloutDataModule, clip_starts, split_round_robin
+from foresight_pl.predictor.module import (
     ACPredictorModule,
     TrainingTrace,
     build_backbone_from_config,
     copy_last_losses,
     state_dict_digest,
 )
-from foresight_pl.rollout_datamodule import RolloutDataModule, clip_starts, split_round_robin
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ROOT / "configs" / "predictor" / "tiny.yaml"
@@ -122,7 +122,7 @@ def test_training_loader_same_length_on_uneven_ranks_and_disjoint_shards(shards)
 def test_preprocessing_runs_in_workers_and_matches_the_backbone(shards):
     dm = RolloutDataModule(str(shards), batch_size=2, num_workers=1)
     bb = VJEPA2Backbone(preset="tiny", predictor_preset="tiny", action_dim=4, chunk_len=8)
-    from foresight_pl.predictor import frame_preprocessor
+    from foresight_pl.predictor.module import frame_preprocessor
 
     dm.set_preprocess(frame_preprocessor(bb))
     batch = next(iter(fake_rank(dm, 0, 1).val_dataloader()))
@@ -304,7 +304,8 @@ def test_truncated_shard_is_reported_by_name(shards, tmp_path):
 @pytest.mark.slow
 def test_ddp_two_cpu_ranks_uneven_shards(shards, tmp_path):
     trace = tmp_path / "trace"
-    callback = json.dumps({"class_path": "foresight_pl.predictor.TrainingTrace", "init_args": {"dirpath": str(trace)}})
+    trace_cls = "foresight_pl.predictor.module.TrainingTrace"
+    callback = json.dumps({"class_path": trace_cls, "init_args": {"dirpath": str(trace)}})
     cmd = [sys.executable, "-m", "foresight_pl", "fit", "--config", str(TINY), "--data.shards", str(shards),
            "--trainer.accelerator=cpu", "--trainer.devices=2", "--trainer.strategy=ddp",
            "--trainer.max_epochs=2", "--data.batch_size=2", "--data.num_workers=1",

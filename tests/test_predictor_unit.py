@@ -10,7 +10,8 @@ import torch
 
 from foresight_pl.backbones.vjepa2.backbone import VJEPA2Backbone
 from foresight_pl.errors import ConfigError
-from foresight_pl.predictor import (
+from foresight_pl.predictor.datamodule import clip_starts, collate_clips, split_round_robin
+from foresight_pl.predictor.module import (
     ACPredictorModule,
     copy_last_losses,
     predictor_losses,
@@ -18,7 +19,6 @@ from foresight_pl.predictor import (
     warmup_cosine_factor,
     weight_decay_groups,
 )
-from foresight_pl.rollout_datamodule import clip_starts, collate_clips, split_round_robin
 
 
 def test_schedule_hand_values():

@@ -5,7 +5,7 @@
 seed_everything: 0              # extraction is deterministic; the seed only fixes any random init
 return_predictions: false       # records go to disk as they come, not into memory
 model:
-  class_path: foresight_pl.extraction.FeatureExtractor
+  class_path: foresight_pl.features.extraction.FeatureExtractor
   init_args:
     predictor_checkpoint: null  # ACPredictorModule checkpoint from `foresight fit` (null: untrained predictor)
     # The backbone below must match the one the checkpoint was trained with (configs/predictor/tiny.yaml);
@@ -22,7 +22,7 @@ model:
         context_len: 8          # K: the predictor sees the last 8 calls
         img_size: 64            # frames stay 64x64
 data:
-  class_path: foresight_pl.extraction.RolloutEpisodesDataModule
+  class_path: foresight_pl.features.extraction.RolloutEpisodesDataModule
   init_args:
     shards: demo_output/rollouts  # rollout-shard directory (index.json + shards)
     splits_file: null             # optional splits.json to extract only some parts of one round
@@ -35,7 +35,7 @@ trainer:
   logger: false                 # nothing to log; features are the output
   enable_checkpointing: false   # predict writes no checkpoints
   callbacks:
-    - class_path: foresight_pl.extraction.FeatureShardWriterCallback
+    - class_path: foresight_pl.features.extraction.FeatureShardWriterCallback
       init_args:
         out_dir: demo_output/features  # feature directory (index.json + shards); re-runs skip finished episodes
         max_episodes_per_shard: 16     # episodes per shard; each finished shard survives an interruption

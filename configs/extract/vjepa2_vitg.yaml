@@ -5,7 +5,7 @@
 seed_everything: 0
 return_predictions: false       # records go to disk as they come
 model:
-  class_path: foresight_pl.extraction.FeatureExtractor
+  class_path: foresight_pl.features.extraction.FeatureExtractor
   init_args:
     predictor_checkpoint: null  # path of the trained ACPredictorModule checkpoint (required in practice)
     backbone:
@@ -22,7 +22,7 @@ model:
         context_len: 8          # K = 8 calls of context
         encode_batch_frames: 32 # frames encoded at once (bounds GPU memory)
 data:
-  class_path: foresight_pl.extraction.RolloutEpisodesDataModule
+  class_path: foresight_pl.features.extraction.RolloutEpisodesDataModule
   init_args:
     shards: data/libero_long/rollouts  # rollout shards from `foresight data convert`
     splits_file: null           # extract everything (the evaluation selects parts later)
@@ -37,7 +37,7 @@ trainer:
   logger: false
   enable_checkpointing: false
   callbacks:
-    - class_path: foresight_pl.extraction.FeatureShardWriterCallback
+    - class_path: foresight_pl.features.extraction.FeatureShardWriterCallback
       init_args:
         out_dir: data/libero_long/features  # feature directory
         max_episodes_per_shard: 64

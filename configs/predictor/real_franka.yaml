@@ -30,7 +30,7 @@ trainer:
         save_last: true            # ... and last.ckpt, which --ckpt_path resumes from
         filename: best             # best.ckpt
 model:
-  class_path: foresight_pl.predictor.ACPredictorModule
+  class_path: foresight_pl.predictor.module.ACPredictorModule
   init_args:
     backbone:
       class_path: foresight_pl.backbones.vjepa2.backbone.VJEPA2Backbone
@@ -58,7 +58,7 @@ model:
     eps: 1.0e-8                    # AdamW epsilon
     save_encoder: false            # checkpoints hold only the predictor (the encoder comes from `checkpoint`)
 data:
-  class_path: foresight_pl.rollout_datamodule.RolloutDataModule
+  class_path: foresight_pl.predictor.datamodule.RolloutDataModule
   init_args:
     shards: data/real_franka/rollouts   # rollout shards (index.json + *.tar); override with --data.shards
     clip_len: 8                    # K consecutive policy calls per training clip

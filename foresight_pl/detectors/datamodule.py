@@ -12,7 +12,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from foresight_pl.errors import ConfigError, DataError
-from foresight_pl.features_io import KINDS, iter_feature_episodes, read_feature_index
+from foresight_pl.features.shards import KINDS, iter_feature_episodes, read_feature_index
 
 PARTS: tuple[str, ...] = ("train", "val", "calib", "test")
 

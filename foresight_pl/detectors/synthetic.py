@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from foresight_pl.features_io import FeatureIndex, write_feature_shards
+from foresight_pl.features.shards import FeatureIndex, write_feature_shards
 
 
 def synthetic_feature_records(

@@ -64,7 +64,7 @@ def replay_main(args: argparse.Namespace) -> int:
         )
     import torch
 
-    from foresight_pl.monitor import FailureMonitor
+    from foresight_pl.monitor.failure_monitor import FailureMonitor
 
     if args.threads is not None:
         if args.threads < 1:

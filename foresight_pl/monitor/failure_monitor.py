@@ -418,7 +418,7 @@ class FailureMonitor:
 
 
 def _backbone_from_spec(spec: Backbone | Mapping[str, Any] | str | Path, where: str) -> Backbone:
-    from foresight_pl.predictor import build_backbone_from_config
+    from foresight_pl.predictor.module import build_backbone_from_config
 
     if isinstance(spec, Backbone):
         return spec
@@ -451,7 +451,7 @@ def load_backbone(
             raise ConfigError("FailureMonitor: give a predictor checkpoint, or a backbone to use as it is")
         return _backbone_from_spec(backbone, "backbone")
     from foresight_pl.backbones.vjepa2.checkpoint import read_checkpoint
-    from foresight_pl.predictor import ACPredictorModule
+    from foresight_pl.predictor.module import ACPredictorModule
 
     path = Path(predictor_ckpt)
     ckpt = read_checkpoint(path)

@@ -524,7 +524,7 @@ def cache_tokens(
     import webdataset as wds
 
     from foresight_pl.data.shards import decode_call, iter_raw_samples, read_index
-    from foresight_pl.rollout_datamodule import TOKENS_FILE
+    from foresight_pl.predictor.datamodule import TOKENS_FILE
 
     src, out = Path(shards), Path(out_dir)
     index = read_index(src)

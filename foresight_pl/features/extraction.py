@@ -26,8 +26,8 @@ from foresight_pl.backbones.base import Backbone
 from foresight_pl.backbones.vjepa2.checkpoint import load_into, load_predictor_checkpoint, read_checkpoint
 from foresight_pl.data.shards import iter_episodes, read_index
 from foresight_pl.errors import CheckpointError, ConfigError, DataError
-from foresight_pl.features import extract_episode_features
-from foresight_pl.features_io import (
+from foresight_pl.features.latents import extract_episode_features
+from foresight_pl.features.shards import (
     PART_SUFFIX,
     FeatureIndex,
     FeatureShardWriter,
@@ -193,7 +193,7 @@ class FeatureExtractor(pl.LightningModule):
 
 def backbone_from_predictor_checkpoint(path: str) -> Backbone:
     """The backbone of an ACPredictorModule checkpoint written by `foresight fit`, with its trained weights."""
-    from foresight_pl.predictor import ACPredictorModule
+    from foresight_pl.predictor.module import ACPredictorModule
 
     ckpt = read_checkpoint(path)
     if "state_dict" not in ckpt or "backbone" not in ckpt.get("hyper_parameters", {}):
@@ -321,7 +321,7 @@ class FeatureShardWriterCallback(BasePredictionWriter):
 
 def extract_main(argv: Sequence[str]) -> int:
     """`foresight extract --config X.yaml [overrides]`: LightningCLI predict with the feature writer."""
-    from foresight_pl.lightning_cli import run_lightning_cli
+    from foresight_pl.trainer.cli import run_lightning_cli
 
     args = list(argv)
     if not any(a in ("-h", "--help") for a in args) and not any(

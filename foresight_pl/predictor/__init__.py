@@ -1,0 +1,1 @@
+"""Stage 2: train the action-conditioned predictor (ACPredictorModule, RolloutDataModule, token cache)."""

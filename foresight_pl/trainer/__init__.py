@@ -1,0 +1,1 @@
+"""The Lightning verbs (fit / validate / test / predict) through one LightningCLI subclass."""
