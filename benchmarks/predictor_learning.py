@@ -29,7 +29,8 @@ def run_one(shards: Path, init: str, steps: int, seed: int) -> dict[str, float]:
     from lightning.pytorch import Trainer, seed_everything
 
     from foresight_pl.predictor.datamodule import RolloutDataModule
-    from foresight_pl.predictor.module import ACPredictorModule, build_backbone_from_config
+    from foresight_pl.predictor.module import ACPredictorModule
+    from foresight_pl.predictor.tokens import build_backbone_from_config
 
     config = yaml.safe_load(TINY.read_text())
     backbone_args = config["model"]["init_args"]["backbone"]["init_args"]

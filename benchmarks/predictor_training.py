@@ -30,7 +30,8 @@ from foresight_pl.data.shards import write_rollout_shards
 from foresight_pl.data.splits import make_splits
 from foresight_pl.data.synthetic import generate_episodes
 from foresight_pl.predictor.datamodule import RolloutDataModule
-from foresight_pl.predictor.module import ACPredictorModule, cache_tokens, frame_preprocessor
+from foresight_pl.predictor.module import ACPredictorModule, frame_preprocessor
+from foresight_pl.predictor.tokens import cache_tokens
 
 SECTION = "## AC predictor training"
 PRESETS = {

@@ -16,7 +16,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "extract": ("foresight_pl.features.extraction:extract_main", "extract world-model features (LightningCLI predict)"),
     "evaluate": ("foresight_pl.evaluation.cli:main", "3-fold protocol: train, calibrate, test, α sweep, report"),
     "demo": ("foresight_pl.demo:main", "run the whole pipeline on generated demo data"),
-    "cache-tokens": ("foresight_pl.predictor.module:cache_tokens_main", "precompute encoder tokens for AC training"),
+    "cache-tokens": ("foresight_pl.predictor.cli:cache_tokens_main", "precompute encoder tokens for AC training"),
     "monitor": ("foresight_pl.monitor.cli:main", "replay an episode through the online FailureMonitor"),
 }
 

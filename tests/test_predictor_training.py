@@ -21,14 +21,11 @@ from foresight_pl.data.shards import iter_episodes, read_index, write_rollout_sh
 from foresight_pl.data.splits import make_splits
 from foresight_pl.data.synthetic import generate_episodes
 from foresight_pl.errors import ConfigError, DataError
+from foresight_pl.predictor.callbacks import TrainingTrace
 from foresight_pl.predictor.datamodule import RolloutDataModule, clip_starts, split_round_robin
-from foresight_pl.predictor.module import (
-    ACPredictorModule,
-    TrainingTrace,
-    build_backbone_from_config,
-    copy_last_losses,
-    state_dict_digest,
-)
+from foresight_pl.predictor.losses import copy_last_losses
+from foresight_pl.predictor.module import ACPredictorModule
+from foresight_pl.predictor.tokens import build_backbone_from_config, state_dict_digest
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ROOT / "configs" / "predictor" / "tiny.yaml"
@@ -304,7 +301,7 @@ def test_truncated_shard_is_reported_by_name(shards, tmp_path):
 @pytest.mark.slow
 def test_ddp_two_cpu_ranks_uneven_shards(shards, tmp_path):
     trace = tmp_path / "trace"
-    trace_cls = "foresight_pl.predictor.module.TrainingTrace"
+    trace_cls = "foresight_pl.predictor.callbacks.TrainingTrace"
     callback = json.dumps({"class_path": trace_cls, "init_args": {"dirpath": str(trace)}})
     cmd = [sys.executable, "-m", "foresight_pl", "fit", "--config", str(TINY), "--data.shards", str(shards),
            "--trainer.accelerator=cpu", "--trainer.devices=2", "--trainer.strategy=ddp",

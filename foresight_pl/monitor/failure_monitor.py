@@ -418,7 +418,7 @@ class FailureMonitor:
 
 
 def _backbone_from_spec(spec: Backbone | Mapping[str, Any] | str | Path, where: str) -> Backbone:
-    from foresight_pl.predictor.module import build_backbone_from_config
+    from foresight_pl.predictor.tokens import build_backbone_from_config
 
     if isinstance(spec, Backbone):
         return spec

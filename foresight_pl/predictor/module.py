@@ -2,95 +2,28 @@
 
 The encoder is frozen (eval mode, no gradients, not in the optimiser); only the predictor learns, with
 the V-JEPA 2-AC objective (teacher-forcing L1 + n-step autoregressive rollout L1 against non-affine
-layer-normed encoder tokens, specs/vjepa2.md §5.3) and the paper's optimiser (AdamW, wd 0.04 except
-biases and norms, linear warm-up then cosine to 0). Also here: the copy-last-frame reference loss, a
-callback that records what each rank trained on, and the `foresight cache-tokens` command.
+layer-normed encoder tokens, V-JEPA 2 spec §5.3) and the paper's optimiser (AdamW, wd 0.04 except
+biases and norms, linear warm-up then cosine to 0). The maths lives in `schedule.py` and `losses.py`,
+the token cache in `tokens.py`, the TrainingTrace callback in `callbacks.py`.
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
 import math
 import warnings
-from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-from lightning.pytorch import Callback, LightningModule, Trainer
+from lightning.pytorch import LightningModule
 from torch import nn
 
 from foresight_pl.backbones.base import Backbone
 from foresight_pl.errors import CheckpointError, ConfigError
-
-# --------------------------------------------------------------------------------------------------
-# Pure maths: schedule, parameter groups, reference loss
-# --------------------------------------------------------------------------------------------------
-
-
-def warmup_cosine_factor(
-    step: int, *, warmup_steps: int, total_steps: int, start_factor: float, final_factor: float = 0.0
-) -> float:
-    """LR multiplier at optimiser step `step` (0-based): linear start_factor -> 1 over `warmup_steps`,
-    then half a cosine from 1 down to `final_factor` at `total_steps` (held there afterwards)."""
-    if warmup_steps > 0 and step < warmup_steps:
-        return start_factor + (1.0 - start_factor) * step / warmup_steps
-    decay_steps = max(1, total_steps - warmup_steps)
-    progress = min(1.0, (step - warmup_steps) / decay_steps)
-    return final_factor + (1.0 - final_factor) * 0.5 * (1.0 + math.cos(math.pi * progress))
-
-
-def weight_decay_groups(
-    named_parameters: Iterable[tuple[str, nn.Parameter]], weight_decay: float
-) -> list[dict[str, Any]]:
-    """Two AdamW groups: weight decay on weight matrices, none on biases and 1-D tensors (norms).
-
-    Frozen parameters (requires_grad False) are left out. Each group carries a "name" and the
-    parameter "names" so tests and logs can check the split.
-    """
-    decay, no_decay = [], []
-    for name, param in named_parameters:
-        if not param.requires_grad:
-            continue
-        (no_decay if param.ndim <= 1 or name.endswith(".bias") else decay).append((name, param))
-    return [
-        {"name": "decay", "params": [p for _, p in decay], "names": [n for n, _ in decay],
-         "weight_decay": weight_decay},
-        {"name": "no_decay", "params": [p for _, p in no_decay], "names": [n for n, _ in no_decay],
-         "weight_decay": 0.0},
-    ]
-
-
-def copy_last_losses(targets: torch.Tensor, rollout_steps: int) -> dict[str, torch.Tensor]:
-    """The same losses for the predictor that copies the last frame it saw (z_{t+1} = z_t).
-
-    targets (B, T, N, D) layer-normed tokens -> {"loss", "loss_tf", "loss_ar", "loss_ar_steps" (R,)}.
-    Teacher forcing copies frame t for t+1; the rollout from frame 0 copies frame 0 for frames 1..R.
-    """
-    err_tf = (targets[:, :-1] - targets[:, 1:]).abs()
-    err_ar = (targets[:, :1] - targets[:, 1 : 1 + rollout_steps]).abs()
-    loss_tf, loss_ar = err_tf.mean(), err_ar.mean()
-    return {"loss": loss_tf + loss_ar, "loss_tf": loss_tf, "loss_ar": loss_ar,
-            "loss_ar_steps": err_ar.mean(dim=(0, 2, 3))}
-
-
-def state_dict_digest(module: nn.Module) -> str:
-    """SHA-1 over the names, shapes, dtypes and bytes of a module's state dict (order-independent of devices)."""
-    digest = hashlib.sha1()
-    for name, tensor in sorted(module.state_dict().items()):
-        t = tensor.detach().cpu().contiguous()
-        digest.update(f"{name}:{tuple(t.shape)}:{t.dtype}".encode())
-        # bf16 has no numpy dtype: hash the raw bytes through a same-width integer view.
-        raw = t.view(torch.int16) if t.dtype in (torch.bfloat16, torch.float16) else t
-        digest.update(raw.numpy().tobytes())
-    return digest.hexdigest()
-
-
-# --------------------------------------------------------------------------------------------------
-# The LightningModule
-# --------------------------------------------------------------------------------------------------
+from foresight_pl.predictor.losses import copy_last_losses, encode_targets, predictor_losses
+from foresight_pl.predictor.schedule import ScheduleFactor, weight_decay_groups
+from foresight_pl.predictor.tokens import state_dict_digest
 
 VAL_METRICS = ("loss", "loss_tf", "loss_ar")
 ENCODER_PREFIX = "backbone.encoder."
@@ -337,7 +270,7 @@ class ACPredictorModule(LightningModule):
         optimizer = torch.optim.AdamW(groups, lr=self.lr, betas=self.betas, eps=self.eps)
         total, warmup = self._schedule_steps()
         self.schedule = {"total_steps": total, "warmup_steps": warmup}
-        lam = _ScheduleFactor(warmup, total, self.start_lr / self.lr if self.lr > 0 else 1.0,
+        lam = ScheduleFactor(warmup, total, self.start_lr / self.lr if self.lr > 0 else 1.0,
                               self.final_lr / self.lr if self.lr > 0 else 0.0)
         scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lam)
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step", "frequency": 1}}
@@ -359,56 +292,11 @@ class ACPredictorModule(LightningModule):
         return total, warmup
 
 
-class _ScheduleFactor:
-    """Picklable LambdaLR function (a lambda would break checkpoint pickling of the scheduler state)."""
-
-    def __init__(self, warmup: int, total: int, start_factor: float, final_factor: float) -> None:
-        self.warmup, self.total = warmup, total
-        self.start_factor, self.final_factor = start_factor, final_factor
-
-    def __call__(self, step: int) -> float:
-        return warmup_cosine_factor(step, warmup_steps=self.warmup, total_steps=self.total,
-                                    start_factor=self.start_factor, final_factor=self.final_factor)
-
-
-# --------------------------------------------------------------------------------------------------
-# Backbone adapters (the only place that knows how a backbone exposes encoder, predictor and loss)
-# --------------------------------------------------------------------------------------------------
-
-
 def _unused_predictor_modules(predictor: nn.Module) -> list[str]:
     """Conditioning encoders a predictor builds but does not run (the reference's extrinsics encoder)."""
     if getattr(predictor, "extrinsics_encoder", None) is not None and not getattr(predictor, "use_extrinsics", True):
         return ["extrinsics_encoder"]
     return []
-
-
-def encode_targets(backbone: Backbone, frames: torch.Tensor) -> torch.Tensor:
-    """Frozen-encoder targets: frames (B, K, 3, H, W) -> layer-normed tokens (B, K, N, D).
-
-    The Backbone contract is that ``encode`` already returns the training targets (for V-JEPA 2: the
-    non-affine layer norm of each frame's tokens, spec §5.2), so nothing is normalised twice here.
-    """
-    return backbone.encode(frames)
-
-
-def predictor_losses(
-    backbone: Backbone, targets: torch.Tensor, chunks: torch.Tensor, states: torch.Tensor | None, rollout_steps: int
-) -> dict[str, torch.Tensor]:
-    """V-JEPA 2-AC objective: targets (B, K, N, D), chunks (B, K, Hc, A), states (B, K, S) | None ->
-    {"loss", "loss_tf", "loss_ar", "loss_ar_steps" (R,), ...}.
-
-    Uses the backbone's own ``training_losses`` when it has one; any other Backbone gets the same
-    objective with ``predict`` as the step function.
-    """
-    if hasattr(backbone, "training_losses"):
-        return backbone.training_losses(targets, chunks, states, rollout_steps=rollout_steps)
-    from foresight_pl.backbones.vjepa2.losses import ac_training_losses
-
-    def step(tokens, chunk_prefix, state_prefix, _extrinsics):
-        return backbone.predict(tokens, chunk_prefix, state_prefix)
-
-    return ac_training_losses(step, targets, chunks[:, :-1], states, rollout_steps=rollout_steps)
 
 
 class FramePreprocessor:
@@ -436,175 +324,3 @@ def frame_preprocessor(backbone: Backbone) -> Any:
     if isinstance(backbone, VJEPA2Backbone):
         return FramePreprocessor(int(backbone.img_size), float(backbone.crop_ratio))
     return None
-
-
-# --------------------------------------------------------------------------------------------------
-# A callback that records what each rank trained on (DDP tests, debugging)
-# --------------------------------------------------------------------------------------------------
-
-
-class TrainingTrace(Callback):
-    """Write ``<dirpath>/rank<r>.json``: clip keys and batches per epoch, LR per step, final weight digest."""
-
-    def __init__(self, dirpath: str) -> None:
-        self.dirpath = Path(dirpath)
-        self.keys: dict[int, list[str]] = {}
-        self.batches: dict[int, int] = {}
-        self.lrs: list[tuple[int, float]] = []
-
-    def on_train_batch_start(self, trainer: Trainer, pl_module: LightningModule, batch: Any, batch_idx: int) -> None:
-        """Record the clip keys of the batch and the LR its step uses (keyed by epoch: resuming mid-epoch works)."""
-        epoch = int(trainer.current_epoch)
-        self.keys.setdefault(epoch, []).extend(batch["key"])
-        self.batches[epoch] = self.batches.get(epoch, 0) + 1
-        self.lrs.append((int(trainer.global_step), float(trainer.optimizers[0].param_groups[0]["lr"])))
-
-    def on_fit_end(self, trainer: Trainer, pl_module: LightningModule) -> None:
-        """Write this rank's record."""
-        self.dirpath.mkdir(parents=True, exist_ok=True)
-        epochs = sorted(self.batches)
-        record = {
-            "rank": trainer.global_rank,
-            "world_size": trainer.world_size,
-            "global_step": trainer.global_step,
-            "epochs": epochs,
-            "batches_per_epoch": [self.batches[e] for e in epochs],
-            "keys": [self.keys[e] for e in epochs],
-            "lrs": self.lrs,
-            "predictor_digest": state_dict_digest(pl_module.backbone.predictor),
-        }
-        (self.dirpath / f"rank{trainer.global_rank}.json").write_text(json.dumps(record))
-
-
-# --------------------------------------------------------------------------------------------------
-# `foresight cache-tokens`: precompute the frozen encoder's targets once
-# --------------------------------------------------------------------------------------------------
-
-
-TOKENS_FORMAT = "foresight-tokens"
-
-
-def build_backbone_from_config(config: dict[str, Any]) -> Backbone:
-    """Instantiate model.init_args.backbone of a predictor config (class_path/init_args), after its seed."""
-    from jsonargparse import ArgumentParser
-    from lightning.pytorch import seed_everything
-
-    try:
-        spec = config["model"]["init_args"]["backbone"]
-    except (KeyError, TypeError):
-        raise ConfigError("the config has no model.init_args.backbone (is it a configs/predictor/ file?)") from None
-    parser = ArgumentParser(exit_on_error=False)
-    parser.add_argument("--backbone", type=Backbone)
-    namespace = parser.parse_object({"backbone": spec})
-    seed = config.get("seed_everything")
-    if seed is not None and not isinstance(seed, bool):  # (0 == False, so test the type, not the value)
-        # The same seed as `foresight fit` right before instantiation (parsing itself draws random numbers),
-        # so a randomly initialised (tiny) encoder is the same one; the cache's digest check confirms it.
-        seed_everything(int(seed), verbose=False)
-    return parser.instantiate_classes(namespace).backbone
-
-
-def cache_tokens(
-    backbone: Backbone,
-    shards: str | Path,
-    out_dir: str | Path,
-    *,
-    batch_frames: int = 64,
-    device: str = "cpu",
-    overwrite: bool = False,
-    backbone_spec: Any = None,
-) -> Path:
-    """Encode every frame of a rollout shard directory once and write a token cache with the same layout.
-
-    Each call sample keeps its key and gets ``tokens.npy`` (float16 (N, D), the layer-normed encoder
-    tokens = the training targets), ``chunk.npy``, ``state.npy`` (if any) and ``meta.json``. The cache has
-    the source's index.json (same shards and episodes), its splits.json, and ``tokens.json`` recording the
-    encoder's digest so a model with another encoder refuses to train on it.
-    """
-    import webdataset as wds
-
-    from foresight_pl.data.shards import decode_call, iter_raw_samples, read_index
-    from foresight_pl.predictor.datamodule import TOKENS_FILE
-
-    src, out = Path(shards), Path(out_dir)
-    index = read_index(src)
-    if out.resolve() == src.resolve():
-        raise ConfigError(f"the token cache must go to another directory than the rollout shards ({src})")
-    if out.exists() and any(out.iterdir()) and not overwrite:
-        raise ConfigError(f"{out} is not empty; choose an empty directory or pass --overwrite")
-    out.mkdir(parents=True, exist_ok=True)
-    backbone = backbone.to(device).eval()
-
-    def flush(pending: list[dict[str, Any]], writer: Any) -> None:
-        frames = torch.from_numpy(np.stack([c["frame"] for c in pending]))[:, None]  # (n, 1, H, W, 3)
-        with torch.no_grad():
-            tokens = backbone.encode(backbone.preprocess(frames.to(device)))[:, 0]  # (n, N, D)
-        for call, tok in zip(pending, tokens.float().cpu().numpy().astype(np.float16)):
-            sample = {"__key__": call["key"], "tokens.npy": tok, "chunk.npy": call["chunk"],
-                      "meta.json": {"episode_id": call["episode_id"], "t": call["t"],
-                                    "num_calls": call["num_calls"], "label": call["label"]}}
-            if call["state"] is not None:
-                sample["state.npy"] = call["state"]
-            writer.write(sample)
-        pending.clear()
-
-    for shard in index.shards:
-        path = out / shard.name
-        with wds.TarWriter(str(path)) as writer:
-            pending: list[dict[str, Any]] = []
-            for raw in iter_raw_samples(src / shard.name):
-                pending.append(decode_call(raw, index))
-                if len(pending) >= batch_frames:
-                    flush(pending, writer)
-            if pending:
-                flush(pending, writer)
-        shard.num_bytes = path.stat().st_size
-    index.to_path(out)
-    if (src / "splits.json").is_file():
-        (out / "splits.json").write_bytes((src / "splits.json").read_bytes())
-    first = backbone.encode(backbone.preprocess(torch.zeros(1, 1, *index.image_size, 3, dtype=torch.uint8)
-                                                .to(device)))
-    info = {
-        "format": TOKENS_FORMAT,
-        "version": 1,
-        "source": str(src.resolve()),
-        "backbone": backbone_spec if backbone_spec is not None else type(backbone).__qualname__,
-        "encoder_digest": state_dict_digest(backbone.encoder),
-        "tokens_per_frame": int(first.shape[2]),
-        "feature_dim": int(first.shape[3]),
-        "dtype": "float16",
-    }
-    (out / TOKENS_FILE).write_text(json.dumps(info, indent=1) + "\n")
-    return out
-
-
-def cache_tokens_main(argv: Sequence[str] = ()) -> int:
-    """`foresight cache-tokens`: precompute the frozen encoder's tokens of a rollout shard directory."""
-    import argparse
-
-    import yaml
-
-    parser = argparse.ArgumentParser(
-        prog="foresight cache-tokens",
-        description="Encode every frame of rollout shards once with the frozen encoder of a predictor config, so "
-        "`foresight fit` trains on the cached tokens (--data.shards OUT) without running the encoder.",
-    )
-    parser.add_argument("--config", required=True, help="predictor config (configs/predictor/*.yaml)")
-    parser.add_argument("--shards", help="rollout shard directory (default: data.init_args.shards of the config)")
-    parser.add_argument("--out", required=True, help="output directory of the token cache")
-    parser.add_argument("--batch-frames", type=int, default=64, help="frames encoded at once (default 64)")
-    parser.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda (default cpu)")
-    parser.add_argument("--overwrite", action="store_true", help="write into a non-empty --out")
-    args = parser.parse_args(list(argv))
-    try:
-        config = yaml.safe_load(Path(args.config).read_text())
-    except (OSError, yaml.YAMLError) as err:
-        raise ConfigError(f"cannot read config {args.config}: {err}") from err
-    shards = args.shards or (config.get("data") or {}).get("init_args", {}).get("shards")
-    if not shards:
-        raise ConfigError("no rollout shards given: pass --shards or set data.init_args.shards in the config")
-    backbone = build_backbone_from_config(config)
-    out = cache_tokens(backbone, shards, args.out, batch_frames=args.batch_frames, device=args.device,
-                       overwrite=args.overwrite, backbone_spec=config["model"]["init_args"]["backbone"])
-    print(f"wrote token cache {out} (train with --data.shards {out})")
-    return 0

@@ -1,0 +1,48 @@
+"""The predictor's objective: encoder targets, teacher-forcing + rollout L1, the copy-last-frame reference."""
+
+from __future__ import annotations
+
+import torch
+
+from foresight_pl.backbones.base import Backbone
+
+
+def encode_targets(backbone: Backbone, frames: torch.Tensor) -> torch.Tensor:
+    """Frozen-encoder targets: frames (B, K, 3, H, W) -> layer-normed tokens (B, K, N, D).
+
+    The Backbone contract is that ``encode`` already returns the training targets (for V-JEPA 2: the
+    non-affine layer norm of each frame's tokens, spec §5.2), so nothing is normalised twice here.
+    """
+    return backbone.encode(frames)
+
+
+def predictor_losses(
+    backbone: Backbone, targets: torch.Tensor, chunks: torch.Tensor, states: torch.Tensor | None, rollout_steps: int
+) -> dict[str, torch.Tensor]:
+    """V-JEPA 2-AC objective: targets (B, K, N, D), chunks (B, K, Hc, A), states (B, K, S) | None ->
+    {"loss", "loss_tf", "loss_ar", "loss_ar_steps" (R,), ...}.
+
+    Uses the backbone's own ``training_losses`` when it has one; any other Backbone gets the same
+    objective with ``predict`` as the step function.
+    """
+    if hasattr(backbone, "training_losses"):
+        return backbone.training_losses(targets, chunks, states, rollout_steps=rollout_steps)
+    from foresight_pl.backbones.vjepa2.losses import ac_training_losses
+
+    def step(tokens, chunk_prefix, state_prefix, _extrinsics):
+        return backbone.predict(tokens, chunk_prefix, state_prefix)
+
+    return ac_training_losses(step, targets, chunks[:, :-1], states, rollout_steps=rollout_steps)
+
+
+def copy_last_losses(targets: torch.Tensor, rollout_steps: int) -> dict[str, torch.Tensor]:
+    """The same losses for the predictor that copies the last frame it saw (z_{t+1} = z_t).
+
+    targets (B, T, N, D) layer-normed tokens -> {"loss", "loss_tf", "loss_ar", "loss_ar_steps" (R,)}.
+    Teacher forcing copies frame t for t+1; the rollout from frame 0 copies frame 0 for frames 1..R.
+    """
+    err_tf = (targets[:, :-1] - targets[:, 1:]).abs()
+    err_ar = (targets[:, :1] - targets[:, 1 : 1 + rollout_steps]).abs()
+    loss_tf, loss_ar = err_tf.mean(), err_ar.mean()
+    return {"loss": loss_tf + loss_ar, "loss_tf": loss_tf, "loss_ar": loss_ar,
+            "loss_ar_steps": err_ar.mean(dim=(0, 2, 3))}

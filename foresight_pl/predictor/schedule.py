@@ -1,0 +1,54 @@
+"""Optimiser maths of the predictor: linear warm-up then cosine LR factor, AdamW weight-decay groups."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from typing import Any
+
+from torch import nn
+
+
+def warmup_cosine_factor(
+    step: int, *, warmup_steps: int, total_steps: int, start_factor: float, final_factor: float = 0.0
+) -> float:
+    """LR multiplier at optimiser step `step` (0-based): linear start_factor -> 1 over `warmup_steps`,
+    then half a cosine from 1 down to `final_factor` at `total_steps` (held there afterwards)."""
+    if warmup_steps > 0 and step < warmup_steps:
+        return start_factor + (1.0 - start_factor) * step / warmup_steps
+    decay_steps = max(1, total_steps - warmup_steps)
+    progress = min(1.0, (step - warmup_steps) / decay_steps)
+    return final_factor + (1.0 - final_factor) * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+
+def weight_decay_groups(
+    named_parameters: Iterable[tuple[str, nn.Parameter]], weight_decay: float
+) -> list[dict[str, Any]]:
+    """Two AdamW groups: weight decay on weight matrices, none on biases and 1-D tensors (norms).
+
+    Frozen parameters (requires_grad False) are left out. Each group carries a "name" and the
+    parameter "names" so tests and logs can check the split.
+    """
+    decay, no_decay = [], []
+    for name, param in named_parameters:
+        if not param.requires_grad:
+            continue
+        (no_decay if param.ndim <= 1 or name.endswith(".bias") else decay).append((name, param))
+    return [
+        {"name": "decay", "params": [p for _, p in decay], "names": [n for n, _ in decay],
+         "weight_decay": weight_decay},
+        {"name": "no_decay", "params": [p for _, p in no_decay], "names": [n for n, _ in no_decay],
+         "weight_decay": 0.0},
+    ]
+
+
+class ScheduleFactor:
+    """Picklable LambdaLR function (a lambda would break checkpoint pickling of the scheduler state)."""
+
+    def __init__(self, warmup: int, total: int, start_factor: float, final_factor: float) -> None:
+        self.warmup, self.total = warmup, total
+        self.start_factor, self.final_factor = start_factor, final_factor
+
+    def __call__(self, step: int) -> float:
+        return warmup_cosine_factor(step, warmup_steps=self.warmup, total_steps=self.total,
+                                    start_factor=self.start_factor, final_factor=self.final_factor)

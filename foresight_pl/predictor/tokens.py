@@ -1,0 +1,128 @@
+"""The token cache: precompute the frozen encoder's targets of a rollout shard directory once.
+
+Also the encoder digest (`state_dict_digest`) that ties a cache, a predictor-only checkpoint and a
+configured encoder together, and building a predictor config's backbone without a Trainer.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from foresight_pl.backbones.base import Backbone
+from foresight_pl.errors import ConfigError
+
+
+def state_dict_digest(module: nn.Module) -> str:
+    """SHA-1 over the names, shapes, dtypes and bytes of a module's state dict (order-independent of devices)."""
+    digest = hashlib.sha1()
+    for name, tensor in sorted(module.state_dict().items()):
+        t = tensor.detach().cpu().contiguous()
+        digest.update(f"{name}:{tuple(t.shape)}:{t.dtype}".encode())
+        # bf16 has no numpy dtype: hash the raw bytes through a same-width integer view.
+        raw = t.view(torch.int16) if t.dtype in (torch.bfloat16, torch.float16) else t
+        digest.update(raw.numpy().tobytes())
+    return digest.hexdigest()
+
+
+TOKENS_FORMAT = "foresight-tokens"
+
+
+def build_backbone_from_config(config: dict[str, Any]) -> Backbone:
+    """Instantiate model.init_args.backbone of a predictor config (class_path/init_args), after its seed."""
+    from jsonargparse import ArgumentParser
+    from lightning.pytorch import seed_everything
+
+    try:
+        spec = config["model"]["init_args"]["backbone"]
+    except (KeyError, TypeError):
+        raise ConfigError("the config has no model.init_args.backbone (is it a configs/predictor/ file?)") from None
+    parser = ArgumentParser(exit_on_error=False)
+    parser.add_argument("--backbone", type=Backbone)
+    namespace = parser.parse_object({"backbone": spec})
+    seed = config.get("seed_everything")
+    if seed is not None and not isinstance(seed, bool):  # (0 == False, so test the type, not the value)
+        # The same seed as `foresight fit` right before instantiation (parsing itself draws random numbers),
+        # so a randomly initialised (tiny) encoder is the same one; the cache's digest check confirms it.
+        seed_everything(int(seed), verbose=False)
+    return parser.instantiate_classes(namespace).backbone
+
+
+def cache_tokens(
+    backbone: Backbone,
+    shards: str | Path,
+    out_dir: str | Path,
+    *,
+    batch_frames: int = 64,
+    device: str = "cpu",
+    overwrite: bool = False,
+    backbone_spec: Any = None,
+) -> Path:
+    """Encode every frame of a rollout shard directory once and write a token cache with the same layout.
+
+    Each call sample keeps its key and gets ``tokens.npy`` (float16 (N, D), the layer-normed encoder
+    tokens = the training targets), ``chunk.npy``, ``state.npy`` (if any) and ``meta.json``. The cache has
+    the source's index.json (same shards and episodes), its splits.json, and ``tokens.json`` recording the
+    encoder's digest so a model with another encoder refuses to train on it.
+    """
+    import webdataset as wds
+
+    from foresight_pl.data.shards import decode_call, iter_raw_samples, read_index
+    from foresight_pl.predictor.datamodule import TOKENS_FILE
+
+    src, out = Path(shards), Path(out_dir)
+    index = read_index(src)
+    if out.resolve() == src.resolve():
+        raise ConfigError(f"the token cache must go to another directory than the rollout shards ({src})")
+    if out.exists() and any(out.iterdir()) and not overwrite:
+        raise ConfigError(f"{out} is not empty; choose an empty directory or pass --overwrite")
+    out.mkdir(parents=True, exist_ok=True)
+    backbone = backbone.to(device).eval()
+
+    def flush(pending: list[dict[str, Any]], writer: Any) -> None:
+        frames = torch.from_numpy(np.stack([c["frame"] for c in pending]))[:, None]  # (n, 1, H, W, 3)
+        with torch.no_grad():
+            tokens = backbone.encode(backbone.preprocess(frames.to(device)))[:, 0]  # (n, N, D)
+        for call, tok in zip(pending, tokens.float().cpu().numpy().astype(np.float16)):
+            sample = {"__key__": call["key"], "tokens.npy": tok, "chunk.npy": call["chunk"],
+                      "meta.json": {"episode_id": call["episode_id"], "t": call["t"],
+                                    "num_calls": call["num_calls"], "label": call["label"]}}
+            if call["state"] is not None:
+                sample["state.npy"] = call["state"]
+            writer.write(sample)
+        pending.clear()
+
+    for shard in index.shards:
+        path = out / shard.name
+        with wds.TarWriter(str(path)) as writer:
+            pending: list[dict[str, Any]] = []
+            for raw in iter_raw_samples(src / shard.name):
+                pending.append(decode_call(raw, index))
+                if len(pending) >= batch_frames:
+                    flush(pending, writer)
+            if pending:
+                flush(pending, writer)
+        shard.num_bytes = path.stat().st_size
+    index.to_path(out)
+    if (src / "splits.json").is_file():
+        (out / "splits.json").write_bytes((src / "splits.json").read_bytes())
+    first = backbone.encode(backbone.preprocess(torch.zeros(1, 1, *index.image_size, 3, dtype=torch.uint8)
+                                                .to(device)))
+    info = {
+        "format": TOKENS_FORMAT,
+        "version": 1,
+        "source": str(src.resolve()),
+        "backbone": backbone_spec if backbone_spec is not None else type(backbone).__qualname__,
+        "encoder_digest": state_dict_digest(backbone.encoder),
+        "tokens_per_frame": int(first.shape[2]),
+        "feature_dim": int(first.shape[3]),
+        "dtype": "float16",
+    }
+    (out / TOKENS_FILE).write_text(json.dumps(info, indent=1) + "\n")
+    return out
