@@ -1,4 +1,4 @@
-"""The `foresight` console script: own sub-commands plus the Lightning verbs through LightningCLI."""
+"""The `foresight` console script: one table from every verb to its stage's entry function."""
 
 from __future__ import annotations
 
@@ -8,24 +8,21 @@ from collections.abc import Callable, Sequence
 
 from foresight_pl.errors import ForesightError
 
-# Sub-commands that need no model are dispatched here, before LightningCLI (Lightning#20374):
-# name -> ("module:function", one-line help). Each function takes the remaining argv.
-COMMANDS: dict[str, tuple[str, str]] = {
+# The one verb table, in pipeline order (litgpt's style): verb -> (its stage's entry function, one line of
+# help). Every entry function takes the verb's remaining argv; modules are imported only when their verb runs,
+# so `foresight --help` and the light verbs never pay for torch / Lightning.
+VERBS: dict[str, tuple[str, str]] = {
     "data": ("foresight_pl.data.cli:main", "make, convert, validate, inspect and split rollout shards"),
-    "plugins": ("foresight_pl.cli:plugins_main", "list registered backbones and detector heads"),
-    "extract": ("foresight_pl.features.extraction:extract_main", "extract world-model features (LightningCLI predict)"),
-    "evaluate": ("foresight_pl.evaluation.cli:main", "3-fold protocol: train, calibrate, test, α sweep, report"),
-    "demo": ("foresight_pl.demo:main", "run the whole pipeline on generated demo data"),
+    "fit": ("foresight_pl.trainer.cli:fit_main", "train the AC predictor or a failure detector from a config"),
     "cache-tokens": ("foresight_pl.predictor.cli:cache_tokens_main", "precompute encoder tokens for AC training"),
+    "extract": ("foresight_pl.features.cli:extract_main", "extract world-model features z_h / z_p to feature shards"),
+    "evaluate": ("foresight_pl.evaluation.cli:main", "3-fold protocol: train, calibrate, test, α sweep, report"),
     "monitor": ("foresight_pl.monitor.cli:main", "replay an episode through the online FailureMonitor"),
-}
-
-# Verbs that go to LightningCLI (each is a Trainer method).
-LIGHTNING_VERBS = {
-    "fit": "train a model (AC predictor or failure detector) from a config",
-    "validate": "run the validation loop of a trained model",
-    "test": "run the test loop of a trained model",
-    "predict": "run the predict loop of a trained model",
+    "validate": ("foresight_pl.trainer.cli:validate_main", "run the validation loop of a trained model"),
+    "test": ("foresight_pl.trainer.cli:test_main", "run the test loop of a trained model"),
+    "predict": ("foresight_pl.trainer.cli:predict_main", "run the predict loop of a trained model"),
+    "plugins": ("foresight_pl.cli:plugins_main", "list registered backbones and detector heads"),
+    "demo": ("foresight_pl.demo:main", "run the whole pipeline on generated demo data"),
 }
 
 
@@ -35,23 +32,19 @@ def _resolve(target: str) -> Callable[[Sequence[str]], int | None]:
 
 
 def _usage() -> str:
-    lines = ["usage: foresight <command> [options]", "", "commands:"]
-    for name, (_, text) in COMMANDS.items():
-        lines.append(f"  {name:<10} {text}")
-    for name, text in LIGHTNING_VERBS.items():
-        lines.append(f"  {name:<10} {text} (LightningCLI: foresight {name} --help)")
-    lines.append("")
-    lines.append("Run `foresight <command> --help` for the options of one command.")
+    lines = ["usage: foresight <verb> [options]", "", "verbs:"]
+    lines += [f"  {name:<13} {text}" for name, (_, text) in VERBS.items()]
+    lines += ["", "Run `foresight <verb> --help` for the options of one verb."]
     return "\n".join(lines)
 
 
 def plugins_main(argv: Sequence[str] = ()) -> int:
     """Print group -> name -> distribution==version -> object path for every plugin."""
-    import argparse
+    from jsonargparse import ArgumentParser
 
     from foresight_pl.registry import plugin_table
 
-    argparse.ArgumentParser(prog="foresight plugins", description=plugins_main.__doc__).parse_args(list(argv))
+    ArgumentParser(prog="foresight plugins", description=plugins_main.__doc__).parse_args(list(argv))
     rows = plugin_table()
     group = None
     for row in rows:
@@ -64,13 +57,6 @@ def plugins_main(argv: Sequence[str] = ()) -> int:
     return 0
 
 
-def lightning_main(argv: Sequence[str]) -> None:
-    """Run LightningCLI on `argv` (the verb first)."""
-    from foresight_pl.trainer.cli import run_lightning_cli
-
-    run_lightning_cli(list(argv))
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the console script; ForesightErrors print their message and exit with code 2."""
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -78,15 +64,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not argv or argv[0] in {"-h", "--help", "help"}:
             print(_usage())
             return 0
-        command, rest = argv[0], argv[1:]
-        if command in COMMANDS:
-            code = _resolve(COMMANDS[command][0])(rest)
-            return int(code or 0)
-        if command in LIGHTNING_VERBS:
-            lightning_main(argv)
-            return 0
-        print(f"foresight: unknown command {command!r}\n\n{_usage()}", file=sys.stderr)
-        return 2
+        verb, rest = argv[0], argv[1:]
+        if verb not in VERBS:
+            print(f"foresight: unknown command {verb!r}\n\n{_usage()}", file=sys.stderr)
+            return 2
+        return int(_resolve(VERBS[verb][0])(rest) or 0)
     except ForesightError as err:
         print(f"foresight: error: {err}", file=sys.stderr)
         return 2

@@ -14,7 +14,6 @@ Stages (each reads what the previous one wrote under --out, so any of them can b
 
 from __future__ import annotations
 
-import argparse
 import shutil
 import time
 from collections.abc import Sequence
@@ -137,7 +136,7 @@ def fit_predictor(out: Path, cfg: Path, pretrain_episodes: int, seed: int, size:
 
 def extract_features(out: Path, cfg: Path, checkpoint: Path) -> Path:
     """Stage 6: z_h, z_p of every evaluation episode with the fitted predictor: -> the feature directory."""
-    from foresight_pl.features.extraction import extract_main
+    from foresight_pl.features.cli import extract_main
 
     features = out / "features"
     if features.exists():
@@ -229,9 +228,15 @@ def run_full_demo(
 
 def main(argv: Sequence[str] = ()) -> int:
     """Entry point of `foresight demo`."""
-    parser = argparse.ArgumentParser(
-        prog="foresight demo", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    from jsonargparse import ArgumentParser, DefaultHelpFormatter
+
+    class KeepLayout(DefaultHelpFormatter):
+        """Print the module docstring as written: it is a numbered list of the stages."""
+
+        def _fill_text(self, text: str, width: int, indent: str) -> str:
+            return "".join(indent + line for line in text.splitlines(keepends=True))
+
+    parser = ArgumentParser(prog="foresight demo", description=__doc__, formatter_class=KeepLayout)
     parser.add_argument("--out", default="foresight-demo", help="output folder (default ./foresight-demo)")
     parser.add_argument("--episodes", type=int, default=150, help="number of synthetic evaluation episodes")
     parser.add_argument("--seed", type=int, default=0, help="seed of the data and the splits")

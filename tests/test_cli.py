@@ -38,3 +38,39 @@ def test_fit_help_works_through_console_script():
     result = _run("fit", "--help")
     assert result.returncode == 0, result.stderr
     assert "--trainer.max_epochs" in result.stdout and "--model" in result.stdout
+
+
+# One option each verb's --help must show: proof that the verb's own parser answered, not a generic one.
+HELP_SHOWS = {
+    "data": "synth",
+    "fit": "--trainer.max_epochs",
+    "cache-tokens": "--batch-frames",
+    "extract": "--trainer.callbacks",
+    "evaluate": "--methods",
+    "monitor": "replay",
+    "validate": "--ckpt_path",
+    "test": "--ckpt_path",
+    "predict": "--return_predictions",
+    "plugins": "--help",
+    "demo": "--pretrain-episodes",
+}
+
+
+def test_every_verb_is_in_the_table_and_the_top_help():
+    from foresight_pl.cli import VERBS, _usage
+
+    assert set(VERBS) == set(HELP_SHOWS)
+    usage = _usage()
+    for verb, (_, text) in VERBS.items():
+        assert f"  {verb:<13} {text}" in usage
+
+
+def test_every_verb_help_works(capsys):
+    for verb, shown in HELP_SHOWS.items():
+        try:
+            code = main([verb, "--help"])
+        except SystemExit as exit_:  # argparse-style parsers exit after printing help
+            code = exit_.code
+        out = capsys.readouterr().out
+        assert code in (0, None), verb
+        assert "usage:" in out and shown in out, (verb, out[:300])

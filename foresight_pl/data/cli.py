@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from collections.abc import Callable, Sequence
+
+from jsonargparse import ArgumentParser, Namespace
 
 from foresight_pl.errors import DataError
 
@@ -13,7 +14,7 @@ from foresight_pl.errors import DataError
 CONVERTERS: dict[str, str] = {"npz": "one .npz file per episode (see docs/data.md)"}
 
 
-def _add_writer_options(p: argparse.ArgumentParser) -> None:
+def _add_writer_options(p: ArgumentParser) -> None:
     from foresight_pl.data.shards import DEFAULT_MAX_BYTES_PER_SHARD, DEFAULT_MAX_CALLS_PER_SHARD
 
     p.add_argument("--image-format", choices=("png", "jpg"), default="png", help="frame codec (png is lossless)")
@@ -27,7 +28,7 @@ def _add_writer_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace the shards and index of an existing OUT")
 
 
-def _writer_kwargs(args: argparse.Namespace) -> dict:
+def _writer_kwargs(args: Namespace) -> dict:
     return {
         "image_format": args.image_format,
         "jpg_quality": args.jpg_quality,
@@ -37,7 +38,7 @@ def _writer_kwargs(args: argparse.Namespace) -> dict:
     }
 
 
-def _synth(args: argparse.Namespace) -> int:
+def _synth(args: Namespace) -> int:
     from foresight_pl.data.synthetic import write_synthetic
 
     if args.episodes < 1:
@@ -52,14 +53,14 @@ def _synth(args: argparse.Namespace) -> int:
     return 0
 
 
-def _convert(args: argparse.Namespace) -> int:
+def _convert(args: Namespace) -> int:
     if args.format == "npz":
         from foresight_pl.data.convert_npz import convert_npz
 
         index = convert_npz(
             args.src, args.out, dataset=args.dataset, ignore_keys=args.ignore_key, **_writer_kwargs(args)
         )
-    else:  # argparse choices make this unreachable; kept so a new CONVERTERS entry fails loudly
+    else:  # the sub-commands make this unreachable; kept so a new CONVERTERS entry fails loudly
         raise DataError(f"convert: no converter for {args.format!r} (known: {', '.join(CONVERTERS)})")
     print(
         f"converted {len(index.episodes)} episodes, {index.num_calls} calls "
@@ -68,7 +69,7 @@ def _convert(args: argparse.Namespace) -> int:
     return 0
 
 
-def _validate(args: argparse.Namespace) -> int:
+def _validate(args: Namespace) -> int:
     from foresight_pl.data.validate import validate_dataset
 
     report = validate_dataset(args.dir)
@@ -83,7 +84,7 @@ def _validate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _inspect(args: argparse.Namespace) -> int:
+def _inspect(args: Namespace) -> int:
     from foresight_pl.data.inspection import format_inspection, inspect_dataset, inspection_json
 
     info = inspect_dataset(args.dir)
@@ -91,7 +92,7 @@ def _inspect(args: argparse.Namespace) -> int:
     return 0
 
 
-def _split(args: argparse.Namespace) -> int:
+def _split(args: Namespace) -> int:
     from foresight_pl.data.shards import read_index
     from foresight_pl.data.splits import PARTS, make_splits
 
@@ -105,52 +106,65 @@ def _split(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The argparse tree of `foresight data`."""
-    parser = argparse.ArgumentParser(prog="foresight data", description=__doc__)
-    sub = parser.add_subparsers(dest="command", metavar="{synth,convert,validate,inspect,split}", required=True)
+def _parser(description: str) -> ArgumentParser:
+    return ArgumentParser(description=description)
 
-    p = sub.add_parser("synth", help="generate synthetic long-horizon tabletop rollouts")
+
+def build_parser() -> ArgumentParser:
+    """The jsonargparse tree of `foresight data` (one sub-command per action)."""
+    parser = ArgumentParser(prog="foresight data", description=__doc__)
+    sub = parser.add_subcommands(dest="command", required=True)
+
+    p = _parser("Generate synthetic long-horizon tabletop rollouts.")
     p.add_argument("--out", required=True, help="output shard directory")
     p.add_argument("--episodes", type=int, default=150, help="number of episodes")
     p.add_argument("--seed", type=int, default=0, help="data set seed (same seed, same data)")
     p.add_argument("--size", type=int, default=64, help="image side in pixels")
     _add_writer_options(p)
-    p.set_defaults(func=_synth)
+    sub.add_subcommand("synth", p, help="generate synthetic long-horizon tabletop rollouts")
 
-    p = sub.add_parser("convert", help="import rollouts from another format")
-    conv = p.add_subparsers(dest="format", metavar="{" + ",".join(CONVERTERS) + "}", required=True)
+    p = _parser("Import rollouts from another format.")
+    sub.add_subcommand("convert", p, help="import rollouts from another format")
+    conv = p.add_subcommands(dest="format", required=True)
     for fmt, text in CONVERTERS.items():
-        c = conv.add_parser(fmt, help=text)
+        c = _parser(text)
         c.add_argument("src", help="source directory")
         c.add_argument("out", help="output shard directory")
         c.add_argument("--dataset", default=None, help="data set name in index.json (default: SRC's folder name)")
         c.add_argument("--ignore-key", action="append", default=[], help="drop this npz key on purpose (repeatable)")
         _add_writer_options(c)
-        c.set_defaults(func=_convert)
+        conv.add_subcommand(fmt, c, help=text)
 
-    p = sub.add_parser("validate", help="check every shard against index.json; exit 2 on any problem")
+    p = _parser("Check every shard against index.json; exit 2 on any problem.")
     p.add_argument("dir", help="shard directory")
     p.add_argument("--max-problems", type=int, default=0, help="print at most this many problems (0 = all)")
-    p.set_defaults(func=_validate)
+    sub.add_subcommand("validate", p, help="check every shard against index.json; exit 2 on any problem")
 
-    p = sub.add_parser("inspect", help="print what a shard directory holds")
+    p = _parser("Print what a shard directory holds.")
     p.add_argument("dir", help="shard directory")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
-    p.set_defaults(func=_inspect)
+    sub.add_subcommand("inspect", p, help="print what a shard directory holds")
 
-    p = sub.add_parser("split", help="write deterministic train/val/calib/test splits (splits.json)")
+    p = _parser("Write deterministic train/val/calib/test splits (splits.json).")
     p.add_argument("dir", help="shard directory")
     p.add_argument("--seed", type=int, default=0, help="split seed")
     p.add_argument("--by", choices=("label_task", "policy"), default="label_task", help="fold assignment")
     p.add_argument("--folds", type=int, default=3, help="number of folds (label_task only)")
     p.add_argument("--out", default=None, help="output file (default DIR/splits.json)")
-    p.set_defaults(func=_split)
+    sub.add_subcommand("split", p, help="write deterministic train/val/calib/test splits (splits.json)")
     return parser
+
+
+ACTIONS: dict[str, Callable[[Namespace], int]] = {
+    "synth": _synth, "convert": _convert, "validate": _validate, "inspect": _inspect, "split": _split,
+}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run `foresight data` with `argv`; bad data raises DataError (the top-level CLI prints it, exit 2)."""
     args = build_parser().parse_args(list(sys.argv[1:] if argv is None else argv))
-    func: Callable[[argparse.Namespace], int] = args.func
-    return func(args)
+    action = args[args.command]
+    if args.command == "convert":
+        action = action[action.format]
+        action.format = args.convert.format
+    return ACTIONS[args.command](action)

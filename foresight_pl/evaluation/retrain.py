@@ -103,7 +103,7 @@ def extract_config_for_round(
 
 def retrain_and_extract(cfg, fold: int, splits_file: Path, say: Callable[[str], None]) -> Path:
     """Fit round r's AC predictor and extract every episode with it: -> the round's feature directory."""
-    from foresight_pl.features.extraction import extract_main
+    from foresight_pl.features.cli import extract_main
     from foresight_pl.trainer.cli import run_lightning_cli
 
     base = Path(cfg.output_dir) / "predictor" / f"fold{fold}"

@@ -2,26 +2,23 @@
 
 from __future__ import annotations
 
-import argparse
 import math
 import time
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+from jsonargparse import ArgumentParser, Namespace
 
 from foresight_pl.errors import ConfigError, DataError
 
 DTYPES = ("float32", "float64", "bfloat16", "float16")
 
 
-def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="foresight monitor", description="Run the online FailureMonitor.")
-    sub = parser.add_subparsers(dest="action", metavar="ACTION")
-    sub.required = True
-    rp = sub.add_parser(
-        "replay",
-        help="replay an episode of rollout shards through the monitor",
+def _parser() -> ArgumentParser:
+    parser = ArgumentParser(prog="foresight monitor", description="Run the online FailureMonitor.")
+    sub = parser.add_subcommands(dest="action", required=True)
+    rp = ArgumentParser(
         description="Replay one episode of a rollout-shard directory through the FailureMonitor, one policy call "
         "at a time, exactly as it would run beside the policy: prints t, the failure score s_t, the band "
         "threshold delta_t and the latched alarm per call (or only a summary), and can draw the score figure.",
@@ -40,6 +37,7 @@ def _parser() -> argparse.ArgumentParser:
     rp.add_argument("--dtype", default="float32", choices=DTYPES, help="model dtype (default float32)")
     rp.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice); beside a policy on "
                     "the same CPU, give the monitor its own cores")
+    sub.add_subcommand("replay", rp, help="replay an episode of rollout shards through the monitor")
     return parser
 
 
@@ -49,7 +47,7 @@ def _outcome(label: int, alarm: int | None) -> str:
     return "false positive (success flagged)" if alarm is not None else "true negative (success not flagged)"
 
 
-def replay_main(args: argparse.Namespace) -> int:
+def replay_main(args: Namespace) -> int:
     """Replay one episode and print per-call lines and/or the summary."""
     from foresight_pl.data.shards import iter_episodes, read_index
 
@@ -133,5 +131,5 @@ def main(argv: Sequence[str] = ()) -> int:
     """`foresight monitor ACTION ...` (ACTION: replay)."""
     args = _parser().parse_args(list(argv))
     if args.action == "replay":
-        return replay_main(args)
-    raise ConfigError(f"unknown monitor action {args.action!r}")  # pragma: no cover (argparse rejects it first)
+        return replay_main(args.replay)
+    raise ConfigError(f"unknown monitor action {args.action!r}")  # pragma: no cover (the parser rejects it first)

@@ -11,16 +11,15 @@ from foresight_pl.predictor.tokens import build_backbone_from_config, cache_toke
 
 def cache_tokens_main(argv: Sequence[str] = ()) -> int:
     """`foresight cache-tokens`: precompute the frozen encoder's tokens of a rollout shard directory."""
-    import argparse
-
     import yaml
+    from jsonargparse import ArgumentParser
 
-    parser = argparse.ArgumentParser(
+    parser = ArgumentParser(
         prog="foresight cache-tokens",
         description="Encode every frame of rollout shards once with the frozen encoder of a predictor config, so "
         "`foresight fit` trains on the cached tokens (--data.shards OUT) without running the encoder.",
     )
-    parser.add_argument("--config", required=True, help="predictor config (configs/predictor/*.yaml)")
+    parser.add_argument("--config", type=str, required=True, help="predictor config (configs/predictor/*.yaml)")
     parser.add_argument("--shards", help="rollout shard directory (default: data.init_args.shards of the config)")
     parser.add_argument("--out", required=True, help="output directory of the token cache")
     parser.add_argument("--batch-frames", type=int, default=64, help="frames encoded at once (default 64)")

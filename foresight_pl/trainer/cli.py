@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 import warnings
+from collections.abc import Sequence
 
 from lightning.pytorch import LightningDataModule, LightningModule
 from lightning.pytorch.cli import LightningCLI, SaveConfigCallback
@@ -64,3 +65,23 @@ def _build(args: list[str]) -> ForesightCLI:
         # LightningCLI warn. DDP re-launches the same sys.argv in every rank, so both paths agree.
         args=None if args == sys.argv[1:] else args,
     )
+
+
+def fit_main(argv: Sequence[str]) -> None:
+    """`foresight fit --config X.yaml [overrides]`: Trainer.fit of the model and data named by class_path."""
+    run_lightning_cli(["fit", *argv])
+
+
+def validate_main(argv: Sequence[str]) -> None:
+    """`foresight validate`: Trainer.validate."""
+    run_lightning_cli(["validate", *argv])
+
+
+def test_main(argv: Sequence[str]) -> None:
+    """`foresight test`: Trainer.test."""
+    run_lightning_cli(["test", *argv])
+
+
+def predict_main(argv: Sequence[str]) -> None:
+    """`foresight predict`: Trainer.predict."""
+    run_lightning_cli(["predict", *argv])
