@@ -183,3 +183,20 @@ def test_checkpoint_hash(tmp_path) -> None:
     path = tmp_path / "w.ckpt"
     path.write_bytes(b"weights" * 1000)
     assert checkpoint_hash(path) == hashlib.sha256(b"weights" * 1000).hexdigest()[:16]
+
+
+@pytest.mark.parametrize("cut", ["mid_member", "between_members"])
+def test_truncated_feature_shard_is_a_data_error(tmp_path, cut) -> None:
+    # The feature reader goes through the strict tar reader of the rollout shards: a shard cut anywhere,
+    # even exactly at a member boundary (which tarfile reads as a shorter archive), names the shard.
+    write_feature_shards(records(4), tmp_path, backbone_info=BACKBONE, max_episodes_per_shard=4)
+    shard = tmp_path / "features-000000.tar"
+    raw = shard.read_bytes()
+    with tarfile.open(shard) as tar:
+        members = tar.getmembers()
+    second_last = members[-2]
+    end_of_member = second_last.offset_data + -(-second_last.size // 512) * 512
+    keep = end_of_member + 100 if cut == "mid_member" else end_of_member
+    shard.write_bytes(raw[:keep])
+    with pytest.raises(DataError, match=r"shard features-000000\.tar: truncated or corrupt tar after key ep_002"):
+        list(iter_feature_episodes(tmp_path))

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
+from foresight_pl.conformal.alphas import PAPER_ALPHAS
 from foresight_pl.errors import ConfigError
-from foresight_pl.evaluation.alpha import PAPER_ALPHAS
 from foresight_pl.evaluation.config import parse_eval_config
 from foresight_pl.evaluation.retrain import extract_config_for_round, fit_config_for_round
 

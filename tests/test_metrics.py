@@ -119,5 +119,8 @@ def test_bad_inputs() -> None:
         M.roc_auc([0, 2], [0.1, 0.2])
     with pytest.raises(DataError, match="2 labels but 3 scores"):
         M.roc_auc([0, 1], [0.1, 0.2, 0.3])
+    # A NaN score used to sort last and give AUC 1.0 here; docs/metrics.md promises a DataError.
+    with pytest.raises(DataError, match="must not be NaN, found NaN at index 1"):
+        M.roc_auc([0, 1, 0, 1], [0.1, float("nan"), 0.3, 0.4])
     with pytest.raises(DataError, match="rollout 1: expected a non-empty"):
         M.max_scores([[0.1], []])

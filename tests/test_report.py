@@ -12,21 +12,22 @@ import pytest
 from sklearn.metrics import roc_auc_score
 
 from foresight_pl.errors import DataError
-from foresight_pl.evaluation.figures import draw_report_figures, roc_points
-from foresight_pl.evaluation.records import Band, EpisodeScores, read_scores, write_scores
+from foresight_pl.evaluation.figures import draw_report_figures
+from foresight_pl.evaluation.metrics import roc_curve
+from foresight_pl.evaluation.records import EpisodeScores, FoldBand, read_scores, write_scores
 from foresight_pl.evaluation.report import compute_results, recompute_results, write_results
 
 ALPHAS = (0.1, 0.2)
 
 
-def _hand_fold0(method: str) -> tuple[list[EpisodeScores], list[Band]]:
+def _hand_fold0(method: str) -> tuple[list[EpisodeScores], list[FoldBand]]:
     eps = [
         EpisodeScores(method, 0, "f0a", 1, np.array([0.2, 0.9, 0.4]), task="A", exec_horizon=8, failure_onset=0),
         EpisodeScores(method, 0, "f0b", 1, np.array([0.1, 0.3, 0.35, 0.2]), task="A", exec_horizon=8),
         EpisodeScores(method, 0, "s0a", 0, np.array([0.1, 0.2, 0.3]), task="A", exec_horizon=8),
         EpisodeScores(method, 0, "s0b", 0, np.array([0.5, 0.1]), task="B", exec_horizon=8),
     ]
-    bands = [Band(method, 0, 0.1, np.full(3, 0.6)), Band(method, 0, 0.2, np.array([0.25, 0.25, 0.3]))]
+    bands = [FoldBand.of(method, 0, 0.1, np.full(3, 0.6)), FoldBand.of(method, 0, 0.2, np.array([0.25, 0.25, 0.3]))]
     return eps, bands
 
 
@@ -41,7 +42,8 @@ def _random_folds(method: str, rng: np.random.Generator, folds=(1, 2)) -> tuple[
             eps.append(EpisodeScores(method, fold, f"e{fold}_{i}", label, scores, task="AB"[i % 3 == 0],
                                      exec_horizon=8, failure_onset=onset))  # fmt: skip
         for alpha in ALPHAS:
-            bands.append(Band(method, fold, alpha, rng.uniform(0.3, 0.7, int(rng.integers(2, 6))).astype(np.float32)))
+            delta = rng.uniform(0.3, 0.7, int(rng.integers(2, 6))).astype(np.float32)
+            bands.append(FoldBand.of(method, fold, alpha, delta))
     return eps, bands
 
 
@@ -172,11 +174,11 @@ def test_figures_from_hand_made_scores(tmp_path, hand_made):
         assert path.is_file() and path.stat().st_size > 1000
 
 
-def test_roc_points_give_sklearn_auc():
+def test_roc_curve_gives_sklearn_auc():
     rng = np.random.default_rng(3)
     y = rng.integers(0, 2, 40)
     s = np.round(rng.random(40), 1)  # many ties
-    fpr, tpr = roc_points(y, s)
+    fpr, tpr = roc_curve(y, s)
     assert np.trapezoid(tpr, fpr) == pytest.approx(roc_auc_score(y, s))
 
 
@@ -184,7 +186,7 @@ def test_undefined_folds_and_bad_input():
     # A fold without failures: its ROC-AUC and TPR are undefined (null) and left out of the mean.
     eps = [EpisodeScores("m", 0, "a", 1, np.array([0.9])), EpisodeScores("m", 0, "b", 0, np.array([0.1])),
            EpisodeScores("m", 1, "c", 0, np.array([0.2])), EpisodeScores("m", 1, "d", 0, np.array([0.3]))]  # fmt: skip
-    bands = [Band("m", f, 0.1, np.array([0.5])) for f in (0, 1)]
+    bands = [FoldBand.of("m", f, 0.1, np.array([0.5])) for f in (0, 1)]
     res = compute_results(eps, bands)
     m = res["methods"][0]
     assert m["summary"]["auroc"]["values"] == [1.0, None]

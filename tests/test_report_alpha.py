@@ -6,8 +6,9 @@ import math
 
 import pytest
 
+from foresight_pl.conformal.alphas import PAPER_ALPHAS, check_alphas
 from foresight_pl.errors import ConfigError
-from foresight_pl.evaluation.alpha import PAPER_ALPHAS, check_alphas, mean_over_folds, select_alpha
+from foresight_pl.evaluation.alpha import mean_over_folds, select_alpha
 
 
 def test_paper_grid_is_the_appendix_list():

@@ -11,9 +11,10 @@ from typing import Any
 import lightning.pytorch as pl
 import torch
 
-from foresight_pl.conformal.functional import Band, check_alpha, fit_bands, successes_only
+from foresight_pl.conformal.alphas import PAPER_ALPHAS, check_alphas
+from foresight_pl.conformal.functional import Band, fit_bands, successes_only
+from foresight_pl.data.io import write_json_atomic
 from foresight_pl.errors import CheckpointError, ConfigError, DataError
-from foresight_pl.evaluation.alpha import PAPER_ALPHAS  # the paper's α grid, one list for every stage
 
 BANDS_KEY = "foresight_bands"
 BANDS_FILE = "bands.json"
@@ -48,9 +49,7 @@ class ConformalCalibration(pl.Callback):
         batch_size: int = 64,
     ) -> None:
         super().__init__()
-        self.alphas = [check_alpha(a, "ConformalCalibration alphas") for a in alphas]
-        if not self.alphas:
-            raise ConfigError("ConformalCalibration alphas: expected at least one α, found an empty list")
+        self.alphas = list(check_alphas(alphas, "ConformalCalibration alphas"))
         if quantile not in ("finite_sample", "linear") or modulation not in ("tfunc", "std"):
             raise ConfigError(
                 f"ConformalCalibration: quantile must be finite_sample|linear and modulation tfunc|std, "
@@ -81,9 +80,7 @@ class ConformalCalibration(pl.Callback):
             out_dir.mkdir(parents=True, exist_ok=True)
             if best is not None:
                 _add_to_checkpoint(best, payload)
-            tmp = self.bands_path.with_name(BANDS_FILE + ".tmp")
-            tmp.write_text(json.dumps(payload, indent=1, allow_nan=False))
-            os.replace(tmp, self.bands_path)
+            write_json_atomic(self.bands_path, payload)
         trainer.strategy.barrier("foresight_bands_written")
 
     def _fit(self, trainer: pl.Trainer, pl_module: Any, dm: Any, best: Path | None) -> dict[str, Any]:

@@ -29,6 +29,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from foresight_pl.conformal.alphas import check_alpha, check_alphas
 from foresight_pl.errors import ConfigError, DataError
 
 QuantileMode = Literal["finite_sample", "linear"]
@@ -41,17 +42,6 @@ SIGMA_EPS = 1e-8
 
 
 # -- argument checks ---------------------------------------------------------------------------------
-
-
-def check_alpha(alpha: float, where: str = "alpha") -> float:
-    """α as a float strictly inside (0, 1), or a ConfigError."""
-    try:
-        value = float(alpha)
-    except (TypeError, ValueError) as err:
-        raise ConfigError(f"{where}: expected a significance level α in (0, 1), found {alpha!r}") from err
-    if not 0.0 < value < 1.0 or math.isnan(value):
-        raise ConfigError(f"{where}: expected a significance level α strictly between 0 and 1, found {alpha!r}")
-    return value
 
 
 def _check_choice(value: str, choices: Sequence[str], what: str) -> str:
@@ -323,6 +313,18 @@ class Band:
             )
         return band
 
+    @classmethod
+    def from_delta(cls, alpha: float, delta: Any, extra: dict | None = None) -> Band:
+        """A band known only by its thresholds δ (L,) (as `scores.jsonl` stores it): μ = δ, σ = 0.
+
+        q̂ is +inf when δ is (the band of an α with too few calibration successes), else 0, so
+        δ = μ + q̂·σ still holds wherever it is finite.
+        """
+        delta = np.asarray(delta, dtype=np.float64)
+        q_hat = math.inf if delta.size and np.all(np.isposinf(delta)) else 0.0
+        return cls(alpha=float(alpha), mu=delta.copy(), sigma=np.zeros_like(delta), q_hat=q_hat, delta=delta,
+                   extra=dict(extra or {}))
+
     def to_json(self, path: str | Path | None = None) -> str:
         """The band as a JSON string, also written to `path` if given."""
         text = json.dumps(self.to_dict(), allow_nan=False)
@@ -382,9 +384,7 @@ def fit_bands(
     overflow: Overflow = "inf",
 ) -> list[Band]:
     """One band per α, all from the same A/B split of the same successes (see :func:`fit_band`)."""
-    alphas = [check_alpha(a, "alphas") for a in alphas]
-    if not alphas:
-        raise ConfigError("alphas: expected at least one significance level, found none")
+    alphas = list(check_alphas(alphas, "alphas"))
     _check_choice(quantile, QUANTILE_MODES, "quantile")
     _check_choice(modulation, MODULATIONS, "modulation")
     seqs = as_trajectories(success_scores)

@@ -12,6 +12,7 @@ from typing import Any, TypedDict
 
 import numpy as np
 
+from foresight_pl.data.io import write_json_atomic
 from foresight_pl.errors import DataError
 
 INDEX_FILE = "index.json"
@@ -227,11 +228,7 @@ class ShardIndex:
 
     def to_path(self, path: str | os.PathLike) -> Path:
         """Write index.json into `path` (a shard directory, or a file path ending in .json); returns the file."""
-        file = _index_file(path)
-        tmp = file.with_name(file.name + ".tmp")
-        tmp.write_text(json.dumps(self.to_dict(), indent=1) + "\n")
-        os.replace(tmp, file)  # atomic: a reader never sees half an index
-        return file
+        return write_json_atomic(_index_file(path), self.to_dict())  # a reader never sees half an index
 
     @classmethod
     def from_path(cls, path: str | os.PathLike) -> ShardIndex:

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from foresight_pl.data.io import write_json_atomic
 from foresight_pl.data.schema import EpisodeRecord, ShardIndex
 from foresight_pl.errors import ConfigError, DataError
 
@@ -67,9 +68,7 @@ class Splits:
 
     def to_path(self, path: str | os.PathLike) -> Path:
         """Write splits.json (into a directory, or to a file path ending in .json); returns the file."""
-        file = _splits_file(path)
-        file.write_text(json.dumps(self.to_dict(), indent=1) + "\n")
-        return file
+        return write_json_atomic(_splits_file(path), self.to_dict())
 
     @classmethod
     def from_path(cls, path: str | os.PathLike) -> Splits:

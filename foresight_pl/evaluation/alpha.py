@@ -7,24 +7,6 @@ from collections.abc import Mapping, Sequence
 
 from foresight_pl.errors import ConfigError
 
-# The candidate set of the paper (appendix "Selection of α").
-PAPER_ALPHAS: tuple[float, ...] = (
-    0.02, 0.05, 0.10, 0.15, 0.20, 0.25, 0.30, 0.35, 0.40, 0.45, 0.50, 0.60, 0.70, 0.80, 0.90,
-)  # fmt: skip
-
-
-def check_alphas(alphas: Sequence[float], where: str = "alphas") -> tuple[float, ...]:
-    """Validate an α grid: non-empty, every value strictly inside (0, 1), no duplicates."""
-    values = tuple(float(a) for a in alphas)
-    if not values:
-        raise ConfigError(f"{where}: expected at least one significance level α in (0, 1), found an empty list")
-    bad = [a for a in values if not 0.0 < a < 1.0 or math.isnan(a)]
-    if bad:
-        raise ConfigError(f"{where}: every α must lie strictly between 0 and 1, found {bad}")
-    if len(set(values)) != len(values):
-        raise ConfigError(f"{where}: α values must be distinct, found {list(values)}")
-    return values
-
 
 def mean_over_folds(per_fold: Sequence[float]) -> float:
     """Mean of the finite values of one metric over folds; NaN when no fold has a value."""

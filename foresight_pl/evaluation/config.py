@@ -6,8 +6,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from foresight_pl.conformal.alphas import PAPER_ALPHAS, check_alphas
 from foresight_pl.errors import ConfigError
-from foresight_pl.evaluation.alpha import PAPER_ALPHAS, check_alphas
 
 FEATURE_KINDS = ("predicted", "hidden", "policy")
 

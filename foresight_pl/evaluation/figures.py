@@ -12,6 +12,8 @@ matplotlib.use("Agg")  # headless: evaluation runs on servers and in CI
 import matplotlib.pyplot as plt
 import numpy as np
 
+from foresight_pl.evaluation.metrics import roc_curve
+
 SAFE_COLOR = "#228B22"  # ForestGreen, as in the paper's qualitative figures
 ALARM_COLOR = "#D62728"
 
@@ -163,21 +165,6 @@ def _save(fig, path: str | Path) -> Path:
 # -- the report's figure set ----------------------------------------------------------------------------
 
 
-def roc_points(labels: Sequence[int], scores: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
-    """ROC curve of rollout scores, one point per distinct threshold: (N,), (N,) -> fpr (K,), tpr (K,)."""
-    y = np.asarray(labels, dtype=int)
-    s = np.asarray(scores, dtype=float)
-    n_pos, n_neg = int(y.sum()), int((1 - y).sum())
-    order = np.argsort(-s, kind="mergesort")
-    s, y = s[order], y[order]
-    # The last index of each run of tied scores: a threshold cannot separate ties.
-    cut = np.r_[np.flatnonzero(np.diff(s)), len(s) - 1]
-    tp, fp = np.cumsum(y)[cut], np.cumsum(1 - y)[cut]
-    fpr = np.r_[0.0, fp / n_neg] if n_neg else np.r_[0.0, np.zeros_like(fp, dtype=float)]
-    tpr = np.r_[0.0, tp / n_pos] if n_pos else np.r_[0.0, np.zeros_like(tp, dtype=float)]
-    return fpr, tpr
-
-
 def _pick(candidates: list, key) -> object | None:
     # The median element by `key` (deterministic: ties broken by episode id).
     if not candidates:
@@ -213,7 +200,7 @@ def draw_report_figures(
     curves = {}
     for name, m in rows.items():
         eps = by_method.get(name, [])
-        fpr, tpr = roc_points([e.label for e in eps], [float(np.max(e.scores)) for e in eps])
+        fpr, tpr = roc_curve([e.label for e in eps], [float(np.max(e.scores)) for e in eps])
         auc = m["summary"]["auroc"]
         suffix = f"AUC {auc['mean']:.2f} ± {auc['std']:.2f}" if auc["mean"] is not None else ""
         curves[name] = (fpr, tpr, suffix)

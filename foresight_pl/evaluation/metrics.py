@@ -88,30 +88,43 @@ def max_scores(scores: Sequence[Any], limits: int | Sequence[int | None] | None 
     return np.array(out, dtype=np.float64)
 
 
+def _rollout_scores(scores: Any, where: str = "scores") -> np.ndarray:
+    s = np.asarray(scores, dtype=np.float64)
+    if s.ndim != 1:
+        raise DataError(f"{where}: expected a 1-D array of rollout scores (N,), found shape {s.shape}")
+    if np.any(np.isnan(s)):
+        raise DataError(f"{where}: rollout scores must not be NaN, found NaN at index {int(np.argmax(np.isnan(s)))}")
+    return s
+
+
+def roc_curve(labels: Any, scores: Any) -> tuple[np.ndarray, np.ndarray]:
+    """ROC curve of rollout scores, failure positive, one point per distinct threshold, from (0, 0):
+    labels (N,), scores (N,) -> fpr (K+1,), tpr (K+1,). A missing class gives a rate of 0 throughout."""
+    y = _labels(labels)
+    s = _rollout_scores(scores)
+    _same_length(y, s, "labels", "scores")
+    n_pos, n_neg = int(y.sum()), int((1 - y).sum())
+    order = np.argsort(-s, kind="mergesort")
+    s, y = s[order], y[order]
+    # The last index of each run of tied scores: a threshold cannot separate ties.
+    cut = np.r_[np.flatnonzero(np.diff(s)), len(s) - 1] if len(s) else np.zeros(0, dtype=np.int64)
+    tp, fp = np.cumsum(y)[cut], np.cumsum(1 - y)[cut]
+    fpr = np.r_[0.0, fp / n_neg] if n_neg else np.zeros(len(cut) + 1)
+    tpr = np.r_[0.0, tp / n_pos] if n_pos else np.zeros(len(cut) + 1)
+    return fpr, tpr
+
+
 def roc_auc(labels: Any, scores: Any) -> float:
     """ROC-AUC of rollout scores (N,) against labels (N,), failure positive; NaN if one class is missing.
 
-    Computed as the Mann–Whitney statistic with average ranks for ties, which equals the trapezoidal
-    area under the ROC curve (sklearn.metrics.roc_auc_score).
+    The trapezoidal area under :func:`roc_curve` (ties form one diagonal step, i.e. count one half), which
+    is sklearn.metrics.roc_auc_score and the Mann–Whitney statistic with average ranks. NaN scores raise
+    DataError.
     """
-    y = _labels(labels)
-    s = np.asarray(scores, dtype=np.float64)
-    _same_length(y, s, "labels", "scores")
-    n_pos, n_neg = int(y.sum()), int((1 - y).sum())
-    if n_pos == 0 or n_neg == 0:
+    fpr, tpr = roc_curve(labels, scores)
+    if fpr[-1] == 0.0 or tpr[-1] == 0.0:  # no successes or no failures: the curve is undefined
         return math.nan
-    order = np.argsort(s, kind="mergesort")
-    ranks = np.empty(len(s), dtype=np.float64)
-    sorted_s = s[order]
-    # Average rank (1-based) over each run of tied scores.
-    start = 0
-    while start < len(s):
-        stop = start
-        while stop + 1 < len(s) and sorted_s[stop + 1] == sorted_s[start]:
-            stop += 1
-        ranks[order[start : stop + 1]] = (start + stop) / 2.0 + 1.0
-        start = stop + 1
-    return float((ranks[y == 1].sum() - n_pos * (n_pos + 1) / 2.0) / (n_pos * n_neg))
+    return float(np.sum(np.diff(fpr) * (tpr[1:] + tpr[:-1]) / 2.0))
 
 
 def rollout_roc_auc(

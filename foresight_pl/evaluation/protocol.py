@@ -16,7 +16,6 @@ not results (timings, best val/auroc, checkpoint paths, the resolved config) go 
 from __future__ import annotations
 
 import contextlib
-import json
 import logging
 import math
 import shutil
@@ -27,9 +26,10 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from foresight_pl.data.io import write_json_atomic
 from foresight_pl.errors import ConfigError, DataError
 from foresight_pl.evaluation.config import EvalConfig, MethodConfig
-from foresight_pl.evaluation.records import SCORES_FILE, Band, EpisodeScores, read_scores, write_scores
+from foresight_pl.evaluation.records import SCORES_FILE, EpisodeScores, FoldBand, read_scores, write_scores
 from foresight_pl.evaluation.report import recompute_results, write_results
 
 RUN_FILE = "run.json"
@@ -40,7 +40,7 @@ class FoldRun:
     """What one (method, fold) produced: test scores, bands and run facts."""
 
     episodes: list[EpisodeScores]
-    bands: list[Band]
+    bands: list[FoldBand]
     info: dict[str, Any] = field(default_factory=dict)
 
 
@@ -163,7 +163,7 @@ def run_fold(
             )
         )
     bands = [
-        Band(method.label, fold, b.alpha, b.delta, {"q_hat": _finite_or_str(b.q_hat), "n_calib": b.n_calib})
+        FoldBand(method.label, fold, b, {"q_hat": _finite_or_str(b.q_hat), "n_calib": b.n_calib})
         for b in bandset.bands
     ]
     best_score = ckpt.best_model_score
@@ -246,7 +246,7 @@ def run_evaluation(cfg: EvalConfig, say: Callable[[str], None] | None = None) ->
         "runs": [r.info for r in runs],
     }
     files["run"] = out / RUN_FILE
-    files["run"].write_text(json.dumps(run_info, indent=1, allow_nan=False) + "\n")
+    write_json_atomic(files["run"], run_info)
     return EvalOutputs(out, results, files, figures, run_info)
 
 

@@ -20,9 +20,11 @@ import math
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from foresight_pl.conformal.functional import Band
 from foresight_pl.errors import DataError
 
 SCORES_FILE = "scores.jsonl"
@@ -53,20 +55,35 @@ class EpisodeScores:
 
 
 @dataclass
-class Band:
-    """The conformal band δ_t of one method in one fold at one α: delta (L,)."""
+class FoldBand:
+    """The conformal band of one method in one fold: the one `Band` (conformal.functional) plus where it belongs.
+
+    ``extra`` holds what the scores file records beside δ on the band's line (e.g. q_hat, n_calib).
+    """
 
     method: str
     fold: int
-    alpha: float
-    delta: np.ndarray
+    band: Band
     extra: dict = field(default_factory=dict)
+
+    @classmethod
+    def of(cls, method: str, fold: int, alpha: float, delta: Any, extra: dict | None = None) -> FoldBand:
+        """A fold band known only by α and its thresholds δ (L,), as the scores file stores it."""
+        return cls(method, int(fold), Band.from_delta(alpha, delta), dict(extra or {}))
+
+    @property
+    def alpha(self) -> float:
+        """Significance level α of the band."""
+        return self.band.alpha
+
+    @property
+    def delta(self) -> np.ndarray:
+        """Thresholds δ_t over the calibrated horizon: (L,)."""
+        return self.band.delta
 
     def at(self, length: int) -> np.ndarray:
         """The band over the first `length` calls, held at its last value beyond its horizon: -> (length,)."""
-        from foresight_pl.conformal.functional import band_at
-
-        return band_at(self.delta, length)
+        return self.band.threshold(length)
 
 
 def _floats(values: np.ndarray) -> list[float]:
@@ -79,7 +96,7 @@ def _check_finite(values: np.ndarray, what: str, where: str) -> None:
         raise DataError(f"{where}: {what} must be finite, found {float(values[bad])} at step {bad}")
 
 
-def write_scores(path: str | Path, episodes: Iterable[EpisodeScores], bands: Iterable[Band]) -> Path:
+def write_scores(path: str | Path, episodes: Iterable[EpisodeScores], bands: Iterable[FoldBand]) -> Path:
     """Write bands then episodes to a JSON-lines file; returns its path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -123,13 +140,13 @@ def write_scores(path: str | Path, episodes: Iterable[EpisodeScores], bands: Ite
     return path
 
 
-def read_scores(path: str | Path) -> tuple[list[EpisodeScores], list[Band]]:
+def read_scores(path: str | Path) -> tuple[list[EpisodeScores], list[FoldBand]]:
     """Read a scores file back into (episodes, bands), checking every line."""
     path = Path(path)
     if not path.is_file():
         raise DataError(f"per-episode scores file not found: {path}")
     episodes: list[EpisodeScores] = []
-    bands: list[Band] = []
+    bands: list[FoldBand] = []
     with path.open() as fh:
         for lineno, line in enumerate(fh, start=1):
             if not line.strip():
@@ -146,15 +163,8 @@ def read_scores(path: str | Path) -> tuple[list[EpisodeScores], list[Band]]:
             try:
                 if kind == "band":
                     extra = {k: v for k, v in row.items() if k not in {"kind", "method", "fold", "alpha", "delta"}}
-                    bands.append(
-                        Band(
-                            row["method"],
-                            int(row["fold"]),
-                            float(row["alpha"]),
-                            np.asarray([float(v) for v in row["delta"]], dtype=np.float64),
-                            extra,
-                        )
-                    )
+                    delta = np.asarray([float(v) for v in row["delta"]], dtype=np.float64)
+                    bands.append(FoldBand.of(row["method"], int(row["fold"]), float(row["alpha"]), delta, extra))
                 elif kind == "episode":
                     scores = np.asarray(row["scores"], dtype=np.float64)
                     if len(scores) != int(row["num_calls"]):
@@ -183,9 +193,9 @@ def read_scores(path: str | Path) -> tuple[list[EpisodeScores], list[Band]]:
     return episodes, bands
 
 
-def band_table(bands: Iterable[Band]) -> dict[tuple[str, int, float], Band]:
+def band_table(bands: Iterable[FoldBand]) -> dict[tuple[str, int, float], FoldBand]:
     """Index bands by (method, fold, α), refusing duplicates."""
-    table: dict[tuple[str, int, float], Band] = {}
+    table: dict[tuple[str, int, float], FoldBand] = {}
     for band in bands:
         key = (band.method, band.fold, float(band.alpha))
         if key in table:

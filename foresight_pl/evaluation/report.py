@@ -21,10 +21,11 @@ from typing import Any
 
 import numpy as np
 
+from foresight_pl.data.io import write_json_atomic
 from foresight_pl.errors import DataError
 from foresight_pl.evaluation import metrics
 from foresight_pl.evaluation.alpha import mean_over_folds, select_alpha
-from foresight_pl.evaluation.records import Band, EpisodeScores, band_table, read_scores
+from foresight_pl.evaluation.records import EpisodeScores, FoldBand, band_table, read_scores
 
 RESULTS_FORMAT = "foresight-results/1"
 FEATURE_KINDS = ("hidden", "predicted", "policy")
@@ -105,7 +106,7 @@ def _check_unique(method: str, folds: dict[int, list[EpisodeScores]]) -> None:
 
 
 def fold_metrics(
-    eps: Sequence[EpisodeScores], bands: dict[float, Band], task_min_step: dict[str, int]
+    eps: Sequence[EpisodeScores], bands: dict[float, FoldBand], task_min_step: dict[str, int]
 ) -> dict[str, Any]:
     """Metrics of one method on one test fold: ROC-AUC (whole rollout and up to the task's shortest
     rollout) and, per α, every band metric of that fold's band."""
@@ -133,7 +134,7 @@ def _steps_per_call(eps: Sequence[EpisodeScores]) -> float:
     return float(horizons.pop()) if len(horizons) == 1 else 1.0
 
 
-def compute_results(episodes: Sequence[EpisodeScores], bands: Sequence[Band]) -> dict[str, Any]:
+def compute_results(episodes: Sequence[EpisodeScores], bands: Sequence[FoldBand]) -> dict[str, Any]:
     """The whole report as a JSON-ready dict, from per-episode scores and per-(method, fold, α) bands."""
     if not episodes:
         raise DataError("no episode scores to report on")
@@ -300,7 +301,7 @@ def write_results(results: dict[str, Any], out_dir: str | Path) -> dict[str, Pat
     out.mkdir(parents=True, exist_ok=True)
     paths = {"json": out / "results.json", "csv": out / "results.csv", "sweep": out / "sweep.csv",
              "md": out / "results.md"}  # fmt: skip
-    paths["json"].write_text(json.dumps(results, indent=1, allow_nan=False) + "\n")
+    write_json_atomic(paths["json"], results)
     with paths["csv"].open("w", newline="") as fh:
         writer = csv.writer(fh)
         writer.writerow(["method", "chosen_alpha", "n_folds", "n_episodes", "n_failures",

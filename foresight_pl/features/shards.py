@@ -27,7 +27,6 @@ import io
 import json
 import os
 import re
-import tarfile
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -35,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from foresight_pl.data.io import write_json_atomic
 from foresight_pl.errors import DataError
 
 INDEX_FILE = "index.json"
@@ -128,11 +128,7 @@ class FeatureIndex:
 
     def write(self, path: str | Path) -> Path:
         """Write atomically (temp file + rename) so readers never see half an index."""
-        path = Path(path)
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(json.dumps(self.to_dict(), indent=1, allow_nan=False))
-        os.replace(tmp, path)
-        return path
+        return write_json_atomic(path, self.to_dict())
 
 
 def checkpoint_hash(path: str | Path, length: int = 16) -> str:
@@ -448,17 +444,16 @@ def iter_feature_episodes(
 
 
 def _read_members(path: Path, wanted: set[str]) -> dict[str, dict[str, bytes]]:
-    # Plain tarfile reading: a WebDataset shard is a tar whose members are <key>.<ext>.
+    """{episode key: {ext: bytes}} of the wanted samples, through the strict tar reader of the rollout shards.
+
+    A truncated or corrupt feature shard raises DataError naming the shard and the last complete key.
+    """
+    from foresight_pl.data.shards import iter_raw_samples
+
     out: dict[str, dict[str, bytes]] = {}
-    with tarfile.open(path, "r") as tar:
-        for member in tar:
-            if not member.isfile():
-                continue
-            key, _, ext = member.name.partition(".")
-            if key in wanted:
-                fh = tar.extractfile(member)
-                assert fh is not None
-                out.setdefault(key, {})[ext] = fh.read()
+    for sample in iter_raw_samples(path):
+        if sample["__key__"] in wanted:
+            out[sample["__key__"]] = {k: v for k, v in sample.items() if not k.startswith("__")}
     return out
 
 

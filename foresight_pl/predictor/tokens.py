@@ -7,7 +7,6 @@ configured encoder together, and building a predictor config's backbone without 
 from __future__ import annotations
 
 import hashlib
-import json
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +15,7 @@ import torch
 from torch import nn
 
 from foresight_pl.backbones.base import Backbone
+from foresight_pl.data.io import write_json_atomic
 from foresight_pl.errors import ConfigError
 
 
@@ -124,5 +124,5 @@ def cache_tokens(
         "feature_dim": int(first.shape[3]),
         "dtype": "float16",
     }
-    (out / TOKENS_FILE).write_text(json.dumps(info, indent=1) + "\n")
+    write_json_atomic(out / TOKENS_FILE, info)
     return out
