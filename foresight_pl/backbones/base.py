@@ -18,7 +18,10 @@ override :meth:`Backbone.tiny_for_tests` so that the shared contract test
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Callable
+from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -85,3 +88,46 @@ class Backbone(nn.Module, ABC):
     ) -> dict[str, torch.Tensor]:
         """Pooled latents of the last step: (B, K, 3, H, W), (B, K, H, A) -> {"hidden", "predicted"}: (B, D)."""
         return self.features_from_tokens(self.encode(frames), chunks, states)
+
+    # -- training and loading hooks (defaults work for any backbone; V-JEPA 2 overrides them) ---------------
+
+    def training_losses(
+        self, targets: torch.Tensor, chunks: torch.Tensor, states: torch.Tensor | None = None, *, rollout_steps: int = 2
+    ) -> dict[str, torch.Tensor]:
+        """AC objective: targets (B, K, N, D), chunks (B, K, Hc, A), states (B, K, S) | None ->
+        {"loss", "loss_tf", "loss_ar", "loss_ar_steps" (R,), ...}, with ``predict`` as the step function."""
+        return default_training_losses(self, targets, chunks, states, rollout_steps=rollout_steps)
+
+    def worker_preprocessor(self) -> Callable[[np.ndarray], torch.Tensor] | None:
+        """A small picklable callable uint8 (K, H, W, 3) -> model input (K, 3, H', W') for loader workers (no
+        weights travel), or None: then ``preprocess`` runs on the device inside the step."""
+        return None
+
+    def load_trained_weights(self, path: str) -> None:
+        """Load the weights a `foresight fit` checkpoint (ACPredictorModule) holds for this backbone, strictly:
+        its ``backbone.predictor.*`` tensors, and ``backbone.encoder.*`` when the encoder was saved too."""
+        from foresight_pl.backbones.checkpoints import load_into, read_checkpoint
+        from foresight_pl.errors import CheckpointError
+
+        ckpt = read_checkpoint(path)
+        state = ckpt.get("state_dict")
+        if not isinstance(state, dict):
+            raise CheckpointError(f"{path}: expected a Lightning checkpoint with a 'state_dict', found {sorted(ckpt)}")
+        for part in ("predictor", "encoder"):
+            prefix = f"backbone.{part}."
+            sub = {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
+            if sub or part == "predictor":  # the encoder is optional (save_encoder: false drops it)
+                load_into(getattr(self, part), sub, path, f"{part} (saved by `foresight fit`)")
+
+
+def default_training_losses(
+    backbone: Backbone | Any, targets: torch.Tensor, chunks: torch.Tensor, states: torch.Tensor | None,
+    *, rollout_steps: int = 2,
+) -> dict[str, torch.Tensor]:
+    """The AC objective of any object with ``predict`` (see :meth:`Backbone.training_losses`)."""
+    from foresight_pl.backbones.objective import ac_training_losses
+
+    def step(tokens, chunk_prefix, state_prefix, _extrinsics):
+        return backbone.predict(tokens, chunk_prefix, state_prefix)
+
+    return ac_training_losses(step, targets, chunks[:, :-1], states, rollout_steps=rollout_steps)

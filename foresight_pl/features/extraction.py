@@ -23,7 +23,7 @@ from lightning.pytorch.callbacks import BasePredictionWriter
 from torch.utils.data import DataLoader, IterableDataset
 
 from foresight_pl.backbones.base import Backbone
-from foresight_pl.backbones.vjepa2.checkpoint import load_into, load_predictor_checkpoint, read_checkpoint
+from foresight_pl.backbones.checkpoints import read_checkpoint
 from foresight_pl.data.shards import iter_episodes, read_index
 from foresight_pl.errors import CheckpointError, ConfigError, DataError
 from foresight_pl.features.latents import extract_episode_features
@@ -206,16 +206,8 @@ def backbone_from_predictor_checkpoint(path: str) -> Backbone:
 
 
 def load_trained_weights(backbone: Backbone, path: str) -> None:
-    """Load AC-predictor weights (and saved encoder weights, if any) from `path` into `backbone`, strictly."""
-    ckpt = read_checkpoint(path)
-    key = "state_dict" if "state_dict" in ckpt else "predictor"
-    load_predictor_checkpoint(backbone.predictor, path, key=key)
-    if key == "state_dict":
-        prefix = "backbone.encoder."
-        encoder_state = {k[len(prefix) :]: v for k, v in ckpt["state_dict"].items() if k.startswith(prefix)}
-        if encoder_state:
-            # A tiny random encoder is saved with the predictor: extraction must see the same weights.
-            load_into(backbone.encoder, encoder_state, path, "encoder (saved with the predictor)")
+    """Load trained AC-predictor (and saved encoder) weights from `path` into `backbone`, strictly (its hook)."""
+    backbone.load_trained_weights(path)
 
 
 _RUN_RE = re.compile(r"^features-run(\d+)-rank\d+$")

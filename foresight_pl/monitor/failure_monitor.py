@@ -450,7 +450,7 @@ def load_backbone(
         if backbone is None:
             raise ConfigError("FailureMonitor: give a predictor checkpoint, or a backbone to use as it is")
         return _backbone_from_spec(backbone, "backbone")
-    from foresight_pl.backbones.vjepa2.checkpoint import read_checkpoint
+    from foresight_pl.backbones.checkpoints import read_checkpoint
     from foresight_pl.predictor.module import ACPredictorModule
 
     path = Path(predictor_ckpt)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from foresight_pl.backbones.base import Backbone
+from foresight_pl.backbones.base import Backbone, default_training_losses
 
 
 def encode_targets(backbone: Backbone, frames: torch.Tensor) -> torch.Tensor:
@@ -22,17 +22,12 @@ def predictor_losses(
     """V-JEPA 2-AC objective: targets (B, K, N, D), chunks (B, K, Hc, A), states (B, K, S) | None ->
     {"loss", "loss_tf", "loss_ar", "loss_ar_steps" (R,), ...}.
 
-    Uses the backbone's own ``training_losses`` when it has one; any other Backbone gets the same
-    objective with ``predict`` as the step function.
+    The backbone's ``training_losses`` (the Backbone default runs the generic objective with ``predict`` as
+    the step function); an object with only ``predict`` gets that default too.
     """
     if hasattr(backbone, "training_losses"):
         return backbone.training_losses(targets, chunks, states, rollout_steps=rollout_steps)
-    from foresight_pl.backbones.vjepa2.losses import ac_training_losses
-
-    def step(tokens, chunk_prefix, state_prefix, _extrinsics):
-        return backbone.predict(tokens, chunk_prefix, state_prefix)
-
-    return ac_training_losses(step, targets, chunks[:, :-1], states, rollout_steps=rollout_steps)
+    return default_training_losses(backbone, targets, chunks, states, rollout_steps=rollout_steps)
 
 
 def copy_last_losses(targets: torch.Tensor, rollout_steps: int) -> dict[str, torch.Tensor]:

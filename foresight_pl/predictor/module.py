@@ -14,7 +14,6 @@ import warnings
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from lightning.pytorch import LightningModule
 from torch import nn
@@ -299,28 +298,10 @@ def _unused_predictor_modules(predictor: nn.Module) -> list[str]:
     return []
 
 
-class FramePreprocessor:
-    """Picklable V-JEPA 2 frame preprocessing for loader workers: uint8 (K, H, W, 3) -> float (K, 3, s, s)."""
-
-    def __init__(self, size: int, crop_ratio: float = 1.0) -> None:
-        self.size, self.crop_ratio = size, crop_ratio
-
-    def __call__(self, frames: np.ndarray) -> torch.Tensor:
-        from foresight_pl.backbones.vjepa2.preprocess import preprocess_frames
-
-        return preprocess_frames(torch.from_numpy(np.ascontiguousarray(frames)), self.size, self.crop_ratio)
-
-
 def frame_preprocessor(backbone: Backbone) -> Any:
-    """A small picklable preprocessing callable for the workers (no weights travel), or None.
+    """The backbone's picklable preprocessing callable for loader workers (no weights travel), or None.
 
-    A backbone may provide ``worker_preprocessor()``; V-JEPA 2 gets FramePreprocessor; any other backbone
-    returns None and its ``preprocess`` runs on the device inside the step.
+    None means the backbone's ``preprocess`` runs on the device inside the step.
     """
-    if hasattr(backbone, "worker_preprocessor"):
-        return backbone.worker_preprocessor()
-    from foresight_pl.backbones.vjepa2.backbone import VJEPA2Backbone
-
-    if isinstance(backbone, VJEPA2Backbone):
-        return FramePreprocessor(int(backbone.img_size), float(backbone.crop_ratio))
-    return None
+    worker = getattr(backbone, "worker_preprocessor", None)
+    return worker() if worker is not None else None

@@ -14,12 +14,13 @@ from typing import Literal
 import torch
 
 from foresight_pl.backbones.base import Backbone
+from foresight_pl.backbones.checkpoints import load_into, read_checkpoint
 from foresight_pl.backbones.vjepa2 import presets
 from foresight_pl.backbones.vjepa2.ac_predictor import ACPredictor, copy_last_init_
 from foresight_pl.backbones.vjepa2.checkpoint import load_encoder_checkpoint, load_predictor_checkpoint
 from foresight_pl.backbones.vjepa2.encoder import VJEPA2Encoder
 from foresight_pl.backbones.vjepa2.losses import ac_training_losses, normalize_tokens
-from foresight_pl.backbones.vjepa2.preprocess import preprocess_frames
+from foresight_pl.backbones.vjepa2.preprocess import FramePreprocessor, preprocess_frames
 from foresight_pl.errors import ConfigError, DataError
 
 
@@ -358,6 +359,23 @@ class VJEPA2Backbone(Backbone):
     ) -> dict[str, torch.Tensor]:
         """Pooled last-step latents: (B, K, 3, h, w) or uint8 (B, K, H, W, 3), (B, K, Hc, A) -> 2 x (B, D)."""
         return self.features_from_tokens(self.encode(frames), chunks, states, extrinsics)
+
+    def worker_preprocessor(self) -> FramePreprocessor:
+        """Resize + centre-crop + normalise in the loader workers (picklable, holds no weights)."""
+        return FramePreprocessor(int(self.img_size), float(self.crop_ratio))
+
+    def load_trained_weights(self, path: str) -> None:
+        """AC-predictor weights (and saved encoder weights, if any) from a `foresight fit` checkpoint or an
+        official V-JEPA 2-AC file ("predictor" key), strictly."""
+        ckpt = read_checkpoint(path)
+        key = "state_dict" if "state_dict" in ckpt else "predictor"
+        load_predictor_checkpoint(self.predictor, path, key=key)
+        if key == "state_dict":
+            prefix = "backbone.encoder."
+            encoder_state = {k[len(prefix) :]: v for k, v in ckpt["state_dict"].items() if k.startswith(prefix)}
+            if encoder_state:
+                # A tiny random encoder is saved with the predictor: extraction must see the same weights.
+                load_into(self.encoder, encoder_state, path, "encoder (saved with the predictor)")
 
     def training_losses(
         self,

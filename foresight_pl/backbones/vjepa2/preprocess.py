@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -54,3 +55,13 @@ def preprocess_frames(
     std = torch.tensor(IMAGENET_STD, device=x.device, dtype=dtype).view(1, 3, 1, 1)
     x = (x / 255.0 - mean) / std
     return x.reshape(*lead, 3, size, size)
+
+
+class FramePreprocessor:
+    """Picklable V-JEPA 2 frame preprocessing for loader workers: uint8 (K, H, W, 3) -> float (K, 3, s, s)."""
+
+    def __init__(self, size: int, crop_ratio: float = 1.0) -> None:
+        self.size, self.crop_ratio = size, crop_ratio
+
+    def __call__(self, frames: np.ndarray) -> torch.Tensor:
+        return preprocess_frames(torch.from_numpy(np.ascontiguousarray(frames)), self.size, self.crop_ratio)
