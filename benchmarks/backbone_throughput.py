@@ -126,10 +126,18 @@ def official_encoder(preset: str):
 
     cfg = ENCODER_PRESETS[preset]
     return VisionTransformer(
-        img_size=(cfg.img_size, cfg.img_size), patch_size=cfg.patch_size, num_frames=2, tubelet_size=2,
-        embed_dim=cfg.embed_dim, depth=cfg.depth, num_heads=cfg.num_heads,
-        mlp_ratio=cfg.mlp_hidden / cfg.embed_dim, qkv_bias=True, norm_layer=partial(nn.LayerNorm, eps=1e-6),
-        use_sdpa=True, use_rope=True,
+        img_size=(cfg.img_size, cfg.img_size),
+        patch_size=cfg.patch_size,
+        num_frames=2,
+        tubelet_size=2,
+        embed_dim=cfg.embed_dim,
+        depth=cfg.depth,
+        num_heads=cfg.num_heads,
+        mlp_ratio=cfg.mlp_hidden / cfg.embed_dim,
+        qkv_bias=True,
+        norm_layer=partial(nn.LayerNorm, eps=1e-6),
+        use_sdpa=True,
+        use_rope=True,
     )
 
 
@@ -139,18 +147,32 @@ def official_predictor(enc: str, pred: str, steps: int):
 
     e, p = ENCODER_PRESETS[enc], PREDICTOR_PRESETS[pred]
     return VisionTransformerPredictorAC(
-        img_size=(e.img_size, e.img_size), patch_size=e.patch_size, num_frames=2 * steps, tubelet_size=2,
-        embed_dim=e.embed_dim, predictor_embed_dim=p.embed_dim, depth=p.depth, num_heads=p.num_heads,
-        mlp_ratio=p.mlp_ratio, qkv_bias=True, norm_layer=partial(nn.LayerNorm, eps=1e-6), is_frame_causal=True,
-        use_rope=True, action_embed_dim=7, use_extrinsics=False,
+        img_size=(e.img_size, e.img_size),
+        patch_size=e.patch_size,
+        num_frames=2 * steps,
+        tubelet_size=2,
+        embed_dim=e.embed_dim,
+        predictor_embed_dim=p.embed_dim,
+        depth=p.depth,
+        num_heads=p.num_heads,
+        mlp_ratio=p.mlp_ratio,
+        qkv_bias=True,
+        norm_layer=partial(nn.LayerNorm, eps=1e-6),
+        is_frame_causal=True,
+        use_rope=True,
+        action_embed_dim=7,
+        use_extrinsics=False,
     )
 
 
 def progress(row: dict) -> None:
     """One line per measurement as it finishes (the table comes at the end)."""
     t = row["times"]
-    print(f"  {row['preset']} {row['part']} {row['dtype']}: ours {1e3 * t['ours']['best']:.1f} ms, "
-          f"official {1e3 * t['official']['best']:.1f} ms, matmul peak {row['peak']:.0f} GFLOP/s", flush=True)
+    print(
+        f"  {row['preset']} {row['part']} {row['dtype']}: ours {1e3 * t['ours']['best']:.1f} ms, "
+        f"official {1e3 * t['official']['best']:.1f} ms, matmul peak {row['peak']:.0f} GFLOP/s",
+        flush=True,
+    )
 
 
 def run_preset(name: str, args, device: torch.device) -> list[dict]:
@@ -176,15 +198,35 @@ def run_preset(name: str, args, device: torch.device) -> list[dict]:
     flops = encoder_flops(enc_name, frames)
     for dtype in args.dtypes:
         t, peak = timed_row(fns, args, device, dtype, args.inner)
-        rows.append(dict(preset=name, part=f"encoder ({enc_name}, {frames} frames)", dtype=dtype, flops=flops,
-                         frames=frames, times=t, diff=diff, peak=peak))
+        rows.append(
+            dict(
+                preset=name,
+                part=f"encoder ({enc_name}, {frames} frames)",
+                dtype=dtype,
+                flops=flops,
+                frames=frames,
+                times=t,
+                diff=diff,
+                peak=peak,
+            )
+        )
         progress(rows[-1])
     del fns
 
     theirs_pred = official_predictor(enc_name, pred_name, steps).to(device).eval()
     n = (cfg.img_size // cfg.patch_size) ** 2
-    ours_pred = ACPredictor.from_config(pred_name, embed_dim=cfg.embed_dim, action_dim=7, state_dim=7,
-                                        extrinsics_dim=6, grid_size=(cfg.img_size // 16,) * 2).to(device).eval()
+    ours_pred = (
+        ACPredictor.from_config(
+            pred_name,
+            embed_dim=cfg.embed_dim,
+            action_dim=7,
+            state_dim=7,
+            extrinsics_dim=6,
+            grid_size=(cfg.img_size // 16,) * 2,
+        )
+        .to(device)
+        .eval()
+    )
     ours_pred.load_state_dict(theirs_pred.state_dict(), strict=True)
     with torch.no_grad():
         tokens = F.layer_norm(ours_enc.forward_frames(images[:1].expand(steps, -1, -1, -1)), (cfg.embed_dim,))
@@ -197,8 +239,18 @@ def run_preset(name: str, args, device: torch.device) -> list[dict]:
     flops = predictor_flops(enc_name, pred_name, steps, cond=2)
     for dtype in args.dtypes:
         t, peak = timed_row(fns, args, device, dtype, max(1, args.inner // 2))
-        rows.append(dict(preset=name, part=f"predictor ({pred_name}, {steps} steps)", dtype=dtype, flops=flops,
-                         frames=steps, times=t, diff=diff, peak=peak))
+        rows.append(
+            dict(
+                preset=name,
+                part=f"predictor ({pred_name}, {steps} steps)",
+                dtype=dtype,
+                flops=flops,
+                frames=steps,
+                times=t,
+                diff=diff,
+                peak=peak,
+            )
+        )
         progress(rows[-1])
     return rows
 
@@ -214,23 +266,34 @@ def describe_machine(device: torch.device) -> str:
     except (OSError, StopIteration):
         pass
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    return (f"{model}, {os.cpu_count()} cores, {torch.get_num_threads()} torch threads, "
-            f"load average {load:.1f} at start, torch {torch.__version__}")
+    return (
+        f"{model}, {os.cpu_count()} cores, {torch.get_num_threads()} torch threads, "
+        f"load average {load:.1f} at start, torch {torch.__version__}"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
     """Run the benchmark and print a markdown table (ratio = official time / our time)."""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--presets", nargs="+", default=None, choices=sorted(CONFIGS),
-                        help="default: tiny vit_base on CPU, vit_giant on CUDA")
+    parser.add_argument(
+        "--presets",
+        nargs="+",
+        default=None,
+        choices=sorted(CONFIGS),
+        help="default: tiny vit_base on CPU, vit_giant on CUDA",
+    )
     parser.add_argument("--dtypes", nargs="+", default=["fp32", "bf16"], choices=["fp32", "bf16"])
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
     parser.add_argument("--quick", action="store_true", help="smaller batches and fewer rounds (smoke run)")
     parser.add_argument("--rounds", type=int, default=None, help="interleaved timing rounds (default 7, quick 3)")
     parser.add_argument("--inner", type=int, default=None, help="calls per timed round (default 4, quick 2)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
-    parser.add_argument("--peak-size", type=int, default=None,
-                        help="matmul size for the peak, timed inside every row's rounds (default 2048, cuda 8192)")
+    parser.add_argument(
+        "--peak-size",
+        type=int,
+        default=None,
+        help="matmul size for the peak, timed inside every row's rounds (default 2048, cuda 8192)",
+    )
     args = parser.parse_args(argv)
     device = torch.device(args.device)
     if args.threads:
@@ -244,18 +307,28 @@ def main(argv: list[str] | None = None) -> int:
     for name in presets:
         rows += run_preset(name, args, device)
     print()
-    print("| preset | part | dtype | ours frames/s | official frames/s | ours GFLOP/s (% peak) | "
-          "official GFLOP/s (% peak) | matmul peak GFLOP/s | ours ms/call | **ours/official** | max abs diff |")
+    print(
+        "| preset | part | dtype | ours frames/s | official frames/s | ours GFLOP/s (% peak) | "
+        "official GFLOP/s (% peak) | matmul peak GFLOP/s | ours ms/call | **ours/official** | max abs diff |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         ours, off = r["times"]["ours"]["best"], r["times"]["official"]["best"]
         g_ours, g_off = r["flops"] / ours / 1e9, r["flops"] / off / 1e9
-        print(f"| {r['preset']} | {r['part']} | {r['dtype']} | {r['frames'] / ours:.1f} | {r['frames'] / off:.1f} | "
-              f"{g_ours:.1f} ({100 * g_ours / r['peak']:.0f}%) | {g_off:.1f} ({100 * g_off / r['peak']:.0f}%) | "
-              f"{r['peak']:.0f} | {1e3 * ours:.1f} | **{off / ours:.2f}** | {r['diff']:.1e} |")
-    print("\nratio = official best time / our best time over interleaved rounds (medians: "
-          + "; ".join(f"{r['preset']} {r['part'].split()[0]} {r['dtype']} "
-                      f"{r['times']['official']['median'] / r['times']['ours']['median']:.2f}" for r in rows) + ")")
+        print(
+            f"| {r['preset']} | {r['part']} | {r['dtype']} | {r['frames'] / ours:.1f} | {r['frames'] / off:.1f} | "
+            f"{g_ours:.1f} ({100 * g_ours / r['peak']:.0f}%) | {g_off:.1f} ({100 * g_off / r['peak']:.0f}%) | "
+            f"{r['peak']:.0f} | {1e3 * ours:.1f} | **{off / ours:.2f}** | {r['diff']:.1e} |"
+        )
+    print(
+        "\nratio = official best time / our best time over interleaved rounds (medians: "
+        + "; ".join(
+            f"{r['preset']} {r['part'].split()[0]} {r['dtype']} "
+            f"{r['times']['official']['median'] / r['times']['ours']['median']:.2f}"
+            for r in rows
+        )
+        + ")"
+    )
     return 0
 
 

@@ -160,8 +160,11 @@ def bench_preset(name: str, args: argparse.Namespace, device: torch.device, dtyp
     head = HEADS["transformer"](dim).to(device=device, dtype=dtype).eval()
     band = np.full(64, 0.5)  # a flat band: the threshold look-up is part of the step
     monitor = FailureMonitor(backbone, head, band, device=device, dtype=dtype, record_timings=True)
-    print(f"[{name}] encoder {cfg['preset']}, predictor {cfg['predictor_preset']}, {cfg['img_size']} px "
-          f"({backbone.tokens_per_frame} tokens/frame), D={dim}, K={k}, {device}, {dtype}", flush=True)
+    print(
+        f"[{name}] encoder {cfg['preset']}, predictor {cfg['predictor_preset']}, {cfg['img_size']} px "
+        f"({backbone.tokens_per_frame} tokens/frame), D={dim}, K={k}, {device}, {dtype}",
+        flush=True,
+    )
 
     # (b) the monitor: K real calls first (warm-up; they fill the ring buffer), then the chosen calls.
     def real_step() -> dict[str, float]:
@@ -216,8 +219,9 @@ def bench_preset(name: str, args: argparse.Namespace, device: torch.device, dtyp
             feats = torch.randn(1, t + 1, dim, generator=gen).to(device=device, dtype=dtype)
             with torch.no_grad():
                 _, hd = _timed(lambda x=feats: head(x), device)
-            row.update({"encoder": model_enc, "predictor": model_pred, "head": hd,
-                        "total": model_enc + model_pred + hd})
+            row.update(
+                {"encoder": model_enc, "predictor": model_pred, "head": hd, "total": model_enc + model_pred + hd}
+            )
             row["how"] = "model"
         row["model_total"] = model_enc + model_pred + row["head"]
         offline_rows[t] = row
@@ -227,33 +231,51 @@ def bench_preset(name: str, args: argparse.Namespace, device: torch.device, dtyp
     for hname, build in HEADS.items():
         h = build(dim).to(device=device, dtype=dtype).eval()
         heads[hname] = head_steps(h, dim, calls, args.head_repeats, device, dtype)
-    return {"preset": name, "config": {**cfg, **COMMON}, "tokens_per_frame": backbone.tokens_per_frame,
-            "feature_dim": dim, "monitor_mode": mode, "monitor_repeats": repeats, "monitor": monitor_rows,
-            "offline": offline_rows, "offline_rates": rates, "head_step": heads}
+    return {
+        "preset": name,
+        "config": {**cfg, **COMMON},
+        "tokens_per_frame": backbone.tokens_per_frame,
+        "feature_dim": dim,
+        "monitor_mode": mode,
+        "monitor_repeats": repeats,
+        "monitor": monitor_rows,
+        "offline": offline_rows,
+        "offline_rates": rates,
+        "head_step": heads,
+    }
 
 
 def markdown(result: dict[str, Any]) -> str:
     """The tables of one preset as GitHub markdown."""
     name, calls = result["preset"], sorted(result["monitor"])
     cfg = result["config"]
-    out = [f"**{name}** (encoder `{cfg['preset']}`, predictor `{cfg['predictor_preset']}`, {cfg['img_size']} px = "
-           f"{result['tokens_per_frame']} tokens/frame, D = {result['feature_dim']}, K = {cfg['context_len']}; "
-           f"monitor head: Transformer 256x2; monitor calls: {result['monitor_mode']}, median of "
-           f"{result['monitor_repeats']} repeats of call t)", "",
-           "| t | offline (a) ms | how | monitor (b) ms | (a)/(b) | encoder | predictor | head | other |",
-           "|---:|---:|:---|---:|---:|---:|---:|---:|---:|"]
+    out = [
+        f"**{name}** (encoder `{cfg['preset']}`, predictor `{cfg['predictor_preset']}`, {cfg['img_size']} px = "
+        f"{result['tokens_per_frame']} tokens/frame, D = {result['feature_dim']}, K = {cfg['context_len']}; "
+        f"monitor head: Transformer 256x2; monitor calls: {result['monitor_mode']}, median of "
+        f"{result['monitor_repeats']} repeats of call t)",
+        "",
+        "| t | offline (a) ms | how | monitor (b) ms | (a)/(b) | encoder | predictor | head | other |",
+        "|---:|---:|:---|---:|---:|---:|---:|---:|---:|",
+    ]
     for t in calls:
         a, b = result["offline"][t], result["monitor"][t]
         how = a["how"] if a["how"] == "model" else f"direct (model {a['model_total'] / a['total']:.2f}x)"
         share = {key: 100 * v for key, v in b["share"].items()}
-        out.append(f"| {t} | {1e3 * a['total']:.1f} | {how} | {1e3 * b['total']:.2f} | {a['total'] / b['total']:.1f} | "
-                   f"{share['encoder']:.0f} % | {share['predictor']:.0f} % | {share['head']:.1f} % | "
-                   f"{share['other']:.0f} % |")
+        out.append(
+            f"| {t} | {1e3 * a['total']:.1f} | {how} | {1e3 * b['total']:.2f} | {a['total'] / b['total']:.1f} | "
+            f"{share['encoder']:.0f} % | {share['predictor']:.0f} % | {share['head']:.1f} % | "
+            f"{share['other']:.0f} % |"
+        )
     first, last = calls[0], calls[-1]
-    out += ["", f"monitor step at t={last} / t={first}: "
-            f"{result['monitor'][last]['total'] / result['monitor'][first]['total']:.2f}x", "",
-            "| head step (ms) | " + " | ".join(f"t={t}" for t in calls) + f" | t={last} / t={first} |",
-            "|:---|" + "---:|" * (len(calls) + 1)]
+    out += [
+        "",
+        f"monitor step at t={last} / t={first}: "
+        f"{result['monitor'][last]['total'] / result['monitor'][first]['total']:.2f}x",
+        "",
+        "| head step (ms) | " + " | ".join(f"t={t}" for t in calls) + f" | t={last} / t={first} |",
+        "|:---|" + "---:|" * (len(calls) + 1),
+    ]
     for hname, row in result["head_step"].items():
         ratio = row[last] / row[first]
         verdict = "" if hname == "mlp" else (" (<= 1.5x: yes)" if ratio <= 1.5 else " (<= 1.5x: NO)")
@@ -271,13 +293,25 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument("--dtype", default="float32", choices=["float32", "bfloat16", "float16"])
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1: the machine is shared)")
-    p.add_argument("--repeats", type=int, default=0,
-                   help=f"timed repeats of call t (median); 0: about 1 s worth per t, 5 to {MAX_REPEATS}")
+    p.add_argument(
+        "--repeats",
+        type=int,
+        default=0,
+        help=f"timed repeats of call t (median); 0: about 1 s worth per t, 5 to {MAX_REPEATS}",
+    )
     p.add_argument("--head-repeats", type=int, default=500, help="timed head steps per t, round-robin (median)")
-    p.add_argument("--real-budget-s", type=float, default=120.0,
-                   help="step the monitor through every call when that takes at most this long, else fast-forward")
-    p.add_argument("--offline-budget-s", type=float, default=60.0,
-                   help="time the offline pipeline directly when expected within this many seconds, else model it")
+    p.add_argument(
+        "--real-budget-s",
+        type=float,
+        default=120.0,
+        help="step the monitor through every call when that takes at most this long, else fast-forward",
+    )
+    p.add_argument(
+        "--offline-budget-s",
+        type=float,
+        default=60.0,
+        help="time the offline pipeline directly when expected within this many seconds, else model it",
+    )
     p.add_argument("--out", help="write all measurements as JSON here")
     args = p.parse_args(argv)
     if args.quick:

@@ -43,15 +43,27 @@ def run_one(shards: Path, init: str, steps: int, seed: int) -> dict[str, float]:
     module_args["warmup_steps"] = steps // 10
     module = ACPredictorModule(build_backbone_from_config(config), **module_args)
     data = RolloutDataModule(**dict(config["data"]["init_args"], shards=str(shards), num_workers=1))
-    quiet = dict(accelerator="cpu", devices=1, logger=False, enable_progress_bar=False, enable_model_summary=False,
-                 enable_checkpointing=False, num_sanity_val_steps=0, gradient_clip_val=1.0)
+    quiet = dict(
+        accelerator="cpu",
+        devices=1,
+        logger=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        enable_checkpointing=False,
+        num_sanity_val_steps=0,
+        gradient_clip_val=1.0,
+    )
     before = Trainer(**quiet).validate(module, data, verbose=False)[0]
     t0 = time.perf_counter()
     Trainer(**quiet, max_steps=steps, max_epochs=-1, limit_val_batches=0).fit(module, data)
     seconds = time.perf_counter() - t0
     after = Trainer(**quiet).validate(module, data, verbose=False)[0]
-    return {"untrained": before["val/loss"], "trained": after["val/loss"], "copy_last": after["val/copy_loss"],
-            "seconds": seconds}
+    return {
+        "untrained": before["val/loss"],
+        "trained": after["val/loss"],
+        "copy_last": after["val/copy_loss"],
+        "seconds": seconds,
+    }
 
 
 def main() -> None:
@@ -59,8 +71,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=100, help="synthetic rollouts to write")
     parser.add_argument("--steps", type=int, default=1200, help="optimiser steps per run")
-    parser.add_argument("--init", nargs="+", default=["random", "copy_last"], choices=["random", "copy_last"],
-                        help="predictor initialisations to compare")
+    parser.add_argument(
+        "--init",
+        nargs="+",
+        default=["random", "copy_last"],
+        choices=["random", "copy_last"],
+        help="predictor initialisations to compare",
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed_everything before each run")
     args = parser.parse_args()
 
@@ -76,8 +93,11 @@ def main() -> None:
         print("|---|---|---|---|---|---|")
         for init in args.init:
             r = run_one(shards, init, args.steps, args.seed)
-            print(f"| {init} | {r['untrained']:.4f} | {r['trained']:.4f} | {r['copy_last']:.4f} | "
-                  f"{r['trained'] / r['copy_last']:.3f} | {r['seconds']:.0f} |", flush=True)
+            print(
+                f"| {init} | {r['untrained']:.4f} | {r['trained']:.4f} | {r['copy_last']:.4f} | "
+                f"{r['trained'] / r['copy_last']:.3f} | {r['seconds']:.0f} |",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

@@ -43,12 +43,17 @@ PRESETS = {
 
 def make_shards(out: Path, episodes: int, calls: int) -> Path:
     """Synthetic rollouts cut to `calls` calls, in shards of 2 episodes, with a split file."""
-    eps = (dataclasses.replace(e, frames=e.frames[:calls], chunks=e.chunks[:calls],
-                               states=None if e.states is None else e.states[:calls],
-                               policy_features=None if e.policy_features is None else e.policy_features[:calls],
-                               failure_onset=None if e.failure_onset is None or e.failure_onset >= calls
-                               else e.failure_onset)
-           for e in generate_episodes(episodes, seed=0, size=64))
+    eps = (
+        dataclasses.replace(
+            e,
+            frames=e.frames[:calls],
+            chunks=e.chunks[:calls],
+            states=None if e.states is None else e.states[:calls],
+            policy_features=None if e.policy_features is None else e.policy_features[:calls],
+            failure_onset=None if e.failure_onset is None or e.failure_onset >= calls else e.failure_onset,
+        )
+        for e in generate_episodes(episodes, seed=0, size=64)
+    )
     index = write_rollout_shards(eps, out, max_calls_per_shard=2 * calls)
     make_splits(index, ratios=(6, 1, 1)).to_path(out)
     return out
@@ -111,8 +116,9 @@ def main() -> None:
             bb = backbone(name)
             tokens = cache_tokens(bb, shards, Path(tmp) / f"tokens_{name}", batch_frames=32)
             pre = frame_preprocessor(bb)
-            frames_loader = {w: median(loader_rate(shards, bs, w, pre, args.batches) for _ in range(args.repeats))
-                             for w in (0, 1, 2)}
+            frames_loader = {
+                w: median(loader_rate(shards, bs, w, pre, args.batches) for _ in range(args.repeats)) for w in (0, 1, 2)
+            }
             token_loader = median(loader_rate(tokens, bs, 1, None, args.batches) for _ in range(args.repeats))
             dm = RolloutDataModule(str(shards), batch_size=bs, num_workers=0)
             dm.set_preprocess(pre)
@@ -124,8 +130,11 @@ def main() -> None:
             step_frames = median(step_rate(bb, frame_batch, args.steps) for _ in range(args.repeats))
             step_tokens = median(step_rate(bb, token_batch, args.steps) for _ in range(args.repeats))
             rows.append((name, bs, frames_loader, token_loader, step_frames, step_tokens))
-            print(f"{name}: loader frames {frames_loader} clips/s, tokens {token_loader:.1f}; "
-                  f"step frames {step_frames:.1f}, tokens {step_tokens:.1f}", flush=True)
+            print(
+                f"{name}: loader frames {frames_loader} clips/s, tokens {token_loader:.1f}; "
+                f"step frames {step_frames:.1f}, tokens {step_tokens:.1f}",
+                flush=True,
+            )
     table = render(rows, args)
     print(table)
     if args.write_docs:
@@ -148,8 +157,10 @@ def render(rows, args) -> str:
         "|---|---|---|---|---|---|---|",
     ]
     for name, bs, fl, tl, sf, st in rows:
-        lines.append(f"| {name} | {bs} | {fl[0]:.0f} / {fl[1]:.0f} / {fl[2]:.0f} | {tl:.0f} | {sf:.1f} | {st:.1f} "
-                     f"| {fl[2] / sf:.1f} |")
+        lines.append(
+            f"| {name} | {bs} | {fl[0]:.0f} / {fl[1]:.0f} / {fl[2]:.0f} | {tl:.0f} | {sf:.1f} | {st:.1f} "
+            f"| {fl[2] / sf:.1f} |"
+        )
     lines += [
         "",
         "A ratio below 1 means the step waits for the loader (more workers, or the token cache); above 1 the model "

@@ -91,9 +91,7 @@ class Registry:
         try:
             obj = ep.load()
         except Exception as err:  # any import failure of a plugin is reported with its origin
-            raise PluginError(
-                f"{self.kind} {name!r} from {dist_name!r} ({ep.value}) failed to import: {err}"
-            ) from err
+            raise PluginError(f"{self.kind} {name!r} from {dist_name!r} ({ep.value}) failed to import: {err}") from err
         base = self._base()
         if not (isinstance(obj, type) and issubclass(obj, base)):
             raise PluginError(

@@ -44,9 +44,17 @@ def tiny_predictor_checkpoint(tiny_rollouts, tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("tiny_predictor")
     config = Path(__file__).resolve().parents[1] / "configs" / "predictor" / "tiny.yaml"
     cmd = [
-        sys.executable, "-m", "foresight_pl", "fit", "--config", str(config),
-        f"--data.init_args.shards={tiny_rollouts}", "--trainer.max_steps=4", "--trainer.max_epochs=1",
-        f"--trainer.default_root_dir={root}", f"--trainer.logger.init_args.save_dir={root}",
+        sys.executable,
+        "-m",
+        "foresight_pl",
+        "fit",
+        "--config",
+        str(config),
+        f"--data.init_args.shards={tiny_rollouts}",
+        "--trainer.max_steps=4",
+        "--trainer.max_epochs=1",
+        f"--trainer.default_root_dir={root}",
+        f"--trainer.logger.init_args.save_dir={root}",
         f"--trainer.callbacks.init_args.dirpath={root / 'checkpoints'}",
     ]
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=600)

@@ -23,9 +23,16 @@ CONFIG = Path(__file__).resolve().parents[1] / "configs" / "extract" / "tiny.yam
 
 def _extract(shards: Path, out: Path, *extra: str, timeout: float = 300) -> subprocess.CompletedProcess:
     cmd = [
-        sys.executable, "-m", "foresight_pl", "extract", "--config", str(CONFIG),
-        f"--data.init_args.shards={shards}", f"--trainer.callbacks.init_args.out_dir={out}",
-        "--trainer.enable_progress_bar=false", *extra,
+        sys.executable,
+        "-m",
+        "foresight_pl",
+        "extract",
+        "--config",
+        str(CONFIG),
+        f"--data.init_args.shards={shards}",
+        f"--trainer.callbacks.init_args.out_dir={out}",
+        "--trainer.enable_progress_bar=false",
+        *extra,
     ]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
 
@@ -67,8 +74,9 @@ def test_ddp_extraction_writes_every_episode_once_and_resumes(tiny_rollouts, tmp
 
     # Stored features equal an in-process extraction with the same (seeded) backbone, to float16 precision.
     torch.manual_seed(0)
-    backbone = VJEPA2Backbone(preset="tiny", predictor_preset="tiny", action_dim=4, chunk_len=8,
-                              context_len=8, img_size=64).eval()
+    backbone = VJEPA2Backbone(
+        preset="tiny", predictor_preset="tiny", action_dim=4, chunk_len=8, context_len=8, img_size=64
+    ).eval()
     for episode_id in (expected[1], expected[5]):
         episode = next(iter_episodes(tiny_rollouts, [episode_id]))
         ref = extract_episode_features(backbone, episode.frames, episode.chunks, episode.states)

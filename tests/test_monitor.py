@@ -99,8 +99,16 @@ def pipeline(tiny_rollouts, tmp_path_factory, one_thread):
     features = root / "features"
     write_feature_shards(list(records.values()), features, backbone_info=extractor.backbone_info())
     detectors = {head: _fit_detector(features, head, root / f"det_{head}") for head in HEADS}
-    return {"root": root, "rollouts": tiny_rollouts, "predictor": pred_ckpt, "backbone": backbone,
-            "episodes": episodes, "records": records, "features": features, "detectors": detectors}
+    return {
+        "root": root,
+        "rollouts": tiny_rollouts,
+        "predictor": pred_ckpt,
+        "backbone": backbone,
+        "episodes": episodes,
+        "records": records,
+        "features": features,
+        "detectors": detectors,
+    }
 
 
 def _offline_scores(detector_ckpt: Path, xs: list[np.ndarray]) -> list[np.ndarray]:
@@ -112,8 +120,9 @@ def _offline_scores(detector_ckpt: Path, xs: list[np.ndarray]) -> list[np.ndarra
 
 def _replay(monitor: FailureMonitor, ep, upto: int | None = None) -> list[MonitorStep]:
     n = ep.num_calls if upto is None else upto
-    return monitor.run_episode(ep.frames[:n], ep.chunks[:n], None if ep.states is None else ep.states[:n],
-                               episode_id=ep.episode_id)
+    return monitor.run_episode(
+        ep.frames[:n], ep.chunks[:n], None if ep.states is None else ep.states[:n], episode_id=ep.episode_id
+    )
 
 
 # -- equivalence with the offline pipeline ------------------------------------------------------------------
@@ -142,8 +151,10 @@ def test_monitor_scores_and_alarms_equal_offline_pipeline(pipeline, head):
         np.testing.assert_array_equal(thresholds, band_at(band.delta, ep.num_calls))
         expected_alarm = first_alarm(ref32, band)
         assert monitor.first_alarm_call == expected_alarm
-        print(f"{head} {ep_id}: max |online - offline| = {np.abs(scores - ref32).max():.2e} (fp32), "
-              f"{np.abs(scores - ref16).max():.2e} (float16 shards); first alarm {expected_alarm}")
+        print(
+            f"{head} {ep_id}: max |online - offline| = {np.abs(scores - ref32).max():.2e} (fp32), "
+            f"{np.abs(scores - ref16).max():.2e} (float16 shards); first alarm {expected_alarm}"
+        )
         assert [s.alarm for s in steps] == [expected_alarm is not None and t >= expected_alarm
                                             for t in range(ep.num_calls)]  # fmt: skip
         assert [s.crossed for s in steps] == exceedances(scores, band).tolist()
@@ -162,12 +173,12 @@ def test_loaded_weights_are_the_checkpoints(pipeline):
     ckpt = torch.load(pipeline["predictor"], map_location="cpu", weights_only=True)
     monitor = FailureMonitor.from_checkpoints(pipeline["predictor"], pipeline["detectors"]["lstm"], alpha=0.1)
     own = monitor.backbone.state_dict()
-    saved = {k[len("backbone."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("backbone.")}
+    saved = {k[len("backbone.") :]: v for k, v in ckpt["state_dict"].items() if k.startswith("backbone.")}
     assert set(own) == set(saved)
     assert all(torch.equal(own[k], saved[k]) for k in own)
     assert state_dict_digest(monitor.backbone.encoder) == ckpt["encoder_digest"]
     det = torch.load(pipeline["detectors"]["lstm"], map_location="cpu", weights_only=False)
-    head_saved = {k[len("head."):]: v for k, v in det["state_dict"].items() if k.startswith("head.")}
+    head_saved = {k[len("head.") :]: v for k, v in det["state_dict"].items() if k.startswith("head.")}
     assert all(torch.equal(monitor.head.state_dict()[k], v) for k, v in head_saved.items())
     longest = max(pipeline["episodes"][e].num_calls for e in SPLIT["calib"])
     assert monitor.band.alpha == 0.1 and monitor.band.horizon == longest  # padded to the longest success
@@ -324,8 +335,9 @@ def test_checkpoint_errors_are_clear(pipeline, tmp_path):
         FailureMonitor.from_checkpoints(pipeline["predictor"], uncalibrated, alpha=0.1)
     # Scores only, or the band of another file.
     assert FailureMonitor.from_checkpoints(pipeline["predictor"], uncalibrated, alpha=None).delta is None
-    other = FailureMonitor.from_checkpoints(pipeline["predictor"], uncalibrated, alpha=0.1,
-                                            bands=det.parent / "bands.json")
+    other = FailureMonitor.from_checkpoints(
+        pipeline["predictor"], uncalibrated, alpha=0.1, bands=det.parent / "bands.json"
+    )
     assert other.band.alpha == 0.1
 
 
@@ -338,8 +350,15 @@ def test_predictor_checkpoint_from_python_needs_the_backbone(pipeline, tmp_path)
     ep = pipeline["episodes"]["ep00005"]
     batch = {"frames": torch.from_numpy(ep.frames[:8][None]), "chunks": torch.from_numpy(ep.chunks[:8][None]),
              "states": torch.from_numpy(ep.states[:8][None])}  # fmt: skip
-    trainer = Trainer(max_steps=1, accelerator="cpu", logger=False, enable_progress_bar=False,
-                      enable_model_summary=False, enable_checkpointing=False, default_root_dir=tmp_path)
+    trainer = Trainer(
+        max_steps=1,
+        accelerator="cpu",
+        logger=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        enable_checkpointing=False,
+        default_root_dir=tmp_path,
+    )
     trainer.fit(module, train_dataloaders=torch.utils.data.DataLoader([batch], batch_size=None))
     path = tmp_path / "python.ckpt"
     trainer.save_checkpoint(path)
@@ -347,8 +366,10 @@ def test_predictor_checkpoint_from_python_needs_the_backbone(pipeline, tmp_path)
     with pytest.raises(CheckpointError, match=r"does not record how its backbone was built.*pass backbone="):
         FailureMonitor.from_checkpoints(path, det)
     monitor = FailureMonitor.from_checkpoints(path, det, backbone=spec)
-    assert torch.equal(monitor.backbone.predictor.state_dict()["predictor_embed.weight"],
-                       module.backbone.predictor.state_dict()["predictor_embed.weight"])
+    assert torch.equal(
+        monitor.backbone.predictor.state_dict()["predictor_embed.weight"],
+        module.backbone.predictor.state_dict()["predictor_embed.weight"],
+    )
     assert state_dict_digest(monitor.backbone.encoder) == state_dict_digest(module.backbone.encoder)
 
 
@@ -356,16 +377,32 @@ def test_predictor_checkpoint_from_python_needs_the_backbone(pipeline, tmp_path)
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "foresight_pl", "monitor", "replay", "--threads", "1", *args],
-                          capture_output=True, text=True, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "foresight_pl", "monitor", "replay", "--threads", "1", *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
 
 
 def test_replay_cli_prints_one_line_per_call_summary_and_figure(pipeline, tmp_path):
     ep = pipeline["episodes"]["ep00002"]
     det = pipeline["detectors"]["transformer"]
     figure = tmp_path / "scores.png"
-    result = _cli("--predictor", str(pipeline["predictor"]), "--detector", str(det), "--shards",
-                  str(pipeline["rollouts"]), "--episode", ep.episode_id, "--alpha", "0.5", "--figure", str(figure))
+    result = _cli(
+        "--predictor",
+        str(pipeline["predictor"]),
+        "--detector",
+        str(det),
+        "--shards",
+        str(pipeline["rollouts"]),
+        "--episode",
+        ep.episode_id,
+        "--alpha",
+        "0.5",
+        "--figure",
+        str(figure),
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     lines = result.stdout.splitlines()
     rows = [ln.split() for ln in lines if ln[:5].strip().isdigit()]
@@ -395,8 +432,16 @@ def test_replay_summary_only_in_process(pipeline, capsys):
 
 
 def test_replay_cli_missing_episode_exits_2(pipeline):
-    result = _cli("--predictor", str(pipeline["predictor"]), "--detector", str(pipeline["detectors"]["mlp"]),
-                  "--shards", str(pipeline["rollouts"]), "--episode", "ep99999")
+    result = _cli(
+        "--predictor",
+        str(pipeline["predictor"]),
+        "--detector",
+        str(pipeline["detectors"]["mlp"]),
+        "--shards",
+        str(pipeline["rollouts"]),
+        "--episode",
+        "ep99999",
+    )
     assert result.returncode == 2
     assert "foresight: error: episode 'ep99999' is not in" in result.stderr
     assert "lists 6 episodes: ep00000" in result.stderr and "Traceback" not in result.stderr

@@ -71,8 +71,14 @@ def test_tiny_config_parses(capsys):
 
 def test_copy_last_init_through_the_cli(tmp_path, capsys):
     prefix = "--model.init_args.backbone.init_args."
-    argv = ["fit", "--config", str(CONFIGS / "tiny.yaml"), f"{prefix}predictor_init=copy_last",
-            f"--data.init_args.shards={tmp_path}", f"--trainer.default_root_dir={tmp_path}"]
+    argv = [
+        "fit",
+        "--config",
+        str(CONFIGS / "tiny.yaml"),
+        f"{prefix}predictor_init=copy_last",
+        f"--data.init_args.shards={tmp_path}",
+        f"--trainer.default_root_dir={tmp_path}",
+    ]
     # The tiny predictor (64 wide) is narrower than its encoder (96): a clear message, no traceback.
     assert foresight_main(argv) == 2
     err = capsys.readouterr().err

@@ -41,16 +41,23 @@ def truncated(episodes, lengths):
     for ep, t in zip(episodes, lengths):
         onset = ep.failure_onset if ep.failure_onset is not None and ep.failure_onset < t else None
         yield dataclasses.replace(
-            ep, frames=ep.frames[:t], chunks=ep.chunks[:t],
+            ep,
+            frames=ep.frames[:t],
+            chunks=ep.chunks[:t],
             states=None if ep.states is None else ep.states[:t],
-            policy_features=None if ep.policy_features is None else ep.policy_features[:t], failure_onset=onset,
+            policy_features=None if ep.policy_features is None else ep.policy_features[:t],
+            failure_onset=onset,
         )
 
 
 def write_set(out: Path, lengths: list[int], seed: int = 0, max_calls: int = 80) -> Path:
     """Synthetic rollout shards + a split with enough validation episodes for 2 ranks."""
-    index = write_rollout_shards(truncated(generate_episodes(len(lengths), seed, size=64), lengths), out,
-                                 dataset="synthetic-tabletop", max_calls_per_shard=max_calls)
+    index = write_rollout_shards(
+        truncated(generate_episodes(len(lengths), seed, size=64), lengths),
+        out,
+        dataset="synthetic-tabletop",
+        max_calls_per_shard=max_calls,
+    )
     make_splits(index, ratios=(3, 1, 1)).to_path(out)
     return out
 
@@ -97,8 +104,9 @@ def test_training_loader_same_length_on_uneven_ranks_and_disjoint_shards(shards)
     dm = RolloutDataModule(str(shards), batch_size=2, num_workers=2)
     index = read_index(shards)
     rank_shards = [split_round_robin(dm.train_plan.shard_files, r, 2) for r in range(2)]
-    per_rank_clips = [sum(dm.train_plan.clips_in(dm.train_plan.shard_episodes[s], K, K, True) for s in rs)
-                      for rs in rank_shards]
+    per_rank_clips = [
+        sum(dm.train_plan.clips_in(dm.train_plan.shard_episodes[s], K, K, True) for s in rs) for rs in rank_shards
+    ]
     assert per_rank_clips[0] != per_rank_clips[1]  # the shards really are uneven
     keys = []
     for rank in range(2):
@@ -137,10 +145,19 @@ def test_action_dim_and_chunk_len_mismatch_fail_before_training(shards, tmp_path
     with pytest.raises(ConfigError, match=r"chunk_len mismatch: the data config says 10 .* chunk_len 8"):
         RolloutDataModule(str(shards), chunk_len=10)
     # Through the console entry point: the backbone's chunk length is checked in setup, before any step.
-    code = cli_main(["fit", "--config", str(TINY), "--data.shards", str(shards),
-                     "--model.init_args.backbone.init_args.chunk_len=10",
-                     f"--trainer.default_root_dir={tmp_path}", f"--trainer.logger.init_args.save_dir={tmp_path}",
-                     f"--trainer.callbacks.init_args.dirpath={tmp_path / 'ck'}"])
+    code = cli_main(
+        [
+            "fit",
+            "--config",
+            str(TINY),
+            "--data.shards",
+            str(shards),
+            "--model.init_args.backbone.init_args.chunk_len=10",
+            f"--trainer.default_root_dir={tmp_path}",
+            f"--trainer.logger.init_args.save_dir={tmp_path}",
+            f"--trainer.callbacks.init_args.dirpath={tmp_path / 'ck'}",
+        ]
+    )
     err = capsys.readouterr().err
     assert code == 2
     assert "chunk_len mismatch: the model's backbone (VJEPA2Backbone) says 10" in err and "chunk_len 8" in err
@@ -189,9 +206,17 @@ def _module_and_data(shards: Path, **data_kw) -> tuple[ACPredictorModule, Rollou
 
 
 def _trainer(tmp: Path, **kw) -> Trainer:
-    defaults = dict(accelerator="cpu", devices=1, logger=False, enable_progress_bar=False,
-                    enable_model_summary=False, enable_checkpointing=False, num_sanity_val_steps=0,
-                    gradient_clip_val=1.0, default_root_dir=str(tmp))
+    defaults = dict(
+        accelerator="cpu",
+        devices=1,
+        logger=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        enable_checkpointing=False,
+        num_sanity_val_steps=0,
+        gradient_clip_val=1.0,
+        default_root_dir=str(tmp),
+    )
     defaults.update(kw)
     return Trainer(**defaults)
 
@@ -253,8 +278,12 @@ def test_resume_continues_step_count_and_lr_schedule(shards, tmp_path):
 # ------------------------------------------------------------------------------------------- token cache
 def test_token_cache_equals_the_encoder_and_trains_identically(shards, tmp_path):
     out = tmp_path / "tokens"
-    assert cli_main(["cache-tokens", "--config", str(TINY), "--shards", str(shards), "--out", str(out),
-                     "--batch-frames", "32"]) == 0
+    assert (
+        cli_main(
+            ["cache-tokens", "--config", str(TINY), "--shards", str(shards), "--out", str(out), "--batch-frames", "32"]
+        )
+        == 0
+    )
     backbone = build_backbone_from_config(yaml.safe_load(TINY.read_text()))
     info = json.loads((out / "tokens.json").read_text())
     assert info["encoder_digest"] == state_dict_digest(backbone.encoder)
@@ -273,10 +302,24 @@ def test_token_cache_equals_the_encoder_and_trains_identically(shards, tmp_path)
         loss_t = module.losses(b_tokens)[0]["loss"]
     assert loss_t.item() == pytest.approx(loss_f.item(), rel=2e-3)
     # `foresight fit` on the cache (in bf16-mixed): its seeded random tiny encoder is the one that wrote it.
-    assert cli_main(["fit", "--config", str(TINY), "--data.shards", str(out), "--trainer.max_steps=2",
-                     "--trainer.precision=bf16-mixed",
-                     f"--trainer.default_root_dir={tmp_path}", f"--trainer.logger.init_args.save_dir={tmp_path}",
-                     f"--trainer.callbacks.init_args.dirpath={tmp_path / 'ck'}", "--data.num_workers=0"]) == 0
+    assert (
+        cli_main(
+            [
+                "fit",
+                "--config",
+                str(TINY),
+                "--data.shards",
+                str(out),
+                "--trainer.max_steps=2",
+                "--trainer.precision=bf16-mixed",
+                f"--trainer.default_root_dir={tmp_path}",
+                f"--trainer.logger.init_args.save_dir={tmp_path}",
+                f"--trainer.callbacks.init_args.dirpath={tmp_path / 'ck'}",
+                "--data.num_workers=0",
+            ]
+        )
+        == 0
+    )
     assert (tmp_path / "ck" / "last.ckpt").is_file()
     # Another encoder (another seed) refuses the cache before training.
     other = ACPredictorModule(VJEPA2Backbone(preset="tiny", predictor_preset="tiny", action_dim=4, chunk_len=8))
@@ -303,18 +346,38 @@ def test_ddp_two_cpu_ranks_uneven_shards(shards, tmp_path):
     trace = tmp_path / "trace"
     trace_cls = "foresight_pl.predictor.callbacks.TrainingTrace"
     callback = json.dumps({"class_path": trace_cls, "init_args": {"dirpath": str(trace)}})
-    cmd = [sys.executable, "-m", "foresight_pl", "fit", "--config", str(TINY), "--data.shards", str(shards),
-           "--trainer.accelerator=cpu", "--trainer.devices=2", "--trainer.strategy=ddp",
-           "--trainer.max_epochs=2", "--data.batch_size=2", "--data.num_workers=1",
-           f"--trainer.default_root_dir={tmp_path}", f"--trainer.logger.init_args.save_dir={tmp_path}",
-           f"--trainer.callbacks.init_args.dirpath={tmp_path / 'ck'}", f"--trainer.callbacks+={callback}"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "foresight_pl",
+        "fit",
+        "--config",
+        str(TINY),
+        "--data.shards",
+        str(shards),
+        "--trainer.accelerator=cpu",
+        "--trainer.devices=2",
+        "--trainer.strategy=ddp",
+        "--trainer.max_epochs=2",
+        "--data.batch_size=2",
+        "--data.num_workers=1",
+        f"--trainer.default_root_dir={tmp_path}",
+        f"--trainer.logger.init_args.save_dir={tmp_path}",
+        f"--trainer.callbacks.init_args.dirpath={tmp_path / 'ck'}",
+        f"--trainer.callbacks+={callback}",
+    ]
     result = subprocess.run(cmd, capture_output=True, text=True, timeout=240, cwd=tmp_path)
     assert result.returncode == 0, result.stderr[-3000:]
     ranks = [json.loads((trace / f"rank{r}.json").read_text()) for r in range(2)]
     dm = RolloutDataModule(str(shards), batch_size=2, num_workers=0)
     n = dm.num_train_clips // (2 * 2)
-    per_rank = [sum(dm.train_plan.clips_in(dm.train_plan.shard_episodes[s], K, K, True)
-                    for s in split_round_robin(dm.train_plan.shard_files, r, 2)) for r in range(2)]
+    per_rank = [
+        sum(
+            dm.train_plan.clips_in(dm.train_plan.shard_episodes[s], K, K, True)
+            for s in split_round_robin(dm.train_plan.shard_files, r, 2)
+        )
+        for r in range(2)
+    ]
     assert per_rank[0] != per_rank[1]  # uneven on purpose: without equalisation one rank would wait forever
     assert [r["world_size"] for r in ranks] == [2, 2]
     assert ranks[0]["batches_per_epoch"] == ranks[1]["batches_per_epoch"] == [n, n]

@@ -168,12 +168,14 @@ def test_init_from_copies_predictor_weights_and_checks_every_key(tmp_path):
     path = tmp_path / "pred.ckpt"
     torch.save({"state_dict": trained.state_dict()}, path)
     torch.manual_seed(1)
-    fresh = ACPredictorModule(VJEPA2Backbone(preset="tiny", predictor_preset="tiny", action_dim=4, chunk_len=8),
-                              init_from=str(path))
+    fresh = ACPredictorModule(
+        VJEPA2Backbone(preset="tiny", predictor_preset="tiny", action_dim=4, chunk_len=8), init_from=str(path)
+    )
     assert state_dict_digest(fresh.predictor) == state_dict_digest(trained.predictor)
     assert state_dict_digest(fresh.encoder) != state_dict_digest(trained.encoder)  # encoder weights not taken
-    wider = VJEPA2Backbone(preset="tiny", predictor_preset="tiny", action_dim=4, chunk_len=8, predictor_width=96,
-                           predictor_heads=3)
+    wider = VJEPA2Backbone(
+        preset="tiny", predictor_preset="tiny", action_dim=4, chunk_len=8, predictor_width=96, predictor_heads=3
+    )
     with pytest.raises(CheckpointError, match=r"shape mismatches \['predictor_embed.weight: checkpoint \(64, 96\)"):
         ACPredictorModule(wider, init_from=str(path))
 

@@ -24,8 +24,12 @@ def n_params(module: torch.nn.Module) -> int:
 
 @pytest.mark.parametrize(
     ("preset", "expected"),
-    [("vit_large", 303_885_312), ("vit_huge", 631_648_000), ("vit_giant", 1_012_173_952),
-     ("vit_giant_384", 1_012_173_952)],
+    [
+        ("vit_large", 303_885_312),
+        ("vit_huge", 631_648_000),
+        ("vit_giant", 1_012_173_952),
+        ("vit_giant_384", 1_012_173_952),
+    ],
 )
 def test_encoder_sizes_on_meta_device(preset, expected):
     with torch.device("meta"):
@@ -89,8 +93,16 @@ def test_shapes_and_frozen_encoder():
 def test_backbone_api_reproduces_the_fixture(dtype, tol):
     ref = torch.load(FIXTURE, weights_only=False)
     s = ref if dtype == torch.float32 else ref["fp64"]
-    bb = VJEPA2Backbone(preset="tiny_ref", predictor_preset="tiny_ref", action_dim=7, chunk_len=1,
-                        action_token="sum", use_state=True, state_dim=7, context_len=4)
+    bb = VJEPA2Backbone(
+        preset="tiny_ref",
+        predictor_preset="tiny_ref",
+        action_dim=7,
+        chunk_len=1,
+        action_token="sum",
+        use_state=True,
+        state_dim=7,
+        context_len=4,
+    )
     bb.encoder.load_state_dict(ref["encoder_state_dict"], strict=True)
     sd = {k: v for k, v in ref["predictor_state_dict"].items() if not k.startswith("extrinsics_encoder.")}
     bb.predictor.load_state_dict(sd, strict=True)
@@ -115,8 +127,9 @@ def test_backbone_api_reproduces_the_fixture(dtype, tol):
 
 def test_action_tokens_flatten_and_sum():
     flat = VJEPA2Backbone(preset="tiny", predictor_preset="tiny", action_dim=2, chunk_len=3)
-    summ = VJEPA2Backbone(preset="tiny", predictor_preset="tiny", action_dim=2, chunk_len=3,
-                          action_token="sum", exec_horizon=2)
+    summ = VJEPA2Backbone(
+        preset="tiny", predictor_preset="tiny", action_dim=2, chunk_len=3, action_token="sum", exec_horizon=2
+    )
     chunks = torch.arange(12.0).view(1, 2, 3, 2)
     assert flat.predictor.action_encoder.in_features == 6
     assert summ.predictor.action_encoder.in_features == 2
@@ -174,8 +187,20 @@ def test_lightning_style_config_builds_the_backbone():
     parser = ArgumentParser(exit_on_error=False)
     parser.add_subclass_arguments(Backbone, "backbone")
     path = "foresight_pl.backbones.vjepa2.backbone.VJEPA2Backbone"
-    cfg = parser.parse_object({"backbone": {"class_path": path, "init_args": {
-        "preset": "tiny", "action_dim": 7, "chunk_len": 2, "action_token": "sum", "exec_horizon": 1}}})
+    cfg = parser.parse_object(
+        {
+            "backbone": {
+                "class_path": path,
+                "init_args": {
+                    "preset": "tiny",
+                    "action_dim": 7,
+                    "chunk_len": 2,
+                    "action_token": "sum",
+                    "exec_horizon": 1,
+                },
+            }
+        }
+    )
     bb = parser.instantiate(cfg).backbone
     assert isinstance(bb, VJEPA2Backbone)
     assert (bb.action_dim, bb.chunk_len, bb.exec_horizon, bb.predictor.action_encoder.in_features) == (7, 2, 1, 7)
@@ -191,8 +216,14 @@ def test_lightning_style_config_builds_the_backbone():
 @pytest.mark.parametrize("width", [96, 128])
 def test_copy_last_init_predicts_the_input_frame(width):
     torch.manual_seed(0)
-    bb = VJEPA2Backbone(preset="tiny", predictor_width=width, predictor_heads=width // 32, use_state=True,
-                        state_dim=4, predictor_init="copy_last")
+    bb = VJEPA2Backbone(
+        preset="tiny",
+        predictor_width=width,
+        predictor_heads=width // 32,
+        use_state=True,
+        state_dim=4,
+        predictor_init="copy_last",
+    )
     tokens = F.layer_norm(torch.randn(2, 5, bb.tokens_per_frame, bb.feature_dim), (bb.feature_dim,))
     chunks, states = torch.randn(2, 5, 8, 4), torch.randn(2, 5, 4)
     pred = bb.predict(tokens, chunks, states)
@@ -212,7 +243,12 @@ def test_copy_last_init_errors():
     with pytest.raises(ConfigError, match="width 64 < encoder width 96"):
         VJEPA2Backbone(preset="tiny", predictor_init="copy_last")
     with pytest.raises(ConfigError, match="cannot be combined with predictor_checkpoint"):
-        VJEPA2Backbone(preset="tiny", predictor_width=96, predictor_heads=3, predictor_init="copy_last",
-                       predictor_checkpoint="ac.pt")
+        VJEPA2Backbone(
+            preset="tiny",
+            predictor_width=96,
+            predictor_heads=3,
+            predictor_init="copy_last",
+            predictor_checkpoint="ac.pt",
+        )
     with pytest.raises(ConfigError, match="'random' or 'copy_last', found 'identity'"):
         VJEPA2Backbone(preset="tiny", predictor_init="identity")

@@ -21,8 +21,16 @@ from foresight_pl.backbones.vjepa2.encoder import VJEPA2Encoder
 from foresight_pl.errors import CheckpointError
 
 FIXTURE = Path(__file__).parent / "fixtures" / "vjepa2_tiny_reference.pt"
-OFFICIAL_KW = dict(preset="tiny_ref", predictor_preset="tiny_ref", action_dim=7, chunk_len=1, action_token="sum",
-                   use_state=True, state_dim=7, context_len=4)
+OFFICIAL_KW = dict(
+    preset="tiny_ref",
+    predictor_preset="tiny_ref",
+    action_dim=7,
+    chunk_len=1,
+    action_token="sum",
+    use_state=True,
+    state_dim=7,
+    context_len=4,
+)
 
 
 @pytest.fixture(scope="module")
@@ -37,8 +45,18 @@ def official_layout(ref: dict) -> dict:
     target = {"module.backbone." + k: v + 0.01 for k, v in ref["encoder_state_dict"].items()}
     pred = {"module." + k: v.clone() for k, v in ref["predictor_state_dict"].items()}
     opt = {"state": {0: {"step": torch.tensor(3.0), "exp_avg": torch.zeros(3)}}, "param_groups": [{"lr": 1e-4}]}
-    return {"encoder": enc, "target_encoder": target, "predictor": pred, "opt": opt, "scaler": None,
-            "epoch": 3, "loss": 0.25, "batch_size": 8, "world_size": 32, "lr": 4.25e-4}
+    return {
+        "encoder": enc,
+        "target_encoder": target,
+        "predictor": pred,
+        "opt": opt,
+        "scaler": None,
+        "epoch": 3,
+        "loss": 0.25,
+        "batch_size": 8,
+        "world_size": 32,
+        "lr": 4.25e-4,
+    }
 
 
 def save(obj: dict, path: Path) -> str:
@@ -107,8 +125,11 @@ def test_wrong_shape_names_key_and_shapes(ref, tmp_path):
     ck = official_layout(ref)
     ck["encoder"]["module.backbone.blocks.0.attn.qkv.weight"] = torch.zeros(576, 190)
     path = save(ck, tmp_path / "vith.pt")
-    with pytest.raises(CheckpointError, match=r"1 mis-shaped.*blocks\.0\.attn\.qkv\.weight \(file \[576, 190\], "
-                       r"model \[576, 192\]\)"):
+    with pytest.raises(
+        CheckpointError,
+        match=r"1 mis-shaped.*blocks\.0\.attn\.qkv\.weight \(file \[576, 190\], "
+        r"model \[576, 192\]\)",
+    ):
         VJEPA2Backbone(**OFFICIAL_KW, checkpoint=path)
 
 

@@ -40,8 +40,18 @@ def perturb(module: nn.Module, seed: int) -> None:
 def test_encoder_matches_official_on_random_configs(dim, heads, frames, height, width):
     torch.manual_seed(0)
     theirs = official_vit.VisionTransformer(
-        img_size=(height, width), patch_size=16, num_frames=frames, tubelet_size=2, embed_dim=dim, depth=2,
-        num_heads=heads, mlp_ratio=4.0, qkv_bias=True, norm_layer=LN6, use_sdpa=True, use_rope=True,
+        img_size=(height, width),
+        patch_size=16,
+        num_frames=frames,
+        tubelet_size=2,
+        embed_dim=dim,
+        depth=2,
+        num_heads=heads,
+        mlp_ratio=4.0,
+        qkv_bias=True,
+        norm_layer=LN6,
+        use_sdpa=True,
+        use_rope=True,
     ).eval()
     perturb(theirs, 1)
     ours = VJEPA2Encoder(embed_dim=dim, depth=2, num_heads=heads, mlp_hidden=4 * dim).eval()
@@ -60,13 +70,34 @@ def test_predictor_matches_official_on_a_random_config(use_extrinsics):
     # 3x3 grid (48 px), 5 steps, width 96 with 2 heads (hd 48), 3 blocks, 5-D actions (extrinsics 4-D).
     torch.manual_seed(3)
     theirs = official_ac.VisionTransformerPredictorAC(
-        img_size=(48, 48), patch_size=16, num_frames=16, tubelet_size=2, embed_dim=80, predictor_embed_dim=96,
-        depth=3, num_heads=2, mlp_ratio=4.0, qkv_bias=True, norm_layer=LN6, is_frame_causal=True, use_rope=True,
-        action_embed_dim=5, use_extrinsics=use_extrinsics,
+        img_size=(48, 48),
+        patch_size=16,
+        num_frames=16,
+        tubelet_size=2,
+        embed_dim=80,
+        predictor_embed_dim=96,
+        depth=3,
+        num_heads=2,
+        mlp_ratio=4.0,
+        qkv_bias=True,
+        norm_layer=LN6,
+        is_frame_causal=True,
+        use_rope=True,
+        action_embed_dim=5,
+        use_extrinsics=use_extrinsics,
     ).eval()
     perturb(theirs, 4)
-    ours = ACPredictor(embed_dim=80, predictor_embed_dim=96, depth=3, num_heads=2, action_dim=5, state_dim=5,
-                       extrinsics_dim=4, use_extrinsics=use_extrinsics, grid_size=(3, 3)).eval()
+    ours = ACPredictor(
+        embed_dim=80,
+        predictor_embed_dim=96,
+        depth=3,
+        num_heads=2,
+        action_dim=5,
+        state_dim=5,
+        extrinsics_dim=4,
+        use_extrinsics=use_extrinsics,
+        grid_size=(3, 3),
+    ).eval()
     ours.load_state_dict(theirs.state_dict(), strict=True)
     gen = torch.Generator().manual_seed(5)
     b, t = 2, 5
@@ -80,8 +111,16 @@ def test_predictor_matches_official_on_a_random_config(use_extrinsics):
 
 def test_predictor_runs_past_the_reference_mask_capacity():
     # The reference slices a mask built for num_frames // 2 steps; ours builds it for any length.
-    pred = ACPredictor(embed_dim=32, predictor_embed_dim=32, depth=1, num_heads=1, action_dim=2, state_dim=None,
-                       extrinsics_dim=None, grid_size=(1, 1)).eval()
+    pred = ACPredictor(
+        embed_dim=32,
+        predictor_embed_dim=32,
+        depth=1,
+        num_heads=1,
+        action_dim=2,
+        state_dim=None,
+        extrinsics_dim=None,
+        grid_size=(1, 1),
+    ).eval()
     x = torch.randn(1, 40, 1, 32)
     with torch.no_grad():
         full = pred(x, torch.randn(1, 40, 2))
@@ -112,8 +151,16 @@ def test_bf16_autocast_is_close_to_fp32():
 def test_activation_checkpointing_gives_the_same_gradients():
     torch.manual_seed(0)
     plain = VJEPA2Backbone.tiny_for_tests()
-    ckpt = VJEPA2Backbone(preset="tiny", predictor_preset="tiny", action_dim=4, chunk_len=3, use_state=True,
-                          state_dim=5, context_len=4, activation_checkpointing=True)
+    ckpt = VJEPA2Backbone(
+        preset="tiny",
+        predictor_preset="tiny",
+        action_dim=4,
+        chunk_len=3,
+        use_state=True,
+        state_dim=5,
+        context_len=4,
+        activation_checkpointing=True,
+    )
     ckpt.load_state_dict(plain.state_dict())
     tokens = plain.encode(torch.randint(0, 256, (2, 4, 64, 64, 3), dtype=torch.uint8))
     chunks, states = torch.randn(2, 3, 3, 4), torch.randn(2, 4, 5)

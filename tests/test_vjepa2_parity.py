@@ -125,8 +125,9 @@ def test_predictor_outputs(ref, dtype, extrinsics):
     with torch.no_grad():
         out = pred(h, s["actions"], s["states"], s["extrinsics"] if extrinsics else None)
         # The 4-D (B, T, N, D) layout gives the same numbers as the reference's flat (B, T*N, D).
-        out4 = pred(h.view(h.shape[0], -1, 16, h.shape[-1]), s["actions"], s["states"],
-                    s["extrinsics"] if extrinsics else None)
+        out4 = pred(
+            h.view(h.shape[0], -1, 16, h.shape[-1]), s["actions"], s["states"], s["extrinsics"] if extrinsics else None
+        )
     expected = s["predictor_ext_output" if extrinsics else "predictor_output"]
     assert maxdiff(out, expected) <= TOL[dtype]
     assert maxdiff(out4.flatten(1, 2), expected) <= TOL[dtype]

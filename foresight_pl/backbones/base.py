@@ -54,9 +54,7 @@ class Backbone(nn.Module, ABC):
         """Encode preprocessed frames, one per step: (B, K, 3, H, W) -> (B, K, N, D)."""
 
     @abstractmethod
-    def predict(
-        self, tokens: torch.Tensor, chunks: torch.Tensor, states: torch.Tensor | None = None
-    ) -> torch.Tensor:
+    def predict(self, tokens: torch.Tensor, chunks: torch.Tensor, states: torch.Tensor | None = None) -> torch.Tensor:
         """Predict the latent after each chunk: (B, K, N, D), (B, K, H, A), (B, K, S) -> (B, K, N, D)."""
 
     @classmethod
@@ -121,8 +119,12 @@ class Backbone(nn.Module, ABC):
 
 
 def default_training_losses(
-    backbone: Backbone | Any, targets: torch.Tensor, chunks: torch.Tensor, states: torch.Tensor | None,
-    *, rollout_steps: int = 2,
+    backbone: Backbone | Any,
+    targets: torch.Tensor,
+    chunks: torch.Tensor,
+    states: torch.Tensor | None,
+    *,
+    rollout_steps: int = 2,
 ) -> dict[str, torch.Tensor]:
     """The AC objective of any object with ``predict`` (see :meth:`Backbone.training_losses`)."""
     from foresight_pl.backbones.objective import ac_training_losses

@@ -41,9 +41,7 @@ def _list(keys: Iterable[str]) -> str:
     return shown + (f", ... ({len(keys) - SHOW} more)" if len(keys) > SHOW else "")
 
 
-def check_state_dict(
-    model: nn.Module, state: Mapping[str, torch.Tensor], path: str | os.PathLike, what: str
-) -> None:
+def check_state_dict(model: nn.Module, state: Mapping[str, torch.Tensor], path: str | os.PathLike, what: str) -> None:
     """Raise a CheckpointError naming file, counts and the first missing / unexpected / mis-shaped keys."""
     expected = model.state_dict()
     missing = [k for k in expected if k not in state]

@@ -322,8 +322,14 @@ class Band:
         """
         delta = np.asarray(delta, dtype=np.float64)
         q_hat = math.inf if delta.size and np.all(np.isposinf(delta)) else 0.0
-        return cls(alpha=float(alpha), mu=delta.copy(), sigma=np.zeros_like(delta), q_hat=q_hat, delta=delta,
-                   extra=dict(extra or {}))
+        return cls(
+            alpha=float(alpha),
+            mu=delta.copy(),
+            sigma=np.zeros_like(delta),
+            q_hat=q_hat,
+            delta=delta,
+            extra=dict(extra or {}),
+        )
 
     def to_json(self, path: str | Path | None = None) -> str:
         """The band as a JSON string, also written to `path` if given."""

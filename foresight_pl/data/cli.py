@@ -156,7 +156,11 @@ def build_parser() -> ArgumentParser:
 
 
 ACTIONS: dict[str, Callable[[Namespace], int]] = {
-    "synth": _synth, "convert": _convert, "validate": _validate, "inspect": _inspect, "split": _split,
+    "synth": _synth,
+    "convert": _convert,
+    "validate": _validate,
+    "inspect": _inspect,
+    "split": _split,
 }
 
 

@@ -163,8 +163,7 @@ def run_fold(
             )
         )
     bands = [
-        FoldBand(method.label, fold, b, {"q_hat": _finite_or_str(b.q_hat), "n_calib": b.n_calib})
-        for b in bandset.bands
+        FoldBand(method.label, fold, b, {"q_hat": _finite_or_str(b.q_hat), "n_calib": b.n_calib}) for b in bandset.bands
     ]
     best_score = ckpt.best_model_score
     info = {

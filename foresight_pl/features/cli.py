@@ -10,9 +10,7 @@ def extract_main(argv: Sequence[str]) -> int:
     from foresight_pl.trainer.cli import run_lightning_cli
 
     args = list(argv)
-    if not any(a in ("-h", "--help") for a in args) and not any(
-        a.startswith("--return_predictions") for a in args
-    ):
+    if not any(a in ("-h", "--help") for a in args) and not any(a.startswith("--return_predictions") for a in args):
         # Records go to disk as they come; keeping them in memory too would grow with the data set.
         args.append("--return_predictions=false")
     run_lightning_cli(["predict", *args])

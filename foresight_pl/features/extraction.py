@@ -172,8 +172,10 @@ class FeatureExtractor(pl.LightningModule):
             if hasattr(b, attr):
                 info[attr] = getattr(b, attr)
         for attr, key in (("checkpoint", "encoder_checkpoint"), ("predictor_checkpoint", "predictor_checkpoint")):
-            path = self.predictor_checkpoint if attr == "predictor_checkpoint" and self.predictor_checkpoint else (
-                getattr(b, attr, None)
+            path = (
+                self.predictor_checkpoint
+                if attr == "predictor_checkpoint" and self.predictor_checkpoint
+                else (getattr(b, attr, None))
             )
             info[key] = None if path is None else {"path": str(path), "sha256_16": checkpoint_hash(path)}
         return info
@@ -239,8 +241,11 @@ class FeatureShardWriterCallback(BasePredictionWriter):
         self.merge_timeout_s = 3600.0
 
     def _next_run(self) -> int:
-        runs = [int(m.group(1)) for p in self.out_dir.glob(f"*{PART_SUFFIX}")
-                if (m := _RUN_RE.match(p.name[: -len(PART_SUFFIX)]))]
+        runs = [
+            int(m.group(1))
+            for p in self.out_dir.glob(f"*{PART_SUFFIX}")
+            if (m := _RUN_RE.match(p.name[: -len(PART_SUFFIX)]))
+        ]
         return max(runs, default=-1) + 1
 
     def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:

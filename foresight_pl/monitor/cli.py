@@ -29,14 +29,21 @@ def _parser() -> ArgumentParser:
     rp.add_argument("--episode", required=True, help="episode id to replay (see `foresight data inspect`)")
     rp.add_argument("--alpha", type=float, default=0.1, help="significance level of the band (default 0.1)")
     rp.add_argument("--bands", help="bands.json to use instead of the bands stored in the detector checkpoint")
-    rp.add_argument("--backbone-config", help="predictor YAML config to build the backbone from, for a checkpoint "
-                    "that does not record it (trained from Python rather than `foresight fit`)")
+    rp.add_argument(
+        "--backbone-config",
+        help="predictor YAML config to build the backbone from, for a checkpoint "
+        "that does not record it (trained from Python rather than `foresight fit`)",
+    )
     rp.add_argument("--summary", action="store_true", help="print only the summary, not one line per call")
     rp.add_argument("--figure", help="write the score curve with delta_t over a frame strip to this PNG")
     rp.add_argument("--device", default="cpu", help="torch device (default cpu)")
     rp.add_argument("--dtype", default="float32", choices=DTYPES, help="model dtype (default float32)")
-    rp.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice); beside a policy on "
-                    "the same CPU, give the monitor its own cores")
+    rp.add_argument(
+        "--threads",
+        type=int,
+        help="torch CPU threads (default: torch's choice); beside a policy on "
+        "the same CPU, give the monitor its own cores",
+    )
     sub.add_subcommand("replay", rp, help="replay an episode of rollout shards through the monitor")
     return parser
 
@@ -71,8 +78,14 @@ def replay_main(args: Namespace) -> int:
     if not 0.0 < args.alpha < 1.0 or math.isnan(args.alpha):
         raise ConfigError(f"--alpha: expected a significance level strictly between 0 and 1, found {args.alpha}")
     monitor = FailureMonitor.from_checkpoints(
-        args.predictor, args.detector, alpha=args.alpha, backbone=args.backbone_config, bands=args.bands,
-        device=args.device, dtype=getattr(torch, args.dtype), frame_size=tuple(index.image_size),
+        args.predictor,
+        args.detector,
+        alpha=args.alpha,
+        backbone=args.backbone_config,
+        bands=args.bands,
+        device=args.device,
+        dtype=getattr(torch, args.dtype),
+        frame_size=tuple(index.image_size),
         record_timings=True,
     )
     episode = next(iter_episodes(args.shards, [args.episode]))
@@ -120,7 +133,12 @@ def replay_main(args: Namespace) -> int:
         thresholds = np.array([s.threshold for s in steps])
         outcome = "failure" if episode.label else "success"
         path = plot_score_curve(
-            args.figure, scores, thresholds, alarm, frames=episode.frames, onset=episode.failure_onset,
+            args.figure,
+            scores,
+            thresholds,
+            alarm,
+            frames=episode.frames,
+            onset=episode.failure_onset,
             title=f"{episode.episode_id} ({outcome}), alpha={args.alpha}: online FailureMonitor",
         )
         print(f"wrote {path}")

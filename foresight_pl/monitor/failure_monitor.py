@@ -221,8 +221,16 @@ class FailureMonitor:
                 )
             band = band_set.for_alpha(alpha)
         kind = feature_kind or (payload or {}).get("feature_kind") or "predicted"
-        return cls(bb, head, band, feature_kind=kind, device=device, dtype=dtype, frame_size=frame_size,
-                   record_timings=record_timings)
+        return cls(
+            bb,
+            head,
+            band,
+            feature_kind=kind,
+            device=device,
+            dtype=dtype,
+            frame_size=frame_size,
+            record_timings=record_timings,
+        )
 
     # -- the stream ------------------------------------------------------------------------------------
 
@@ -286,11 +294,17 @@ class FailureMonitor:
             try:
                 x = np.asarray(x, dtype=np.float32)
             except (TypeError, ValueError) as err:
-                raise DataError(f"{self._where()}: expected the {what} as a float array {names}, found "
-                                f"{type(x).__name__}") from err
+                raise DataError(
+                    f"{self._where()}: expected the {what} as a float array {names}, found {type(x).__name__}"
+                ) from err
         arr = x.detach().cpu() if isinstance(x, torch.Tensor) else torch.from_numpy(np.array(x, copy=True))
-        if arr.dtype == torch.bool or arr.is_complex() or not (arr.is_floating_point() or arr.dtype in (
-                torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)):
+        if (
+            arr.dtype == torch.bool
+            or arr.is_complex()
+            or not (
+                arr.is_floating_point() or arr.dtype in (torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)
+            )
+        ):
             raise DataError(f"{self._where()}: expected a real-valued {what} {names}, found dtype {arr.dtype}")
         if tuple(arr.shape) != shape:
             raise DataError(
@@ -318,8 +332,10 @@ class FailureMonitor:
         state_t = None
         if self.state_dim is not None:
             if state is None:
-                raise DataError(f"{self._where()}: the backbone conditions on a proprioceptive state of width "
-                                f"{self.state_dim}, but no state was given")
+                raise DataError(
+                    f"{self._where()}: the backbone conditions on a proprioceptive state of width "
+                    f"{self.state_dim}, but no state was given"
+                )
             state_t = self._check_vector(state, (self.state_dim,), "state", "(state_dim,)")
         timings: dict[str, float] = {}
         clock = self.record_timings
@@ -367,8 +383,14 @@ class FailureMonitor:
         if crossed and self._first_alarm is None:
             self._first_alarm = t
         self.last_timings = timings
-        return MonitorStep(t=t, score=score, threshold=threshold, crossed=crossed,
-                           alarm=self._first_alarm is not None, first_alarm_call=self._first_alarm)
+        return MonitorStep(
+            t=t,
+            score=score,
+            threshold=threshold,
+            crossed=crossed,
+            alarm=self._first_alarm is not None,
+            first_alarm_call=self._first_alarm,
+        )
 
     def run_episode(
         self, frames: Any, chunks: Any, states: Any = None, episode_id: str | None = None
@@ -385,10 +407,18 @@ class FailureMonitor:
 
     def snapshot(self) -> dict[str, Any]:
         """A copy of the stream state (t, ring buffers, detector state, alarm), for :meth:`restore`."""
-        rings = {name: (None if r.buf is None else r.buf.clone(), r.next, r.count)
-                 for name, r in (("tokens", self._tokens), ("chunks", self._chunks), ("states", self._states))}
-        return {"t": self._t, "first_alarm": self._first_alarm, "frame_size": self._frame_size,
-                "episode_id": self.episode_id, "rings": rings, "head_state": copy.deepcopy(self._head_state)}
+        rings = {
+            name: (None if r.buf is None else r.buf.clone(), r.next, r.count)
+            for name, r in (("tokens", self._tokens), ("chunks", self._chunks), ("states", self._states))
+        }
+        return {
+            "t": self._t,
+            "first_alarm": self._first_alarm,
+            "frame_size": self._frame_size,
+            "episode_id": self.episode_id,
+            "rings": rings,
+            "head_state": copy.deepcopy(self._head_state),
+        }
 
     def restore(self, snapshot: dict[str, Any]) -> None:
         """Go back to a :meth:`snapshot` of this monitor (the snapshot stays valid for another restore)."""
@@ -432,8 +462,10 @@ def _backbone_from_spec(spec: Backbone | Mapping[str, Any] | str | Path, where: 
         return build_backbone_from_config(config)
     if isinstance(spec, Mapping) and "class_path" in spec:
         return build_backbone_from_config({"model": {"init_args": {"backbone": dict(spec)}}})
-    raise ConfigError(f"{where}: expected a Backbone, a {{class_path, init_args}} dict or a YAML config path, "
-                      f"found {type(spec).__name__}")
+    raise ConfigError(
+        f"{where}: expected a Backbone, a {{class_path, init_args}} dict or a YAML config path, "
+        f"found {type(spec).__name__}"
+    )
 
 
 def load_backbone(
@@ -479,8 +511,11 @@ def load_backbone(
     found = checkpoint["state_dict"]
     missing = sorted(set(own) - set(found))
     unexpected = sorted(set(found) - set(own))
-    shapes = [f"{k}: checkpoint {tuple(found[k].shape)} vs model {tuple(own[k].shape)}"
-              for k in own if k in found and tuple(found[k].shape) != tuple(own[k].shape)]
+    shapes = [
+        f"{k}: checkpoint {tuple(found[k].shape)} vs model {tuple(own[k].shape)}"
+        for k in own
+        if k in found and tuple(found[k].shape) != tuple(own[k].shape)
+    ]
     if missing or unexpected or shapes:
         raise CheckpointError(
             f"{path}: the checkpoint's weights do not match the backbone "

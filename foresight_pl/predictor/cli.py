@@ -34,7 +34,14 @@ def cache_tokens_main(argv: Sequence[str] = ()) -> int:
     if not shards:
         raise ConfigError("no rollout shards given: pass --shards or set data.init_args.shards in the config")
     backbone = build_backbone_from_config(config)
-    out = cache_tokens(backbone, shards, args.out, batch_frames=args.batch_frames, device=args.device,
-                       overwrite=args.overwrite, backbone_spec=config["model"]["init_args"]["backbone"])
+    out = cache_tokens(
+        backbone,
+        shards,
+        args.out,
+        batch_frames=args.batch_frames,
+        device=args.device,
+        overwrite=args.overwrite,
+        backbone_spec=config["model"]["init_args"]["backbone"],
+    )
     print(f"wrote token cache {out} (train with --data.shards {out})")
     return 0

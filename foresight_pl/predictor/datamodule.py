@@ -285,8 +285,10 @@ class ClipAssembler:
                 check_complete()
                 current, expected, url = eid, 0, call.get("url")
                 window.clear()
-                ends = {s + self.clip_len - 1 for s in clip_starts(self.num_calls[eid], self.clip_len,
-                                                                   self.stride, self.cover_tail)}
+                ends = {
+                    s + self.clip_len - 1
+                    for s in clip_starts(self.num_calls[eid], self.clip_len, self.stride, self.cover_tail)
+                }
             if t != expected:
                 raise DataError(
                     f"episode {eid!r} in {call.get('url')}: call t={t} where t={expected} was expected "
@@ -462,8 +464,7 @@ class RolloutDataModule(LightningDataModule):
                 f"{len(short)} {which} episode(s) in {self.shard_dir} are shorter than clip_len={self.clip_len}: "
                 f"{listing}{' …' if len(short) > 10 else ''}. Lower clip_len or set short_episodes: skip"
             )
-        log.warning("skipping %d %s episode(s) shorter than clip_len=%d: %s", len(short), which,
-                    self.clip_len, listing)
+        log.warning("skipping %d %s episode(s) shorter than clip_len=%d: %s", len(short), which, self.clip_len, listing)
         self.skipped_episodes.update(short)
         return [e for e in episodes if e not in short]
 
@@ -510,8 +511,17 @@ class RolloutDataModule(LightningDataModule):
             )
         rank_shards = split_round_robin(plan.shard_files, rank, world)
         workers = min(self.num_workers, len(rank_shards))
-        per_pass = rank_batches(plan, rank_shards, None, num_workers=workers, batch_size=self.batch_size,
-                                clip_len=self.clip_len, stride=self.stride, cover_tail=self.cover_tail, partial=False)
+        per_pass = rank_batches(
+            plan,
+            rank_shards,
+            None,
+            num_workers=workers,
+            batch_size=self.batch_size,
+            clip_len=self.clip_len,
+            stride=self.stride,
+            cover_tail=self.cover_tail,
+            partial=False,
+        )
         if per_pass < 1:
             # with_epoch would otherwise spin forever on a rank whose workers never fill a batch.
             raise ConfigError(
@@ -531,8 +541,9 @@ class RolloutDataModule(LightningDataModule):
             assembler,
         ]
         if self.shuffle_buffer > 0:
-            stages.append(wds.filters.detshuffle(self.shuffle_buffer, initial=self.shuffle_buffer,
-                                                 seed=self.seed + 1 + rank))
+            stages.append(
+                wds.filters.detshuffle(self.shuffle_buffer, initial=self.shuffle_buffer, seed=self.seed + 1 + rank)
+            )
         stages.append(wds.batched(self.batch_size, collation_fn=collate_clips, partial=False))
         dataset = wds.DataPipeline(*stages)
         loader = wds.WebLoader(dataset, batch_size=None, num_workers=workers, persistent_workers=workers > 0)
@@ -549,9 +560,17 @@ class RolloutDataModule(LightningDataModule):
         mine = set(split_round_robin(self.val_episodes, rank, world))
         shards = [s for s in self.val_plan.shard_files if any(e in mine for e in self.val_plan.shard_episodes[s])]
         workers = min(self.num_workers, len(shards))
-        self.val_batches = rank_batches(self.val_plan, shards, mine, num_workers=workers,
-                                        batch_size=self.val_batch_size, clip_len=self.clip_len, stride=self.stride,
-                                        cover_tail=self.cover_tail, partial=True)
+        self.val_batches = rank_batches(
+            self.val_plan,
+            shards,
+            mine,
+            num_workers=workers,
+            batch_size=self.val_batch_size,
+            clip_len=self.clip_len,
+            stride=self.stride,
+            cover_tail=self.cover_tail,
+            partial=True,
+        )
         num_calls = {e: n for e, n in self.val_plan.num_calls.items() if e in mine}
         decode, assembler = self._stages(num_calls)
         dataset = wds.DataPipeline(

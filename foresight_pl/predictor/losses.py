@@ -39,5 +39,9 @@ def copy_last_losses(targets: torch.Tensor, rollout_steps: int) -> dict[str, tor
     err_tf = (targets[:, :-1] - targets[:, 1:]).abs()
     err_ar = (targets[:, :1] - targets[:, 1 : 1 + rollout_steps]).abs()
     loss_tf, loss_ar = err_tf.mean(), err_ar.mean()
-    return {"loss": loss_tf + loss_ar, "loss_tf": loss_tf, "loss_ar": loss_ar,
-            "loss_ar_steps": err_ar.mean(dim=(0, 2, 3))}
+    return {
+        "loss": loss_tf + loss_ar,
+        "loss_tf": loss_tf,
+        "loss_ar": loss_ar,
+        "loss_ar_steps": err_ar.mean(dim=(0, 2, 3)),
+    }

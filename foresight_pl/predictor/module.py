@@ -79,8 +79,9 @@ class ACPredictorModule(LightningModule):
         if rollout_steps < 1:
             raise ConfigError(f"rollout_steps must be >= 1, found {rollout_steps}")
         if not 0 <= start_lr <= lr or not 0 <= final_lr <= lr:
-            raise ConfigError(f"expected 0 <= start_lr, final_lr <= lr, found start_lr={start_lr}, "
-                              f"final_lr={final_lr}, lr={lr}")
+            raise ConfigError(
+                f"expected 0 <= start_lr, final_lr <= lr, found start_lr={start_lr}, final_lr={final_lr}, lr={lr}"
+            )
         self.backbone = backbone
         self.rollout_steps = rollout_steps
         self.lr, self.start_lr, self.final_lr = lr, start_lr, final_lr
@@ -130,12 +131,15 @@ class ACPredictorModule(LightningModule):
         if state is None:
             raise CheckpointError(f"{path} is not a Lightning checkpoint (no 'state_dict' key)")
         prefix = "backbone.predictor."
-        found = {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
+        found = {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
         own = self.predictor.state_dict()
         missing = sorted(set(own) - set(found))
         unexpected = sorted(set(found) - set(own))
-        shapes = [f"{k}: checkpoint {tuple(found[k].shape)} vs model {tuple(own[k].shape)}"
-                  for k in own if k in found and found[k].shape != own[k].shape]
+        shapes = [
+            f"{k}: checkpoint {tuple(found[k].shape)} vs model {tuple(own[k].shape)}"
+            for k in own
+            if k in found and found[k].shape != own[k].shape
+        ]
         if missing or unexpected or shapes:
             raise CheckpointError(
                 f"predictor weights in {path} do not match the configured predictor: "
@@ -179,8 +183,10 @@ class ACPredictorModule(LightningModule):
             where=f"the model's backbone ({type(self.backbone).__name__})",
         )
         if getattr(self.backbone, "use_state", False) and not getattr(dm, "use_state", False):
-            raise ConfigError("the backbone conditions on states (use_state: true) but the data module does not "
-                              "load them; set data.init_args.use_state: true")
+            raise ConfigError(
+                "the backbone conditions on states (use_state: true) but the data module does not "
+                "load them; set data.init_args.use_state: true"
+            )
         if getattr(dm, "use_tokens", False):
             self._check_token_cache(dm.tokens_info, dm.shard_dir)
         elif self.preprocess_in_workers:
@@ -231,12 +237,14 @@ class ACPredictorModule(LightningModule):
         """Accumulate clip-weighted sums of the predictor's and the copy-last-frame losses."""
         out, targets = self.losses(batch)
         copy = copy_last_losses(targets, self.rollout_steps)
-        row = torch.cat([
-            torch.stack([out[m].detach().float() for m in VAL_METRICS]),
-            out["loss_ar_steps"].detach().float(),
-            torch.stack([copy[m].float() for m in VAL_METRICS]),
-            copy["loss_ar_steps"].float(),
-        ])
+        row = torch.cat(
+            [
+                torch.stack([out[m].detach().float() for m in VAL_METRICS]),
+                out["loss_ar_steps"].detach().float(),
+                torch.stack([copy[m].float() for m in VAL_METRICS]),
+                copy["loss_ar_steps"].float(),
+            ]
+        )
         bs = targets.shape[0]
         weighted = torch.cat([row * bs, torch.tensor([float(bs)], device=row.device)])
         self._val_sums = weighted if self._val_sums is None else self._val_sums + weighted
@@ -269,8 +277,12 @@ class ACPredictorModule(LightningModule):
         optimizer = torch.optim.AdamW(groups, lr=self.lr, betas=self.betas, eps=self.eps)
         total, warmup = self._schedule_steps()
         self.schedule = {"total_steps": total, "warmup_steps": warmup}
-        lam = ScheduleFactor(warmup, total, self.start_lr / self.lr if self.lr > 0 else 1.0,
-                              self.final_lr / self.lr if self.lr > 0 else 0.0)
+        lam = ScheduleFactor(
+            warmup,
+            total,
+            self.start_lr / self.lr if self.lr > 0 else 1.0,
+            self.final_lr / self.lr if self.lr > 0 else 0.0,
+        )
         scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lam)
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step", "frequency": 1}}
 

@@ -35,10 +35,18 @@ def weight_decay_groups(
             continue
         (no_decay if param.ndim <= 1 or name.endswith(".bias") else decay).append((name, param))
     return [
-        {"name": "decay", "params": [p for _, p in decay], "names": [n for n, _ in decay],
-         "weight_decay": weight_decay},
-        {"name": "no_decay", "params": [p for _, p in no_decay], "names": [n for n, _ in no_decay],
-         "weight_decay": 0.0},
+        {
+            "name": "decay",
+            "params": [p for _, p in decay],
+            "names": [n for n, _ in decay],
+            "weight_decay": weight_decay,
+        },
+        {
+            "name": "no_decay",
+            "params": [p for _, p in no_decay],
+            "names": [n for n, _ in no_decay],
+            "weight_decay": 0.0,
+        },
     ]
 
 
@@ -50,5 +58,10 @@ class ScheduleFactor:
         self.start_factor, self.final_factor = start_factor, final_factor
 
     def __call__(self, step: int) -> float:
-        return warmup_cosine_factor(step, warmup_steps=self.warmup, total_steps=self.total,
-                                    start_factor=self.start_factor, final_factor=self.final_factor)
+        return warmup_cosine_factor(
+            step,
+            warmup_steps=self.warmup,
+            total_steps=self.total,
+            start_factor=self.start_factor,
+            final_factor=self.final_factor,
+        )

@@ -90,9 +90,17 @@ def cache_tokens(
         with torch.no_grad():
             tokens = backbone.encode(backbone.preprocess(frames.to(device)))[:, 0]  # (n, N, D)
         for call, tok in zip(pending, tokens.float().cpu().numpy().astype(np.float16)):
-            sample = {"__key__": call["key"], "tokens.npy": tok, "chunk.npy": call["chunk"],
-                      "meta.json": {"episode_id": call["episode_id"], "t": call["t"],
-                                    "num_calls": call["num_calls"], "label": call["label"]}}
+            sample = {
+                "__key__": call["key"],
+                "tokens.npy": tok,
+                "chunk.npy": call["chunk"],
+                "meta.json": {
+                    "episode_id": call["episode_id"],
+                    "t": call["t"],
+                    "num_calls": call["num_calls"],
+                    "label": call["label"],
+                },
+            }
             if call["state"] is not None:
                 sample["state.npy"] = call["state"]
             writer.write(sample)
@@ -112,8 +120,7 @@ def cache_tokens(
     index.to_path(out)
     if (src / "splits.json").is_file():
         (out / "splits.json").write_bytes((src / "splits.json").read_bytes())
-    first = backbone.encode(backbone.preprocess(torch.zeros(1, 1, *index.image_size, 3, dtype=torch.uint8)
-                                                .to(device)))
+    first = backbone.encode(backbone.preprocess(torch.zeros(1, 1, *index.image_size, 3, dtype=torch.uint8).to(device)))
     info = {
         "format": TOKENS_FORMAT,
         "version": 1,

@@ -97,8 +97,10 @@ class VJEPA2Backbone(Backbone):
         if predictor_init not in ("random", "copy_last"):
             raise ConfigError(f"predictor_init must be 'random' or 'copy_last', found {predictor_init!r}")
         if predictor_init == "copy_last" and predictor_checkpoint:
-            raise ConfigError("predictor_init='copy_last' initialises a predictor trained from scratch; it cannot be "
-                              f"combined with predictor_checkpoint={predictor_checkpoint!r}")
+            raise ConfigError(
+                "predictor_init='copy_last' initialises a predictor trained from scratch; it cannot be "
+                f"combined with predictor_checkpoint={predictor_checkpoint!r}"
+            )
         if use_state and (state_dim is None or state_dim < 1):
             raise ConfigError(f"use_state=True needs a positive state_dim, found {state_dim}")
         size = enc_cfg.img_size if img_size is None else img_size
@@ -109,13 +111,28 @@ class VJEPA2Backbone(Backbone):
 
         # Plain constructor arguments, for feature-shard metadata and reproducible configs (see describe()).
         self.init_args = dict(
-            preset=preset, predictor_preset=predictor_preset, action_dim=action_dim, chunk_len=chunk_len,
-            action_token=action_token, exec_horizon=exec_horizon, use_state=use_state, state_dim=state_dim,
-            use_extrinsics=use_extrinsics, extrinsics_dim=extrinsics_dim, context_len=context_len, img_size=size,
-            crop_ratio=crop_ratio, checkpoint=checkpoint, checkpoint_key=checkpoint_key,
-            predictor_checkpoint=predictor_checkpoint, predictor_checkpoint_key=predictor_checkpoint_key,
-            predictor_depth=predictor_depth, predictor_width=predictor_width, predictor_heads=predictor_heads,
-            predictor_init=predictor_init, activation_checkpointing=activation_checkpointing,
+            preset=preset,
+            predictor_preset=predictor_preset,
+            action_dim=action_dim,
+            chunk_len=chunk_len,
+            action_token=action_token,
+            exec_horizon=exec_horizon,
+            use_state=use_state,
+            state_dim=state_dim,
+            use_extrinsics=use_extrinsics,
+            extrinsics_dim=extrinsics_dim,
+            context_len=context_len,
+            img_size=size,
+            crop_ratio=crop_ratio,
+            checkpoint=checkpoint,
+            checkpoint_key=checkpoint_key,
+            predictor_checkpoint=predictor_checkpoint,
+            predictor_checkpoint_key=predictor_checkpoint_key,
+            predictor_depth=predictor_depth,
+            predictor_width=predictor_width,
+            predictor_heads=predictor_heads,
+            predictor_init=predictor_init,
+            activation_checkpointing=activation_checkpointing,
             encode_batch_frames=encode_batch_frames,
         )
         self.preset = preset
@@ -158,8 +175,11 @@ class VJEPA2Backbone(Backbone):
             grid_size=self.grid,
             activation_checkpointing=activation_checkpointing,
         )
-        for name, value in (("depth", predictor_depth), ("predictor_embed_dim", predictor_width),
-                            ("num_heads", predictor_heads)):
+        for name, value in (
+            ("depth", predictor_depth),
+            ("predictor_embed_dim", predictor_width),
+            ("num_heads", predictor_heads),
+        ):
             if value is not None:
                 pred_kwargs[name] = value
         width = pred_kwargs.get("predictor_embed_dim", pred_cfg.embed_dim)
@@ -185,8 +205,15 @@ class VJEPA2Backbone(Backbone):
     @classmethod
     def tiny_for_tests(cls) -> VJEPA2Backbone:
         """Tiny encoder + predictor at 64x64 (16 tokens per frame), state token on, 4-step window."""
-        return cls(preset="tiny", predictor_preset="tiny", action_dim=4, chunk_len=3, use_state=True,
-                   state_dim=5, context_len=4)
+        return cls(
+            preset="tiny",
+            predictor_preset="tiny",
+            action_dim=4,
+            chunk_len=3,
+            use_state=True,
+            state_dim=5,
+            context_len=4,
+        )
 
     def describe(self) -> dict:
         """JSON-ready description: {"backbone": "vjepa2", "class_path", "init_args"} (no file hashing)."""

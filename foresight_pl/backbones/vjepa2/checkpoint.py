@@ -48,9 +48,7 @@ def _tensor_dict(obj: Any, path: Path, key: str) -> dict[str, torch.Tensor]:
 def select_entry(ckpt: Mapping[str, Any], path: str | os.PathLike, key: str) -> dict[str, torch.Tensor]:
     """The state dict stored under a top-level key, with a CheckpointError listing the keys found."""
     if key not in ckpt:
-        raise CheckpointError(
-            f"Checkpoint {str(path)!r} has no top-level key {key!r}; found {sorted(map(str, ckpt))}."
-        )
+        raise CheckpointError(f"Checkpoint {str(path)!r} has no top-level key {key!r}; found {sorted(map(str, ckpt))}.")
     return _tensor_dict(ckpt[key], Path(path), key)
 
 
@@ -80,17 +78,13 @@ def predictor_state_from_checkpoint(
     return raw
 
 
-def load_encoder_checkpoint(
-    encoder: nn.Module, path: str | os.PathLike, key: str = "encoder"
-) -> nn.Module:
+def load_encoder_checkpoint(encoder: nn.Module, path: str | os.PathLike, key: str = "encoder") -> nn.Module:
     """Load an official encoder (vitl/vith/vitg/vitg-384/vjepa2-ac-vitg.pt) into `encoder` strictly."""
     ckpt = read_checkpoint(path)
     return load_into(encoder, encoder_state_from_checkpoint(ckpt, path, key), path, f"encoder (key {key!r})")
 
 
-def load_predictor_checkpoint(
-    predictor: nn.Module, path: str | os.PathLike, key: str = "predictor"
-) -> nn.Module:
+def load_predictor_checkpoint(predictor: nn.Module, path: str | os.PathLike, key: str = "predictor") -> nn.Module:
     """Load an AC predictor (vjepa2-ac-vitg.pt or a Lightning checkpoint) into `predictor` strictly."""
     ckpt = read_checkpoint(path)
     keep_ext = getattr(predictor, "extrinsics_encoder", None) is not None

@@ -10,6 +10,7 @@ from foresight_pl.backbones.objective import StepFn, ac_training_losses
 
 __all__ = ["StepFn", "ac_training_losses", "normalize_tokens"]
 
+
 def normalize_tokens(tokens: torch.Tensor) -> torch.Tensor:
     """The non-affine feature layer norm (eps 1e-5) applied to targets and predictions: (..., D) -> (..., D)."""
     return F.layer_norm(tokens, (tokens.shape[-1],))
