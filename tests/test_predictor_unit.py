@@ -45,7 +45,7 @@ def _tiny_backbone(**kw) -> VJEPA2Backbone:
 
 def test_weight_decay_groups_split_biases_and_norms_and_skip_frozen():
     module = ACPredictorModule(_tiny_backbone())
-    groups = weight_decay_groups(module.named_parameters(), 0.04)
+    groups = weight_decay_groups(module, 0.04)
     by_name = {g["name"]: g for g in groups}
     decay, no_decay = set(by_name["decay"]["names"]), set(by_name["no_decay"]["names"])
     assert by_name["decay"]["weight_decay"] == 0.04 and by_name["no_decay"]["weight_decay"] == 0.0

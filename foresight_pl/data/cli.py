@@ -44,7 +44,7 @@ def _synth(args: Namespace) -> int:
     if args.episodes < 1:
         raise DataError(f"--episodes: expected at least 1, found {args.episodes}")
     start = time.perf_counter()
-    index = write_synthetic(args.out, args.episodes, args.seed, args.size, **_writer_kwargs(args))
+    index = write_synthetic(args.out, args.episodes, args.seed, args.size, progress=True, **_writer_kwargs(args))
     took = time.perf_counter() - start
     print(
         f"wrote {len(index.episodes)} episodes, {index.num_calls} calls in {len(index.shards)} shards to {args.out} "
@@ -58,7 +58,7 @@ def _convert(args: Namespace) -> int:
         from foresight_pl.data.convert_npz import convert_npz
 
         index = convert_npz(
-            args.src, args.out, dataset=args.dataset, ignore_keys=args.ignore_key, **_writer_kwargs(args)
+            args.src, args.out, dataset=args.dataset, ignore_keys=args.ignore_key, progress=True, **_writer_kwargs(args)
         )
     else:  # the sub-commands make this unreachable; kept so a new CONVERTERS entry fails loudly
         raise DataError(f"convert: no converter for {args.format!r} (known: {', '.join(CONVERTERS)})")

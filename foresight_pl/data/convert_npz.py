@@ -144,8 +144,17 @@ def convert_npz(
     *,
     dataset: str | None = None,
     ignore_keys: Sequence[str] = (),
+    progress: bool = False,
     **writer_kwargs: Any,
 ) -> ShardIndex:
-    """Convert a folder of .npz episodes into rollout shards + index.json; raise DataError on bad input."""
+    """Convert a folder of .npz episodes into rollout shards + index.json (a tqdm bar if `progress`);
+    raise DataError on bad input."""
+    from tqdm import tqdm
+
     name = dataset or Path(src).resolve().name
-    return write_rollout_shards(iter_npz_episodes(src, ignore_keys), out_dir, dataset=name, **writer_kwargs)
+    total = len(list(Path(src).glob("*.npz"))) if Path(src).is_dir() else None
+    episodes = tqdm(
+        iter_npz_episodes(src, ignore_keys), total=total, desc="convert", unit="episode", disable=not progress,
+        leave=False,
+    )  # fmt: skip
+    return write_rollout_shards(episodes, out_dir, dataset=name, **writer_kwargs)

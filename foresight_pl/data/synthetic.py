@@ -622,10 +622,22 @@ def generate_episodes(num_episodes: int, seed: int, size: int = 64) -> Iterator[
 
 
 def write_synthetic(
-    out_dir: str | os.PathLike, num_episodes: int, seed: int, size: int = 64, **writer_kwargs: Any
+    out_dir: str | os.PathLike,
+    num_episodes: int,
+    seed: int,
+    size: int = 64,
+    *,
+    progress: bool = False,
+    **writer_kwargs: Any,
 ) -> ShardIndex:
-    """Generate the synthetic data set and write it as rollout shards; returns the index."""
+    """Generate the synthetic data set and write it as rollout shards (a tqdm bar if `progress`); returns the index."""
+    from tqdm import tqdm
+
     from foresight_pl.data.shards import write_rollout_shards
 
     writer_kwargs.setdefault("dataset", DATASET_NAME)
-    return write_rollout_shards(generate_episodes(num_episodes, seed, size), out_dir, **writer_kwargs)
+    episodes = tqdm(
+        generate_episodes(num_episodes, seed, size), total=num_episodes, desc="synth", unit="episode",
+        disable=not progress, leave=False,
+    )  # fmt: skip
+    return write_rollout_shards(episodes, out_dir, **writer_kwargs)

@@ -203,7 +203,10 @@ def fold_features(cfg: EvalConfig, fold: int, splits_file: Path, say: Callable[[
 def run_evaluation(cfg: EvalConfig, say: Callable[[str], None] | None = None) -> EvalOutputs:
     """Run every (fold, method), write scores.jsonl, then the report and figures computed from it."""
     cfg.validate()
-    say = say or (print if cfg.progress else (lambda _msg: None))
+    from tqdm import tqdm
+
+    # tqdm.write keeps the per-fit lines above the bar instead of breaking it.
+    say = say or (tqdm.write if cfg.progress else (lambda _msg: None))
     out = Path(cfg.output_dir)
     out.mkdir(parents=True, exist_ok=True)
     splits_file = cfg.splits_path()
@@ -211,6 +214,7 @@ def run_evaluation(cfg: EvalConfig, say: Callable[[str], None] | None = None) ->
     started = time.perf_counter()
     runs: list[FoldRun] = []
     n_total = len(cfg.folds) * len(cfg.methods)
+    bar = tqdm(total=n_total, desc="evaluate", unit="fit", disable=not cfg.progress, leave=False)
     for fold in cfg.folds:
         features_dir = fold_features(cfg, fold, splits_file, say)
         for method in cfg.methods:
@@ -218,7 +222,9 @@ def run_evaluation(cfg: EvalConfig, say: Callable[[str], None] | None = None) ->
                 cfg, method, fold, features_dir, splits_file, out / "runs" / _safe(method.label) / f"fold{fold}"
             )
             runs.append(run)
+            bar.update(1)
             say(_progress_line(len(runs), n_total, run))
+    bar.close()
     fits_done = time.perf_counter()
     scores_path = write_scores(
         out / SCORES_FILE, [e for r in runs for e in r.episodes], [b for r in runs for b in r.bands]

@@ -268,7 +268,7 @@ class ACPredictorModule(LightningModule):
     # ------------------------------------------------------------------ optimiser
     def configure_optimizers(self) -> dict[str, Any]:
         """AdamW over the trainable predictor parameters with a per-step warm-up + cosine schedule."""
-        groups = weight_decay_groups(self.named_parameters(), self.weight_decay)
+        groups = weight_decay_groups(self, self.weight_decay)
         groups = [g for g in groups if g["params"]]
         if any(n.startswith("backbone.encoder.") for g in groups for n in g["names"]):
             raise ConfigError("encoder parameters are trainable; the encoder must stay frozen")

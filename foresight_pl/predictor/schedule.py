@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
 from typing import Any
 
 from torch import nn
@@ -21,33 +20,25 @@ def warmup_cosine_factor(
     return final_factor + (1.0 - final_factor) * 0.5 * (1.0 + math.cos(math.pi * progress))
 
 
-def weight_decay_groups(
-    named_parameters: Iterable[tuple[str, nn.Parameter]], weight_decay: float
-) -> list[dict[str, Any]]:
-    """Two AdamW groups: weight decay on weight matrices, none on biases and 1-D tensors (norms).
+def weight_decay_groups(module: nn.Module, weight_decay: float) -> list[dict[str, Any]]:
+    """Two AdamW groups of `module`'s trainable parameters: weight decay on weight matrices, none on biases
+    and 1-D tensors (norms), by timm's rule (``timm.optim.param_groups_weight_decay``).
 
     Frozen parameters (requires_grad False) are left out. Each group carries a "name" and the
-    parameter "names" so tests and logs can check the split.
+    parameter "names" so tests and logs can check the split (timm's groups hold only the tensors).
     """
-    decay, no_decay = [], []
-    for name, param in named_parameters:
-        if not param.requires_grad:
-            continue
-        (no_decay if param.ndim <= 1 or name.endswith(".bias") else decay).append((name, param))
+    # timm is imported here, not at module level: it costs ~2 s of imports that only an optimiser needs.
+    from timm.optim import param_groups_weight_decay
+
+    names = {id(p): n for n, p in module.named_parameters()}
+    split: dict[str, list[nn.Parameter]] = {"decay": [], "no_decay": []}
+    for group in param_groups_weight_decay(module, weight_decay):
+        split["decay" if group["weight_decay"] else "no_decay"].extend(group["params"])
     return [
-        {
-            "name": "decay",
-            "params": [p for _, p in decay],
-            "names": [n for n, _ in decay],
-            "weight_decay": weight_decay,
-        },
-        {
-            "name": "no_decay",
-            "params": [p for _, p in no_decay],
-            "names": [n for n, _ in no_decay],
-            "weight_decay": 0.0,
-        },
-    ]
+        {"name": name, "params": params, "names": [names[id(p)] for p in params],
+         "weight_decay": weight_decay if name == "decay" else 0.0}
+        for name, params in split.items()
+    ]  # fmt: skip
 
 
 class ScheduleFactor:

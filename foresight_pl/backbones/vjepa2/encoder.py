@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
+from einops import rearrange
 from torch import nn
 
 from foresight_pl.backbones.vjepa2.layers import Block, LayerNorm, init_vjepa_weights, run_blocks
@@ -37,13 +38,12 @@ class PatchEmbed3D(nn.Module):
         """
         if x.ndim != 5:
             raise ValueError(f"expected a video tensor (B, 3, T, H, W), found shape {tuple(x.shape)}")
-        b, c, t_in, h, w = x.shape
+        t_in, h, w = x.shape[2:]
         self._check(t_in, h, w)
         p, tub = self.patch_size, self.tubelet_size
         grid = (t_in // tub, h // p, w // p)
-        # (B, C, T, kt, Hp, p, Wp, p) -> (B, T, Hp, Wp, C, kt, p, p): the weight's [D, C, kt, p, p] order.
-        patches = x.reshape(b, c, grid[0], tub, grid[1], p, grid[2], p).permute(0, 2, 4, 6, 1, 3, 5, 7)
-        patches = patches.reshape(b, grid[0] * grid[1] * grid[2], c * tub * p * p)
+        # One row per tubelet patch, its values in the weight's [D, C, kt, p, p] order.
+        patches = rearrange(x, "b c (t kt) (hp p) (wp q) -> b (t hp wp) (c kt p q)", kt=tub, p=p, q=p)
         weight = self.proj.weight.reshape(self.proj.out_channels, -1)
         return F.linear(patches, weight, self.proj.bias), grid
 
@@ -53,10 +53,10 @@ class PatchEmbed3D(nn.Module):
         Both tubelet frames are the same image, so the kernel's two time slices are summed once and the
         patch embedding costs half (equal to embedding the duplicated video up to summation order).
         """
-        b, c, h, w = x.shape
+        h, w = x.shape[2:]
         self._check(self.tubelet_size, h, w)
         p = self.patch_size
-        patches = x.reshape(b, c, h // p, p, w // p, p).permute(0, 2, 4, 1, 3, 5).reshape(b, -1, c * p * p)
+        patches = rearrange(x, "b c (hp p) (wp q) -> b (hp wp) (c p q)", p=p, q=p)
         return F.linear(patches, self._summed_kernel(), self.proj.bias)
 
     def _summed_kernel(self) -> torch.Tensor:

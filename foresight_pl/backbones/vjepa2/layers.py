@@ -11,6 +11,7 @@ from functools import partial
 
 import torch
 import torch.nn.functional as F
+from einops import rearrange
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
@@ -54,9 +55,8 @@ class RoPEAttention(nn.Module):
         attn_mask: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """x (B, N, D), tables broadcastable to (B, 1, N, hd), mask (N, N) bool or None -> (B, N, D)."""
-        b, n, d = x.shape
         # Rows of Wqkv are [q | k | v], each split into heads of hd rows (spec §1.4).
-        qkv = self.qkv(x).view(b, n, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)
+        qkv = rearrange(self.qkv(x), "b n (three h hd) -> three b h n hd", three=3, h=self.num_heads)
         # q and k are rotated in one call (fewer kernel launches); v is not rotated.
         qk = apply_rope(qkv[:2], cos, sin)
         q, k = qk.unbind(0)
@@ -64,7 +64,7 @@ class RoPEAttention(nn.Module):
         if q.dtype != v.dtype:  # under autocast the Linear output dtype wins
             q, k = q.to(v.dtype), k.to(v.dtype)
         out = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)
-        return self.proj(out.transpose(1, 2).reshape(b, n, d))
+        return self.proj(rearrange(out, "b h n hd -> b n (h hd)"))
 
 
 class Block(nn.Module):

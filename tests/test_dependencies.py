@@ -1,0 +1,36 @@
+"""Dependencies are honest: every declared one is imported by the package, every third-party import declared."""
+
+from __future__ import annotations
+
+import ast
+import re
+import sys
+import tomllib
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+# distribution name -> the module it installs, where the two differ
+MODULE_OF = {"pyyaml": "yaml", "pillow": "PIL"}
+
+
+def _declared() -> set[str]:
+    deps = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
+    names = {re.match(r"[A-Za-z0-9_.-]+", d).group(0).lower() for d in deps}
+    return {MODULE_OF.get(n, n.replace("-", "_")) for n in names}
+
+
+def _imported() -> set[str]:
+    found: set[str] = set()
+    for path in (ROOT / "foresight_pl").rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+            if isinstance(node, ast.Import):
+                found |= {a.name.split(".")[0] for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                found.add(node.module.split(".")[0])
+    return {m for m in found if m not in sys.stdlib_module_names and m != "foresight_pl"}
+
+
+def test_every_declared_dependency_is_imported_and_every_import_declared():
+    declared, imported = _declared(), _imported()
+    assert declared - imported == set(), f"declared but never imported: {sorted(declared - imported)}"
+    assert imported - declared == set(), f"imported but not declared: {sorted(imported - declared)}"
