@@ -124,3 +124,14 @@ def test_bad_inputs() -> None:
         M.roc_auc([0, 1, 0, 1], [0.1, float("nan"), 0.3, 0.4])
     with pytest.raises(DataError, match="rollout 1: expected a non-empty"):
         M.max_scores([[0.1], []])
+
+
+def test_end_mode_det_time_uses_safe_padded_length() -> None:
+    # SAFE pads calibration and test to their common longest length: the band spans 6 calls (the longest
+    # calibration success), the test rollouts 3, so L = 6 and the alarm at call 2 gives 2/6, not 2/3.
+    scores = [np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, 0.0])]
+    m = M.band_metrics(scores, [1, 0], np.full(6, 0.5))
+    assert m["det_time"] == pytest.approx(2 / 6)
+    # A test rollout longer than the band sets L instead.
+    m = M.band_metrics([np.array([0.0, 0.0, 1.0, 0.0])], [1], np.full(2, 0.5))
+    assert m["det_time"] == pytest.approx(2 / 4)

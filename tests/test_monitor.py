@@ -24,8 +24,10 @@ from foresight_pl.conformal.callback import ConformalCalibration, load_bands
 from foresight_pl.conformal.functional import Band, band_at, exceedances, first_alarm
 from foresight_pl.data.shards import iter_episodes
 from foresight_pl.detectors.datamodule import FeatureDataModule
+from foresight_pl.detectors.lstm import LSTMHead
 from foresight_pl.detectors.mlp import MLPHead
 from foresight_pl.detectors.module import FailureDetectorModule
+from foresight_pl.detectors.transformer import TransformerHead
 from foresight_pl.errors import CheckpointError, ConfigError, DataError
 from foresight_pl.features.extraction import FeatureExtractor
 from foresight_pl.features.latents import extract_episode_features
@@ -133,7 +135,8 @@ def test_monitor_scores_and_alarms_equal_offline_pipeline(pipeline, head):
     det = pipeline["detectors"][head]
     band = load_bands(det).for_alpha(0.5)
     monitor = FailureMonitor.from_checkpoints(pipeline["predictor"], det, alpha=0.5)
-    assert monitor.feature_kind == "predicted" and isinstance(monitor.head, type(monitor.head))
+    head_class = {"mlp": MLPHead, "lstm": LSTMHead, "transformer": TransformerHead}[head]
+    assert monitor.feature_kind == "predicted" and type(monitor.head) is head_class
     offline32 = _offline_scores(det, [pipeline["records"][e]["predicted"] for e in EPISODES])
     shards = iter_feature_episodes(pipeline["features"], EPISODES)
     stored = {r["episode_id"]: r["features"]["predicted"] for r in shards}

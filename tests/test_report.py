@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -71,7 +72,7 @@ def test_fold_values_equal_the_hand_computation(hand_made):
     a10, a20 = fold0["per_alpha"]
     # α=0.1, band 0.6: only f0a is flagged (at t=1).
     assert (a10["tpr"], a10["tnr"], a10["bal_acc"]) == pytest.approx((0.5, 1.0, 0.75))
-    # T-det: (1/4 + undetected 4/4) / 2 with L = 4, the longest test rollout of the fold.
+    # T-det: (1/4 + undetected 4/4) / 2 with L = 4 = max(band horizon 3, longest test rollout 4) (SAFE's padded T).
     assert a10["det_time"] == pytest.approx(0.625)
     assert a10["detect_time_steps"] == pytest.approx(8.0)  # call 1 × 8 executed steps
     assert a10["mean_delay"] == pytest.approx(1.0)  # f0a: onset 0, alarm 1
@@ -163,15 +164,54 @@ def test_files_are_written_and_results_json_recomputes_from_scores(tmp_path, han
     assert len(sweep) == 2 * 3 * len(ALPHAS)  # method × fold × α
 
 
-def test_figures_from_hand_made_scores(tmp_path, hand_made):
+def test_figures_from_hand_made_scores(tmp_path, hand_made, monkeypatch):
+    from PIL import Image
+    from sklearn.metrics import roc_curve as sk_roc_curve
+
+    from foresight_pl.evaluation import figures
+
     episodes, bands = hand_made
     results = compute_results(episodes, bands)
+    drawn: dict[str, object] = {}
+    save = figures._save
+
+    def keep(fig, path):  # record each figure's axes before it is saved and closed
+        drawn[Path(path).name] = fig
+        return save(fig, path)
+
+    monkeypatch.setattr(figures, "_save", keep)
     paths = draw_report_figures(results, episodes, bands, tmp_path / "figures")
     names = {p.name for p in paths.values()}
     assert {"roc.png", "balacc_vs_alpha.png", "dettime_vs_balacc.png"} <= names
-    assert any(n.endswith("true_positive.png") for n in names)
-    for path in paths.values():
-        assert path.is_file() and path.stat().st_size > 1000
+    tp_name = next(n for n in names if n.endswith("true_positive.png"))
+
+    # ROC: one line per method = sklearn's full curve of the pooled per-rollout max scores.
+    roc_lines = {line.get_label().split(" (")[0]: line for line in drawn["roc.png"].axes[0].lines}
+    for method in ("mlp/hidden", "transformer/predicted"):
+        eps = [e for e in episodes if e.method == method]
+        fpr, tpr, _ = sk_roc_curve([e.label for e in eps], [max(e.scores) for e in eps], drop_intermediate=False)
+        np.testing.assert_allclose(roc_lines[method].get_xdata(), fpr)
+        np.testing.assert_allclose(roc_lines[method].get_ydata(), tpr)
+    # Balanced accuracy vs α: the sweep means of results.json, at the α grid.
+    ax = drawn["balacc_vs_alpha.png"].axes[0]
+    for method in ("mlp/hidden", "transformer/predicted"):
+        line = next(ln for ln in ax.lines if ln.get_label() == method)
+        sweep = _method(results, method)["sweep"]
+        np.testing.assert_allclose(line.get_xdata(), [r["alpha"] for r in sweep])
+        np.testing.assert_allclose(line.get_ydata(), [r["bal_acc"]["mean"] for r in sweep])
+    # The true-positive curve: its episode's scores, the band δ_t, and the alarm line at the first crossing.
+    ax = drawn[tp_name].axes[0]
+    score_line, band_line = ax.lines[0], ax.lines[1]
+    episode = next(e for e in episodes if np.array_equal(e.scores, score_line.get_ydata()))
+    assert episode.label == 1
+    alarm = next(t for t, (s, d) in enumerate(zip(score_line.get_ydata(), band_line.get_ydata())) if s >= d)
+    vertical = [ln for ln in ax.lines[2:] if ln.get_color() == figures.ALARM_COLOR]  # not the onset line
+    assert len(vertical) == 1 and list(vertical[0].get_xdata()) == [alarm, alarm]
+    # ... and the PNG really shows it: the band and alarm colour is drawn, the background is not all there is.
+    pixels = np.asarray(Image.open(paths[tp_name.removesuffix(".png")]).convert("RGB")).reshape(-1, 3)
+    red = np.array([int(figures.ALARM_COLOR[i : i + 2], 16) for i in (1, 3, 5)])
+    assert (np.abs(pixels.astype(int) - red).sum(axis=1) < 30).sum() > 100
+    assert (pixels.min(axis=1) < 250).mean() > 0.01  # not a blank canvas
 
 
 def test_roc_curve_gives_sklearn_auc():

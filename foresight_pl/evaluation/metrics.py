@@ -231,7 +231,8 @@ def detection_time_normalized(first_alarms: Any, labels: Any, lengths: int | Seq
 
 def detection_time_detected(first_alarms: Any, labels: Any, steps_per_call: float = 1.0) -> tuple[float, float]:
     """FAIL-Detect's Detect Time: mean first alarm over detected failures only, × steps_per_call, and its
-    standard error (std ddof=1 / √n): -> (mean, se); NaN when no failure was detected (se NaN for one)."""
+    standard error (sample std, ddof=1, / √n; FAIL-Detect does not fix ddof): -> (mean, se); NaN when no
+    failure was detected (se NaN for one)."""
     a = _alarms(first_alarms)
     y = _labels(labels)
     _same_length(a, y, "first alarms", "labels")
@@ -281,8 +282,9 @@ def band_metrics(
 ) -> dict[str, float]:
     """Alarm every rollout against one band δ (L,) (held beyond L) and compute every threshold metric.
 
-    mode "end": an alarm may come at any call of the rollout, detection time normalised by the longest
-    rollout of the set (SAFE's padded T). mode "early": only calls t < the task's shortest rollout count,
+    mode "end": an alarm may come at any call of the rollout, detection time normalised by SAFE's padded
+    T = the longest of calibration ∪ test, i.e. max(len(δ), longest test rollout) (δ spans the longest
+    calibration success). mode "early": only calls t < the task's shortest rollout count,
     normalised by that length. Alarms only happen at real calls (SAFE also pads test rollouts with their
     last score, which can raise an alarm after the episode ended; we do not).
     """
@@ -293,7 +295,10 @@ def band_metrics(
     _same_length(np.arange(len(seqs)), y, "rollouts", "labels")
     limits = _limits(seqs, mode, tasks)
     alarms = _first_alarms(seqs, delta, limits)
-    L = max(len(s) for s in seqs) if limits is None else np.asarray(limits)
+    if limits is None:
+        L = max(len(np.atleast_1d(np.asarray(delta))), max(len(s) for s in seqs))
+    else:
+        L = np.asarray(limits)
     out = classification_metrics(y, alarms >= 0)
     out["det_time"] = detection_time_normalized(alarms, y, L)
     out["detect_time_steps"], out["detect_time_steps_se"] = detection_time_detected(alarms, y, steps_per_call)
