@@ -22,7 +22,7 @@ from typing import Any
 
 from foresight_pl.errors import ConfigError
 
-# Shown by the data-only run (`run_demo`), in pipeline order (DESIGN.md §1).
+# Shown by the data-only run (`run_demo`), in pipeline order (docs/architecture.md).
 LATER_STAGES = (
     "train the action-conditioned predictor (foresight fit --config configs/predictor/...)",
     "extract world-model features (foresight extract)",

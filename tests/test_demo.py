@@ -1,7 +1,7 @@
 """`foresight demo`: the stages run from the shipped configs and chain through files on disk.
 
 The full default demo (150 episodes) takes minutes; here the data/predictor/extract stages run on a
-handful of episodes, and the evaluate stage on a small rollout set with features written by features_io.
+handful of episodes, and the evaluate stage on a small rollout set with features written by features.shards.
 """
 
 from __future__ import annotations

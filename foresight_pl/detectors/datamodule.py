@@ -69,7 +69,7 @@ class FeatureDataModule(pl.LightningDataModule):
     decoding. A plain map-style DataLoader then gets shuffling and Lightning's DistributedSampler for free.
 
     Args:
-        features_dir: feature-shard directory (``features_io`` format, with index.json).
+        features_dir: feature-shard directory (``features.shards`` format, with index.json).
         splits: split file (``data.splits`` format); default ``<features_dir>/splits.json``.
         round: cross-validation round r (fold r is the test set).
         kind: feature kind fed to the detector: ``predicted`` (z_p), ``hidden`` (z_h) or ``policy``.

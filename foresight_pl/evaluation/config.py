@@ -76,7 +76,7 @@ class EvalConfig:
     """Everything `foresight evaluate` needs: data, methods, training, α grid and outputs."""
 
     features: str = ""
-    """Feature-shard directory (features_io format). In per_fold mode: where each round's features go."""
+    """Feature-shard directory (features.shards format). In per_fold mode: where each round's features go."""
     splits: str | None = None
     """Splits file (data.splits format); defaults to `<rollouts>/splits.json`, then `<features>/splits.json`."""
     output_dir: str = "runs/eval"
