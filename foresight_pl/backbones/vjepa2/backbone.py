@@ -9,6 +9,7 @@ space and `hidden` and `predicted` features are comparable.
 from __future__ import annotations
 
 from contextlib import nullcontext
+from dataclasses import asdict, dataclass, replace
 from typing import Literal
 
 import torch
@@ -22,6 +23,65 @@ from foresight_pl.backbones.vjepa2.encoder import VJEPA2Encoder
 from foresight_pl.backbones.vjepa2.losses import ac_training_losses, normalize_tokens
 from foresight_pl.backbones.vjepa2.preprocess import FramePreprocessor, preprocess_frames
 from foresight_pl.errors import ConfigError, DataError
+
+
+@dataclass(frozen=True)
+class VJEPA2Config:
+    """Every option of :class:`VJEPA2Backbone` once, typed; :meth:`resolved` checks them and fills defaults."""
+
+    preset: str = "tiny"
+    predictor_preset: str = "tiny"
+    action_dim: int = 4
+    chunk_len: int = 8
+    action_token: str = "flatten"
+    exec_horizon: int | None = None
+    use_state: bool = False
+    state_dim: int | None = None
+    use_extrinsics: bool = False
+    extrinsics_dim: int = 6
+    context_len: int = 8
+    img_size: int | None = None
+    crop_ratio: float = 1.0
+    checkpoint: str | None = None
+    checkpoint_key: str = "encoder"
+    predictor_checkpoint: str | None = None
+    predictor_checkpoint_key: str = "predictor"
+    predictor_depth: int | None = None
+    predictor_width: int | None = None
+    predictor_heads: int | None = None
+    predictor_init: str = "random"
+    activation_checkpointing: bool = False
+    encode_batch_frames: int | None = None
+
+    def resolved(self) -> VJEPA2Config:
+        """A copy with exec_horizon and img_size filled in, after checking every option (ConfigError)."""
+        enc_cfg = presets.encoder_preset(self.preset)
+        presets.predictor_preset(self.predictor_preset)  # an unknown preset fails here, before any weights
+        if self.action_token not in ("flatten", "sum"):
+            raise ConfigError(f"action_token must be 'flatten' or 'sum', found {self.action_token!r}")
+        if self.action_dim < 1 or self.chunk_len < 1 or self.context_len < 1:
+            raise ConfigError(
+                f"action_dim, chunk_len and context_len must be >= 1, found {self.action_dim}, {self.chunk_len}, "
+                f"{self.context_len}"
+            )
+        exec_horizon = self.chunk_len if self.exec_horizon is None else self.exec_horizon
+        if not 1 <= exec_horizon <= self.chunk_len:
+            raise ConfigError(f"exec_horizon must be in [1, chunk_len={self.chunk_len}], found {exec_horizon}")
+        if self.predictor_init not in ("random", "copy_last"):
+            raise ConfigError(f"predictor_init must be 'random' or 'copy_last', found {self.predictor_init!r}")
+        if self.predictor_init == "copy_last" and self.predictor_checkpoint:
+            raise ConfigError(
+                "predictor_init='copy_last' initialises a predictor trained from scratch; it cannot be "
+                f"combined with predictor_checkpoint={self.predictor_checkpoint!r}"
+            )
+        if self.use_state and (self.state_dim is None or self.state_dim < 1):
+            raise ConfigError(f"use_state=True needs a positive state_dim, found {self.state_dim}")
+        size = enc_cfg.img_size if self.img_size is None else self.img_size
+        if size % enc_cfg.patch_size:
+            raise ConfigError(f"img_size {size} is not a multiple of the patch size {enc_cfg.patch_size}")
+        if not 0 < self.crop_ratio <= 1:
+            raise ConfigError(f"crop_ratio must be in (0, 1], found {self.crop_ratio}")
+        return replace(self, exec_horizon=exec_horizon, img_size=size)
 
 
 class VJEPA2Backbone(Backbone):
@@ -83,102 +143,65 @@ class VJEPA2Backbone(Backbone):
         encode_batch_frames: int | None = None,
     ) -> None:
         super().__init__()
-        enc_cfg = presets.encoder_preset(preset)
-        pred_cfg = presets.predictor_preset(predictor_preset)
-        if action_token not in ("flatten", "sum"):
-            raise ConfigError(f"action_token must be 'flatten' or 'sum', found {action_token!r}")
-        if action_dim < 1 or chunk_len < 1 or context_len < 1:
-            raise ConfigError(
-                f"action_dim, chunk_len and context_len must be >= 1, found {action_dim}, {chunk_len}, {context_len}"
-            )
-        exec_horizon = chunk_len if exec_horizon is None else exec_horizon
-        if not 1 <= exec_horizon <= chunk_len:
-            raise ConfigError(f"exec_horizon must be in [1, chunk_len={chunk_len}], found {exec_horizon}")
-        if predictor_init not in ("random", "copy_last"):
-            raise ConfigError(f"predictor_init must be 'random' or 'copy_last', found {predictor_init!r}")
-        if predictor_init == "copy_last" and predictor_checkpoint:
-            raise ConfigError(
-                "predictor_init='copy_last' initialises a predictor trained from scratch; it cannot be "
-                f"combined with predictor_checkpoint={predictor_checkpoint!r}"
-            )
-        if use_state and (state_dim is None or state_dim < 1):
-            raise ConfigError(f"use_state=True needs a positive state_dim, found {state_dim}")
-        size = enc_cfg.img_size if img_size is None else img_size
-        if size % enc_cfg.patch_size:
-            raise ConfigError(f"img_size {size} is not a multiple of the patch size {enc_cfg.patch_size}")
-        if not 0 < crop_ratio <= 1:
-            raise ConfigError(f"crop_ratio must be in (0, 1], found {crop_ratio}")
-
-        # Plain constructor arguments, for feature-shard metadata and reproducible configs (see describe()).
-        self.init_args = dict(
-            preset=preset,
-            predictor_preset=predictor_preset,
-            action_dim=action_dim,
-            chunk_len=chunk_len,
-            action_token=action_token,
-            exec_horizon=exec_horizon,
-            use_state=use_state,
-            state_dim=state_dim,
-            use_extrinsics=use_extrinsics,
-            extrinsics_dim=extrinsics_dim,
-            context_len=context_len,
-            img_size=size,
-            crop_ratio=crop_ratio,
-            checkpoint=checkpoint,
-            checkpoint_key=checkpoint_key,
-            predictor_checkpoint=predictor_checkpoint,
-            predictor_checkpoint_key=predictor_checkpoint_key,
-            predictor_depth=predictor_depth,
-            predictor_width=predictor_width,
-            predictor_heads=predictor_heads,
-            predictor_init=predictor_init,
-            activation_checkpointing=activation_checkpointing,
+        cfg = VJEPA2Config(
+            preset=preset, predictor_preset=predictor_preset, action_dim=action_dim, chunk_len=chunk_len,
+            action_token=action_token, exec_horizon=exec_horizon, use_state=use_state, state_dim=state_dim,
+            use_extrinsics=use_extrinsics, extrinsics_dim=extrinsics_dim, context_len=context_len,
+            img_size=img_size, crop_ratio=crop_ratio, checkpoint=checkpoint, checkpoint_key=checkpoint_key,
+            predictor_checkpoint=predictor_checkpoint, predictor_checkpoint_key=predictor_checkpoint_key,
+            predictor_depth=predictor_depth, predictor_width=predictor_width, predictor_heads=predictor_heads,
+            predictor_init=predictor_init, activation_checkpointing=activation_checkpointing,
             encode_batch_frames=encode_batch_frames,
-        )
-        self.preset = preset
-        self.predictor_preset = predictor_preset
-        self.action_dim = action_dim
-        self.chunk_len = chunk_len
-        self.action_token = action_token
-        self.exec_horizon = exec_horizon
-        self.use_state = use_state
-        self.state_dim = state_dim if use_state else None
-        self.use_extrinsics = use_extrinsics
-        self.context_len = context_len
-        self.img_size = size
+        ).resolved()  # fmt: skip
+        enc_cfg = presets.encoder_preset(cfg.preset)
+        # Plain constructor arguments, for feature-shard metadata and reproducible configs (see describe()).
+        self.init_args = asdict(cfg)
+        self.config = cfg
+        self._set_attributes(cfg, enc_cfg)
+        # Encoder first, then predictor: the order random initialisation draws in (same seed, same weights).
+        self.encoder = self._build_encoder(cfg, enc_cfg)
+        self.predictor = self._build_predictor(cfg, enc_cfg)
+
+    def _set_attributes(self, cfg: VJEPA2Config, enc_cfg: presets.EncoderConfig) -> None:
+        for name in ("preset", "predictor_preset", "action_dim", "chunk_len", "action_token", "exec_horizon",
+                     "use_state", "use_extrinsics", "context_len", "img_size", "crop_ratio", "encode_batch_frames",
+                     "checkpoint", "predictor_checkpoint"):  # fmt: skip
+            setattr(self, name, getattr(cfg, name))
+        size = cfg.img_size
+        self.state_dim = cfg.state_dim if cfg.use_state else None
         self.image_size = (size, size)
-        self.crop_ratio = crop_ratio
-        self.encode_batch_frames = encode_batch_frames
         self.grid = (size // enc_cfg.patch_size, size // enc_cfg.patch_size)
         self.tokens_per_frame = self.grid[0] * self.grid[1]
         self.feature_dim = enc_cfg.embed_dim
-        self.checkpoint = checkpoint
-        self.predictor_checkpoint = predictor_checkpoint
 
+    @staticmethod
+    def _build_encoder(cfg: VJEPA2Config, enc_cfg: presets.EncoderConfig) -> VJEPA2Encoder:
         # With a checkpoint the modules are built on the meta device and adopt the memory-mapped tensors,
         # so a 4 GB file never needs 8 GB of RAM.
-        with torch.device("meta") if checkpoint else nullcontext():
-            encoder = VJEPA2Encoder.from_config(enc_cfg, img_size=size)
-        if checkpoint:
-            load_encoder_checkpoint(encoder, checkpoint, key=checkpoint_key)
+        with torch.device("meta") if cfg.checkpoint else nullcontext():
+            encoder = VJEPA2Encoder.from_config(enc_cfg, img_size=cfg.img_size)
+        if cfg.checkpoint:
+            load_encoder_checkpoint(encoder, cfg.checkpoint, key=cfg.checkpoint_key)
         encoder.requires_grad_(False)
         encoder.eval()
-        self.encoder = encoder
+        return encoder
 
-        action_in = action_dim * chunk_len if action_token == "flatten" else action_dim
+    def _build_predictor(self, cfg: VJEPA2Config, enc_cfg: presets.EncoderConfig) -> ACPredictor:
+        pred_cfg = presets.predictor_preset(cfg.predictor_preset)
+        action_in = cfg.action_dim * cfg.chunk_len if cfg.action_token == "flatten" else cfg.action_dim
         pred_kwargs = dict(
             embed_dim=enc_cfg.embed_dim,
             action_dim=action_in,
-            state_dim=state_dim if use_state else None,
-            extrinsics_dim=extrinsics_dim if use_extrinsics else None,
-            use_extrinsics=use_extrinsics,
+            state_dim=cfg.state_dim if cfg.use_state else None,
+            extrinsics_dim=cfg.extrinsics_dim if cfg.use_extrinsics else None,
+            use_extrinsics=cfg.use_extrinsics,
             grid_size=self.grid,
-            activation_checkpointing=activation_checkpointing,
+            activation_checkpointing=cfg.activation_checkpointing,
         )
         for name, value in (
-            ("depth", predictor_depth),
-            ("predictor_embed_dim", predictor_width),
-            ("num_heads", predictor_heads),
+            ("depth", cfg.predictor_depth),
+            ("predictor_embed_dim", cfg.predictor_width),
+            ("num_heads", cfg.predictor_heads),
         ):
             if value is not None:
                 pred_kwargs[name] = value
@@ -189,18 +212,18 @@ class VJEPA2Backbone(Backbone):
                 f"predictor width {width} with {heads} heads gives head dim {width / heads:g}; 3D RoPE needs an "
                 "even head dim of at least 6 that divides the width"
             )
-        with torch.device("meta") if predictor_checkpoint else nullcontext():
+        with torch.device("meta") if cfg.predictor_checkpoint else nullcontext():
             predictor = ACPredictor.from_config(pred_cfg, **pred_kwargs)
-        if predictor_checkpoint:
-            load_predictor_checkpoint(predictor, predictor_checkpoint, key=predictor_checkpoint_key)
-        if predictor_init == "copy_last":
+        if cfg.predictor_checkpoint:
+            load_predictor_checkpoint(predictor, cfg.predictor_checkpoint, key=cfg.predictor_checkpoint_key)
+        if cfg.predictor_init == "copy_last":
             if width < enc_cfg.embed_dim:
                 raise ConfigError(
                     f"predictor_init='copy_last' needs a predictor at least as wide as the encoder, found width "
                     f"{width} < encoder width {enc_cfg.embed_dim}; set predictor_width >= {enc_cfg.embed_dim}"
                 )
             copy_last_init_(predictor)
-        self.predictor = predictor
+        return predictor
 
     @classmethod
     def tiny_for_tests(cls) -> VJEPA2Backbone:
