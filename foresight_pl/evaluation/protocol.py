@@ -91,61 +91,110 @@ def run_fold(
     cfg: EvalConfig, method: MethodConfig, fold: int, features_dir: Path, splits_file: Path, run_dir: Path
 ) -> FoldRun:
     """Train, select, calibrate and test one method in one round; returns its test scores and bands."""
-    import lightning.pytorch as pl
     import torch
-    from lightning.pytorch.callbacks import ModelCheckpoint
-    from lightning.pytorch.loggers import CSVLogger
 
-    from foresight_pl.conformal.callback import ConformalCalibration, load_bands
-    from foresight_pl.detectors.datamodule import FeatureDataModule
-    from foresight_pl.detectors.module import FailureDetectorModule
+    from foresight_pl.conformal.callback import load_bands
 
-    det = cfg.detector
     if run_dir.exists():
         shutil.rmtree(run_dir)  # a re-run must not pick up "best-v1.ckpt" beside an old best.ckpt
     run_dir.mkdir(parents=True)
     start = time.perf_counter()
-    with quiet_lightning(), torch_threads(det.num_threads):
-        pl.seed_everything(det.seed, workers=True, verbose=False)
-        dm = FeatureDataModule(
-            str(features_dir),
-            str(splits_file),
-            round=fold,
-            kind=method.features,
-            batch_size=det.batch_size,
-            num_workers=det.num_workers,
-        )
-        module = FailureDetectorModule(
-            head=method.head,
-            head_kwargs=dict(method.head_args),
-            lr=det.lr,
-            weight_decay=det.weight_decay,
-            **det.module_args,
-        )
-        ckpt = ModelCheckpoint(dirpath=run_dir, filename="best", monitor="val/auroc", mode="max", save_top_k=1)
-        calib = ConformalCalibration(alphas=cfg.alphas, quantile=cfg.quantile, seed=det.seed)
-        trainer = pl.Trainer(
-            max_epochs=det.max_epochs,
-            accelerator=det.accelerator,
-            devices=1,
-            callbacks=[ckpt, calib],
-            logger=CSVLogger(run_dir, name="", version=""),
-            default_root_dir=run_dir,
-            enable_progress_bar=False,
-            enable_model_summary=False,
-            num_sanity_val_steps=0,
-            log_every_n_steps=1,
-        )
-        trainer.fit(module, datamodule=dm)
-        best = Path(ckpt.best_model_path)
+    with quiet_lightning(), torch_threads(cfg.detector.num_threads):
+        fit = _fit_detector(cfg, method, fold, features_dir, splits_file, run_dir)
+        best = Path(fit.ckpt.best_model_path)
         if not best.is_file():
             raise DataError(f"method {method.label!r}, fold {fold}: training wrote no checkpoint in {run_dir}")
-        module.load_state_dict(torch.load(best, map_location="cpu", weights_only=False)["state_dict"])
-        test = dm.episodes("test")
-        scores = module.score_episodes(test)
-        bandset = load_bands(calib.bands_path)
+        # Test with the epoch that val/auroc selected, not the last one.
+        fit.module.load_state_dict(torch.load(best, map_location="cpu", weights_only=False)["state_dict"])
+        test = fit.dm.episodes("test")
+        scores = fit.module.score_episodes(test)
+        bandset = load_bands(fit.calib.bands_path)
     seconds = time.perf_counter() - start
+    episodes = _episode_scores(method, fold, fit.dm, test, scores)
+    bands = [
+        FoldBand(method.label, fold, b, {"q_hat": _finite_or_str(b.q_hat), "n_calib": b.n_calib}) for b in bandset.bands
+    ]
+    best_score = fit.ckpt.best_model_score
+    info = {
+        "method": method.label,
+        "head": method.head,
+        "features": method.features,
+        "fold": fold,
+        "seconds": round(seconds, 2),
+        "epochs": int(fit.trainer.current_epoch),
+        "best_val_auroc": None if best_score is None else float(best_score),
+        "checkpoint": str(best),
+        "bands": str(fit.calib.bands_path),
+        "n_train": len(fit.dm.episodes("train")),
+        "n_val": len(fit.dm.episodes("val")),
+        "n_calib": len(fit.dm.episodes("calib")),
+        "n_calib_successes": bandset.payload.get("n_calib_successes"),
+        "n_test": len(test),
+        "feature_dim": fit.dm.feature_dim,
+    }
+    return FoldRun(episodes, bands, info)
 
+
+@dataclass
+class _DetectorFit:
+    """What one detector fit leaves behind: the trainer, its checkpoint and calibration callbacks, data, model."""
+
+    trainer: Any
+    ckpt: Any
+    calib: Any
+    dm: Any
+    module: Any
+
+
+def _fit_detector(
+    cfg: EvalConfig, method: MethodConfig, fold: int, features_dir: Path, splits_file: Path, run_dir: Path
+) -> _DetectorFit:
+    """Seed, build the data, head and Trainer of one (method, fold), and fit (the bands are written at fit end)."""
+    import lightning.pytorch as pl
+    from lightning.pytorch.callbacks import ModelCheckpoint
+    from lightning.pytorch.loggers import CSVLogger
+
+    from foresight_pl.conformal.callback import ConformalCalibration
+    from foresight_pl.detectors.datamodule import FeatureDataModule
+    from foresight_pl.detectors.module import FailureDetectorModule
+
+    det = cfg.detector
+    pl.seed_everything(det.seed, workers=True, verbose=False)
+    dm = FeatureDataModule(
+        str(features_dir),
+        str(splits_file),
+        round=fold,
+        kind=method.features,
+        batch_size=det.batch_size,
+        num_workers=det.num_workers,
+    )
+    module = FailureDetectorModule(
+        head=method.head,
+        head_kwargs=dict(method.head_args),
+        lr=det.lr,
+        weight_decay=det.weight_decay,
+        **det.module_args,
+    )
+    ckpt = ModelCheckpoint(dirpath=run_dir, filename="best", monitor="val/auroc", mode="max", save_top_k=1)
+    calib = ConformalCalibration(alphas=cfg.alphas, quantile=cfg.quantile, seed=det.seed)
+    trainer = pl.Trainer(
+        max_epochs=det.max_epochs,
+        accelerator=det.accelerator,
+        devices=1,
+        callbacks=[ckpt, calib],
+        logger=CSVLogger(run_dir, name="", version=""),
+        default_root_dir=run_dir,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        num_sanity_val_steps=0,
+        log_every_n_steps=1,
+    )
+    trainer.fit(module, datamodule=dm)
+    return _DetectorFit(trainer, ckpt, calib, dm, module)
+
+
+def _episode_scores(method: MethodConfig, fold: int, dm: Any, test: list, scores: list) -> list[EpisodeScores]:
+    """The per-call test scores of one (method, fold) as scores-file records, with each episode's metadata."""
     episodes = []
     for item, s in zip(test, scores):
         row = dm.index.episode(item["episode_id"])
@@ -162,28 +211,7 @@ def run_fold(
                 failure_onset=item.get("failure_onset"),
             )
         )
-    bands = [
-        FoldBand(method.label, fold, b, {"q_hat": _finite_or_str(b.q_hat), "n_calib": b.n_calib}) for b in bandset.bands
-    ]
-    best_score = ckpt.best_model_score
-    info = {
-        "method": method.label,
-        "head": method.head,
-        "features": method.features,
-        "fold": fold,
-        "seconds": round(seconds, 2),
-        "epochs": int(trainer.current_epoch),
-        "best_val_auroc": None if best_score is None else float(best_score),
-        "checkpoint": str(best),
-        "bands": str(calib.bands_path),
-        "n_train": len(dm.episodes("train")),
-        "n_val": len(dm.episodes("val")),
-        "n_calib": len(dm.episodes("calib")),
-        "n_calib_successes": bandset.payload.get("n_calib_successes"),
-        "n_test": len(test),
-        "feature_dim": dm.feature_dim,
-    }
-    return FoldRun(episodes, bands, info)
+    return episodes
 
 
 def _finite_or_str(x: float) -> float | str:
