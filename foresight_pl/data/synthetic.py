@@ -307,78 +307,24 @@ def _run(
 ) -> dict[str, Any]:
     """Run the policy in the world for one episode; per-call chunks, states, features, object poses, onset."""
     world = _World(scene, style.z_travel)
+    faults = _FaultState(inj)
     idx = cnt = 0
     step = 0
-    onset_step: int | None = None
-    drop_at: float | None = None
-    slip_at: int | None = None
-    chunks, states, feats, objs, last_release = [], [], [], [], None
+    chunks, states, feats, objs = [], [], [], []
     n_sub = len(scene.order)
     for call in range(max_calls):
         if idx >= len(plan):
             break
         states.append((*world.pos, world.width))
         objs.append([tuple(o) for o in world.obj])
-        ph = plan[idx]
-        feats.append(_policy_features(ph, n_sub, call))
-        # Plan a chunk from the current pose with the policy's own noise-free model of its motion. Like a
-        # chunking policy, it commits to the plan progress of the executed steps (it does not re-check
-        # arrival) and corrects the pose error only through the next chunk, which starts from the real pose.
-        p_idx, p_cnt, p_pos = idx, cnt, tuple(world.pos)
-        chunk = np.empty((CHUNK_LEN, ACTION_DIM), np.float64)
-        phases, dists, commit = [], [], (idx, cnt)
-        for k in range(CHUNK_LEN):
-            a, p_idx, p_cnt, dist = _policy_step(plan, p_idx, p_cnt, p_pos, style.speed)
-            chunk[k] = a
-            phases.append(plan[min(p_idx, len(plan) - 1)])
-            dists.append(dist)
-            p_pos = (p_pos[0] + a[0], p_pos[1] + a[1], p_pos[2] + a[2])
-            if k == EXEC_HORIZON - 1:
-                commit = (p_idx, p_cnt)
-        # Smooth noise, proportional to the step length and fading within NOISE_FADE of a waypoint, so
-        # grasps and placements stay accurate while the trajectories between them vary.
-        eps = rng.standard_normal((CHUNK_LEN, 3))
-        for k in range(1, CHUNK_LEN):
-            eps[k] = 0.7 * eps[k - 1] + 0.71 * eps[k]
-        step_len = np.linalg.norm(chunk[:, :3], axis=1)
-        fade = np.minimum(1.0, np.asarray(dists) / NOISE_FADE)
-        chunk[:, :3] += eps * (style.noise * step_len * fade)[:, None] * NOISE_AXES
-        chunk = chunk.astype(np.float32)
+        feats.append(_policy_features(plan[idx], n_sub, call))
+        chunk, phases, commit = _plan_chunk(plan, idx, cnt, tuple(world.pos), style, rng)
         chunks.append(chunk)
         for k in range(EXEC_HORIZON):
             ph = phases[k]  # the phase in which this step's action was planned
-            if (
-                inj.kind == "missed_grasp"
-                and ph.subgoal == inj.subgoal
-                and ph.ptype == P_DESCEND
-                and onset_step is None
-            ):
-                world.suppress_grasp = True
-            if inj.kind == "wrong_target" and ph.subgoal == inj.subgoal and ph.ptype == P_TRANSPORT:
-                onset_step = step if onset_step is None else onset_step
-            if inj.kind == "drop_transport" and ph.subgoal == inj.subgoal and ph.ptype == P_TRANSPORT:
-                tx, ty = ph.target[0], ph.target[1]  # type: ignore[index]
-                remaining = math.hypot(tx - world.pos[0], ty - world.pos[1])
-                if drop_at is None:
-                    # drop somewhere along the way but clearly outside the pad (objects start >= 0.2 away)
-                    drop_at = DROP_CLEAR + (1 - inj.fraction) * max(remaining - DROP_CLEAR - 0.02, 0.0)
-                if onset_step is None and world.held is not None and remaining <= drop_at:
-                    world.drop()
-                    onset_step = step
-            if inj.kind == "stall" and step == inj.stall_step:
-                world.stalled = True
-                onset_step = step
-            if slip_at is not None and step == slip_at:
-                world.slip(scene.order[inj.subgoal], rng, scene.pads[scene.order[inj.subgoal]])  # type: ignore[index]
-                onset_step = step
-                slip_at = None
+            faults.before_step(world, ph, step, scene, rng)
             world.step(chunk[k])
-            if "missed_grasp" in world.events and onset_step is None:
-                onset_step = step
-            if "release" in world.events:
-                last_release = step
-                if inj.kind == "slip_after_place" and ph.subgoal == inj.subgoal and onset_step is None:
-                    slip_at = step + 1 + inj.delay
+            faults.after_step(world, ph, step)
             step += 1
         idx, cnt = commit
     return {
@@ -388,10 +334,89 @@ def _run(
         "objects": np.asarray(objs, np.float32),
         "final_objects": np.asarray(world.obj),
         "held": world.held,
-        "onset_step": onset_step,
-        "last_release": last_release,
+        "onset_step": faults.onset_step,
+        "last_release": faults.last_release,
         "steps": step,
     }
+
+
+def _plan_chunk(
+    plan: list[Phase], idx: int, cnt: int, pos: tuple[float, float, float], style: PolicyStyle, rng: np.random.Generator
+) -> tuple[np.ndarray, list[Phase], tuple[int, int]]:
+    """One noisy action chunk (CHUNK_LEN, ACTION_DIM) from pose `pos`, the phase each action was planned in,
+    and the plan position (idx, cnt) after the executed EXEC_HORIZON steps."""
+    # Plan a chunk from the current pose with the policy's own noise-free model of its motion. Like a
+    # chunking policy, it commits to the plan progress of the executed steps (it does not re-check
+    # arrival) and corrects the pose error only through the next chunk, which starts from the real pose.
+    p_idx, p_cnt, p_pos = idx, cnt, pos
+    chunk = np.empty((CHUNK_LEN, ACTION_DIM), np.float64)
+    phases, dists, commit = [], [], (idx, cnt)
+    for k in range(CHUNK_LEN):
+        a, p_idx, p_cnt, dist = _policy_step(plan, p_idx, p_cnt, p_pos, style.speed)
+        chunk[k] = a
+        phases.append(plan[min(p_idx, len(plan) - 1)])
+        dists.append(dist)
+        p_pos = (p_pos[0] + a[0], p_pos[1] + a[1], p_pos[2] + a[2])
+        if k == EXEC_HORIZON - 1:
+            commit = (p_idx, p_cnt)
+    # Smooth noise, proportional to the step length and fading within NOISE_FADE of a waypoint, so
+    # grasps and placements stay accurate while the trajectories between them vary.
+    eps = rng.standard_normal((CHUNK_LEN, 3))
+    for k in range(1, CHUNK_LEN):
+        eps[k] = 0.7 * eps[k - 1] + 0.71 * eps[k]
+    step_len = np.linalg.norm(chunk[:, :3], axis=1)
+    fade = np.minimum(1.0, np.asarray(dists) / NOISE_FADE)
+    chunk[:, :3] += eps * (style.noise * step_len * fade)[:, None] * NOISE_AXES
+    return chunk.astype(np.float32), phases, commit
+
+
+@dataclass
+class _FaultState:
+    """The injected failure of one episode as it unfolds: when it began (onset) and what is pending."""
+
+    inj: _Injection
+    onset_step: int | None = None
+    drop_at: float | None = None
+    slip_at: int | None = None
+    last_release: int | None = None
+
+    def before_step(self, world: _World, ph: Phase, step: int, scene: Scene, rng: np.random.Generator) -> None:
+        """Arm or trigger the injected failure before executing env step `step` (planned in phase `ph`)."""
+        inj = self.inj
+        if (
+            inj.kind == "missed_grasp"
+            and ph.subgoal == inj.subgoal
+            and ph.ptype == P_DESCEND
+            and self.onset_step is None
+        ):
+            world.suppress_grasp = True
+        if inj.kind == "wrong_target" and ph.subgoal == inj.subgoal and ph.ptype == P_TRANSPORT:
+            self.onset_step = step if self.onset_step is None else self.onset_step
+        if inj.kind == "drop_transport" and ph.subgoal == inj.subgoal and ph.ptype == P_TRANSPORT:
+            tx, ty = ph.target[0], ph.target[1]  # type: ignore[index]
+            remaining = math.hypot(tx - world.pos[0], ty - world.pos[1])
+            if self.drop_at is None:
+                # drop somewhere along the way but clearly outside the pad (objects start >= 0.2 away)
+                self.drop_at = DROP_CLEAR + (1 - inj.fraction) * max(remaining - DROP_CLEAR - 0.02, 0.0)
+            if self.onset_step is None and world.held is not None and remaining <= self.drop_at:
+                world.drop()
+                self.onset_step = step
+        if inj.kind == "stall" and step == inj.stall_step:
+            world.stalled = True
+            self.onset_step = step
+        if self.slip_at is not None and step == self.slip_at:
+            world.slip(scene.order[inj.subgoal], rng, scene.pads[scene.order[inj.subgoal]])  # type: ignore[index]
+            self.onset_step = step
+            self.slip_at = None
+
+    def after_step(self, world: _World, ph: Phase, step: int) -> None:
+        """Record what env step `step` caused: a missed grasp (onset), a release (a later slip is scheduled)."""
+        if "missed_grasp" in world.events and self.onset_step is None:
+            self.onset_step = step
+        if "release" in world.events:
+            self.last_release = step
+            if self.inj.kind == "slip_after_place" and ph.subgoal == self.inj.subgoal and self.onset_step is None:
+                self.slip_at = step + 1 + self.inj.delay
 
 
 def _policy_features(ph: Phase, n_sub: int, call: int) -> np.ndarray:
