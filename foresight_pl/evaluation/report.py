@@ -259,7 +259,8 @@ def results_markdown(results: dict[str, Any], title: str = "Failure-detection re
         f"Mean ± std (ddof 0) over {n_folds} test folds; {methods[0]['n_episodes']} test rollouts per method. "
         "ROC-AUC: per-rollout max score over the whole rollout. α: chosen by the best balanced accuracy averaged "
         "over folds; BalAcc = (TPR + TNR)/2, TPR, TNR, detection times and onset delay at that α. "
-        "T-det: mean over all failures of first alarm / longest test rollout (undetected = 1). "
+        "T-det: mean over all failures of first alarm / the longest rollout of calibration ∪ test "
+        "(SAFE; undetected = 1). "
         "Detect time: mean first-alarm call × executed steps per call, detected failures only. "
         "Onset delay: first alarm − true failure onset in calls, flagged failures with a known onset "
         "(negative = before the onset). Best ROC-AUC and BalAcc in bold. Definitions: docs/evaluation.md.",
