@@ -73,9 +73,13 @@ def iter_tar_members(path: str | os.PathLike) -> Iterator[tuple[str, bytes]]:
             padded = -(-size // BLOCK) * BLOCK
             data = f.read(padded)
             if len(data) < padded:
-                raise TarFormatError(
-                    f"member {long_name or name} is cut off: {max(len(data), 0)} of {size} data bytes present"
-                )
+                # `data` includes the zero padding to the next block: count data and padding apart.
+                if len(data) >= size:
+                    raise TarFormatError(
+                        f"member {long_name or name} is cut off in its padding: all {size} data bytes present, "
+                        f"{len(data) - size} of {padded - size} padding bytes"
+                    )
+                raise TarFormatError(f"member {long_name or name} is cut off: {len(data)} of {size} data bytes present")
             data = data[:size]
             offset += BLOCK + padded
             if typeflag == b"L":
