@@ -3,15 +3,13 @@
 from __future__ import annotations
 
 import io
-import json
-import shutil
 import tarfile
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from foresight_pl.data.shards import decode_call, iter_episodes, iter_raw_samples, npy_bytes, read_index
+from foresight_pl.data.shards import decode_call, iter_raw_samples, npy_bytes, read_index
 from foresight_pl.data.tario import TarFormatError, iter_tar_members
 from foresight_pl.errors import DataError
 from foresight_pl.features.shards import iter_feature_episodes, write_feature_shards
@@ -61,7 +59,7 @@ def test_decode_call_refuses_non_finite_arrays(tiny_rollouts, member):
     msg = str(err.value)
     shard = Path(sample["__url__"]).name
     assert f"shard {shard}: key {sample['__key__']}: {member}: expected finite values" in msg
-    assert "episode ep00000, call 0" in msg
+    assert "(episode ep00000, call 0)" in msg
 
 
 def test_decode_call_refuses_a_non_finite_frame_npy(tiny_rollouts):
@@ -70,7 +68,7 @@ def test_decode_call_refuses_a_non_finite_frame_npy(tiny_rollouts):
     frame = np.zeros((4, 4, 3), np.float32)
     frame[0, 0, 0] = np.nan
     sample["frame.npy"] = npy_bytes(frame)
-    with pytest.raises(DataError, match="frame.npy: expected finite values"):
+    with pytest.raises(DataError, match=r"frame\.npy: expected finite values"):
         decode_call(sample)
 
 

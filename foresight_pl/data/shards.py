@@ -331,10 +331,18 @@ def load_npy(data: bytes, where: str, member: str) -> np.ndarray:
     return arr
 
 
-def _float_array(arr: np.ndarray, where: str, member: str, shape_text: str, ndim: int) -> np.ndarray:
+def _float_array(arr: np.ndarray, where: str, member: str, shape_text: str, ndim: int, ctx: str = "") -> np.ndarray:
     if arr.dtype.kind != "f" or arr.ndim != ndim:
         raise DataError(f"{where}{member}: expected float32 array {shape_text}, found {arr.dtype} {tuple(arr.shape)}")
+    _check_finite(arr, where, member, ctx)
     return arr.astype(np.float32, copy=False)
+
+
+def _check_finite(arr: np.ndarray, where: str, member: str, ctx: str = "") -> None:
+    """DataError in validate's words (member, value, index) plus `ctx` (episode and call), for a NaN or an inf."""
+    if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+        bad = [int(i) for i in np.argwhere(~np.isfinite(arr))[0]]
+        raise DataError(f"{where}{member}: expected finite values, found {arr[tuple(bad)]} at index {bad}{ctx}")
 
 
 def decode_meta(data: bytes, where: str) -> dict[str, Any]:
@@ -383,19 +391,22 @@ def decode_call(sample: dict[str, Any], index: ShardIndex | None = None) -> Call
             f"{where}meta.json: expected episode_id {episode_id!r} and t {t} (from the key), "
             f"found {meta['episode_id']!r} and {meta['t']}"
         )
+    ctx = f" (episode {episode_id}, call {t})"  # the key says it too; spelled out for robot logs
     frame_member = frames[0]
     if frame_member == "frame.npy":
         frame = load_npy(sample[frame_member], where, frame_member)
+        _check_finite(frame, where, frame_member, ctx)
     else:
         frame = decode_image(sample[frame_member], f"{where}{frame_member}: ")
     if frame.dtype != np.uint8 or frame.ndim != 3 or frame.shape[2] != 3:
         raise DataError(f"{where}{frame_member}: expected uint8 (H, W, 3), found {frame.dtype} {tuple(frame.shape)}")
-    chunk = _float_array(load_npy(sample["chunk.npy"], where, "chunk.npy"), where, "chunk.npy", "(Hc, A)", 2)
+    chunk = _float_array(load_npy(sample["chunk.npy"], where, "chunk.npy"), where, "chunk.npy", "(Hc, A)", 2, ctx)
     state = policy = None
     if "state.npy" in sample:
-        state = _float_array(load_npy(sample["state.npy"], where, "state.npy"), where, "state.npy", "(S,)", 1)
+        state = _float_array(load_npy(sample["state.npy"], where, "state.npy"), where, "state.npy", "(S,)", 1, ctx)
     if "policy.npy" in sample:
-        policy = _float_array(load_npy(sample["policy.npy"], where, "policy.npy"), where, "policy.npy", "(Dp,)", 1)
+        arr = load_npy(sample["policy.npy"], where, "policy.npy")
+        policy = _float_array(arr, where, "policy.npy", "(Dp,)", 1, ctx)
     if index is not None:
         _check_against_index(where, index, frame, chunk, state, policy)
     return {

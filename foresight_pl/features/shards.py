@@ -474,6 +474,10 @@ def _decode_episode(
         expected = (row.num_calls, index.feature_dims[kind])
         if arr.shape != expected:
             raise DataError(f"{where}: {kind}.npy has shape {arr.shape}, index.json says (T, D) = {expected}")
+        if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+            # The writer refuses non-finite values, so this is a damaged or foreign shard: never train on it.
+            bad = np.argwhere(~np.isfinite(arr))[0]
+            raise DataError(f"{where}: {kind}: expected finite values, found {arr[tuple(bad)]} at call t={bad[0]}")
         features[kind] = arr.astype(dtype)
     out = asdict(row)
     out.update({"meta": meta, "features": features})

@@ -185,7 +185,7 @@ def decode_token_call(sample: dict[str, Any]) -> dict[str, Any]:
     """Decode one raw sample of a token-cache shard (written by `foresight cache-tokens`)."""
     meta = json.loads(sample["meta.json"])
     state = sample.get("state.npy")
-    return {
+    out = {
         "key": sample["__key__"],
         "episode_id": meta["episode_id"],
         "t": int(meta["t"]),
@@ -195,6 +195,15 @@ def decode_token_call(sample: dict[str, Any]) -> dict[str, Any]:
         "state": None if state is None else np.load(io.BytesIO(state)),
         "url": sample.get("__url__"),
     }
+    for name in ("tokens", "chunk", "state"):
+        arr = out[name]
+        if arr is not None and arr.dtype.kind == "f" and not np.isfinite(arr).all():
+            bad = [int(i) for i in np.argwhere(~np.isfinite(arr))[0]]
+            raise DataError(
+                f"shard {Path(str(out['url'])).name}: key {out['key']}: {name}.npy: expected finite values, found "
+                f"{arr[tuple(bad)]} at index {bad} (episode {out['episode_id']}, call {out['t']})"
+            )
+    return out
 
 
 class DecodeRolloutCall:
