@@ -329,9 +329,9 @@ def test_checkpoint_errors_are_clear(pipeline, tmp_path):
         FailureMonitor.from_checkpoints(tmp_path / "missing.ckpt", det)
     garbage = tmp_path / "garbage.ckpt"
     garbage.write_bytes(b"not a checkpoint")
-    with pytest.raises(CheckpointError, match=r"garbage\.ckpt: cannot load a FailureDetectorModule checkpoint"):
+    with pytest.raises(CheckpointError, match=r"cannot read detector checkpoint .*garbage\.ckpt.: not a torch checkpoint"):
         FailureMonitor.from_checkpoints(pipeline["predictor"], garbage)
-    with pytest.raises(CheckpointError, match=r"Cannot read checkpoint .*garbage\.ckpt"):
+    with pytest.raises(CheckpointError, match=r"cannot read checkpoint .*garbage\.ckpt"):
         FailureMonitor.from_checkpoints(garbage, det)
     uncalibrated = _fit_detector(pipeline["features"], "mlp", tmp_path / "plain", calibrate=False)
     with pytest.raises(CheckpointError, match="holds no conformal bands"):

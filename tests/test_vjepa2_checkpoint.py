@@ -170,7 +170,7 @@ def test_unreadable_and_absent_files(tmp_path):
         VJEPA2Backbone(checkpoint=str(tmp_path / "nope.pt"))
     bad = tmp_path / "garbage.pt"
     bad.write_bytes(b"not a checkpoint")
-    with pytest.raises(CheckpointError, match=r"Cannot read checkpoint .*garbage\.pt"):
+    with pytest.raises(CheckpointError, match=r"cannot read checkpoint .*garbage\.pt"):
         VJEPA2Backbone(checkpoint=str(bad))
     listed = save({"encoder": [1, 2]}, tmp_path / "list.pt")
     with pytest.raises(CheckpointError, match="'encoder' is not a state dict"):

@@ -17,19 +17,10 @@ SHOW = 5  # how many keys of each kind an error lists
 
 def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     """torch.load a checkpoint on CPU, memory-mapped when the file format allows it; CheckpointError otherwise."""
+    from foresight_pl.io.checkpoints import safe_load
+
     path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"Checkpoint file {str(path)!r} does not exist.")
-    try:
-        try:
-            obj = torch.load(path, map_location="cpu", mmap=True, weights_only=True)
-        except RuntimeError as err:
-            if "mmap" not in str(err):
-                raise
-            # Legacy (non-zip) serialisation cannot be memory-mapped.
-            obj = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:
-        raise CheckpointError(f"Cannot read checkpoint {str(path)!r}: {type(err).__name__}: {err}") from err
+    obj = safe_load(path, "checkpoint")  # weights_only=True; one-line CheckpointError naming the file
     if not isinstance(obj, Mapping):
         raise CheckpointError(f"Checkpoint {str(path)!r} holds a {type(obj).__name__}, expected a dict of entries.")
     return dict(obj)

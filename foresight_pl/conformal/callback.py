@@ -15,6 +15,7 @@ from foresight_pl.conformal.alphas import PAPER_ALPHAS, check_alphas
 from foresight_pl.conformal.functional import Band, fit_bands, successes_only
 from foresight_pl.data.io import write_json_atomic
 from foresight_pl.errors import CheckpointError, ConfigError, DataError
+from foresight_pl.io.checkpoints import safe_load
 
 BANDS_KEY = "foresight_bands"
 BANDS_FILE = "bands.json"
@@ -99,7 +100,7 @@ class ConformalCalibration(pl.Callback):
         if best is not None:
             # Score with the best weights, then put the last ones back: fit end should not swap weights.
             state = {k: v.detach().clone() for k, v in pl_module.state_dict().items()}
-            ckpt = torch.load(best, map_location=pl_module.device, weights_only=False)
+            ckpt = safe_load(best, "best checkpoint", map_location=pl_module.device, mmap=False)
             pl_module.load_state_dict(ckpt["state_dict"])
         try:
             scores = pl_module.score_episodes(episodes, self.batch_size)
@@ -135,7 +136,7 @@ class ConformalCalibration(pl.Callback):
 
 
 def _add_to_checkpoint(path: Path, payload: dict[str, Any]) -> None:
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    ckpt = safe_load(path, "best checkpoint", mmap=False)  # rewritten below: no mapped storages
     ckpt[BANDS_KEY] = payload
     tmp = path.with_name(path.name + ".tmp")
     torch.save(ckpt, tmp)
@@ -172,11 +173,8 @@ def load_bands(path: str | Path) -> BandSet:
         raise DataError(f"bands file or checkpoint {path} not found")
     if path.suffix == ".json":
         return BandSet(json.loads(path.read_text()), str(path))
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as err:  # any unreadable file is reported as a checkpoint problem
-        raise CheckpointError(f"{path}: cannot read the checkpoint ({err})") from err
-    if BANDS_KEY not in ckpt:
+    ckpt = safe_load(path, "bands checkpoint")  # weights_only=True: a bands file cannot run code
+    if not isinstance(ckpt, dict) or BANDS_KEY not in ckpt:
         raise CheckpointError(
             f"{path}: checkpoint has no {BANDS_KEY!r} key (was it trained with the ConformalCalibration callback?)"
         )

@@ -91,9 +91,9 @@ def run_fold(
     cfg: EvalConfig, method: MethodConfig, fold: int, features_dir: Path, splits_file: Path, run_dir: Path
 ) -> FoldRun:
     """Train, select, calibrate and test one method in one round; returns its test scores and bands."""
-    import torch
 
     from foresight_pl.conformal.callback import load_bands
+    from foresight_pl.io.checkpoints import safe_load
 
     if run_dir.exists():
         shutil.rmtree(run_dir)  # a re-run must not pick up "best-v1.ckpt" beside an old best.ckpt
@@ -105,7 +105,7 @@ def run_fold(
         if not best.is_file():
             raise DataError(f"method {method.label!r}, fold {fold}: training wrote no checkpoint in {run_dir}")
         # Test with the epoch that val/auroc selected, not the last one.
-        fit.module.load_state_dict(torch.load(best, map_location="cpu", weights_only=False)["state_dict"])
+        fit.module.load_state_dict(safe_load(best, "best checkpoint")["state_dict"])
         test = fit.dm.episodes("test")
         scores = fit.module.score_episodes(test)
         bandset = load_bands(fit.calib.bands_path)

@@ -204,7 +204,7 @@ def backbone_from_predictor_checkpoint(path: str) -> Backbone:
             f"backbone config in 'hyper_parameters'), found top-level keys {sorted(ckpt)[:8]}; "
             "pass model.init_args.backbone explicitly"
         )
-    return ACPredictorModule.load_from_checkpoint(path, map_location="cpu").backbone
+    return ACPredictorModule.load_from_checkpoint(path, map_location="cpu", weights_only=True).backbone
 
 
 def load_trained_weights(backbone: Backbone, path: str) -> None:

@@ -528,12 +528,12 @@ def load_backbone(
 def load_detector(detector_ckpt: str | Path) -> tuple[DetectorHead, dict[str, Any] | None]:
     """The trained head of a FailureDetectorModule checkpoint and its stored bands payload (or None)."""
     from foresight_pl.detectors.module import FailureDetectorModule
+    from foresight_pl.io.checkpoints import read_lightning_checkpoint
 
     path = Path(detector_ckpt)
-    if not path.is_file():
-        raise CheckpointError(f"detector checkpoint {str(path)!r} does not exist")
+    read_lightning_checkpoint(path, "detector checkpoint")  # weights_only=True; names the file and the fault
     try:
-        module = FailureDetectorModule.load_from_checkpoint(path, map_location="cpu")
+        module = FailureDetectorModule.load_from_checkpoint(path, map_location="cpu", weights_only=True)
     except ForesightError:
         raise
     except Exception as err:  # any unreadable or foreign file is reported as a checkpoint problem

@@ -123,10 +123,9 @@ class ACPredictorModule(LightningModule):
 
     def load_predictor_weights(self, path: str) -> None:
         """Copy `backbone.predictor.*` weights from a Lightning checkpoint of this module, checking every key."""
-        try:
-            ckpt = torch.load(path, map_location="cpu", weights_only=False)
-        except (OSError, RuntimeError) as err:
-            raise CheckpointError(f"cannot read predictor checkpoint {path}: {err}") from err
+        from foresight_pl.io.checkpoints import safe_load
+
+        ckpt = safe_load(path, "init_from predictor checkpoint")  # weights_only=True: cannot run code
         state = ckpt.get("state_dict") if isinstance(ckpt, dict) else None
         if state is None:
             raise CheckpointError(f"{path} is not a Lightning checkpoint (no 'state_dict' key)")

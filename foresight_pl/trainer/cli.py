@@ -5,11 +5,12 @@ from __future__ import annotations
 import sys
 import warnings
 from collections.abc import Sequence
+from typing import Any
 
 from lightning.pytorch import LightningDataModule, LightningModule
 from lightning.pytorch.cli import LightningCLI, SaveConfigCallback
 
-from foresight_pl.errors import ForesightError
+from foresight_pl.errors import CheckpointError, ForesightError
 
 
 class ForesightCLI(LightningCLI):
@@ -25,6 +26,47 @@ class ForesightCLI(LightningCLI):
             if cause is None:
                 raise
             raise cause from None
+
+    def _parse_ckpt_path(self) -> None:
+        """Check --ckpt_path before Lightning reads it: weights only, a Lightning checkpoint, one-line errors."""
+        subcommand = self.config.get("subcommand")
+        ckpt_path = self.config[subcommand].get("ckpt_path") if subcommand else None
+        if ckpt_path and str(ckpt_path) not in _LIGHTNING_CKPT_ALIASES:
+            from foresight_pl.io.checkpoints import read_lightning_checkpoint
+
+            read_lightning_checkpoint(ckpt_path, "--ckpt_path checkpoint")
+        try:
+            super()._parse_ckpt_path()
+        except SystemExit as err:  # jsonargparse rejected the hyper-parameters recorded in the file
+            raise CheckpointError(
+                f"--ckpt_path checkpoint {str(ckpt_path)!r}: its recorded hyper-parameters do not fit the configured "
+                "model (another model class or options it does not accept)"
+            ) from err
+
+    def _prepare_subcommand_kwargs(self, subcommand: str) -> dict[str, Any]:
+        """Lightning's kwargs for Trainer.<subcommand>, with weights_only=True for any checkpoint it loads."""
+        kwargs = super()._prepare_subcommand_kwargs(subcommand)
+        if "weights_only" in self._subcommand_method_arguments.get(subcommand, ()):
+            kwargs["weights_only"] = True  # never unpickle code from --ckpt_path, whatever torch's default
+        return kwargs
+
+    def _run_subcommand(self, subcommand: str) -> None:
+        """Run the verb; a checkpoint whose weights do not fit the model is a CheckpointError naming the file."""
+        try:
+            super()._run_subcommand(subcommand)
+        except RuntimeError as err:
+            ckpt_path = self.config_init[subcommand].get("ckpt_path")
+            if ckpt_path and "Error(s) in loading state_dict" in str(err):
+                first = str(err).strip().splitlines()
+                detail = " ".join(line.strip() for line in first[1:3])
+                raise CheckpointError(
+                    f"--ckpt_path checkpoint {str(ckpt_path)!r} does not match the configured model: {detail}"
+                ) from None
+            raise
+
+
+# Lightning's special --ckpt_path values (resolved by the Trainer, not files).
+_LIGHTNING_CKPT_ALIASES = {"last", "best", "hpc", "registry"}
 
 
 def _foresight_cause(err: BaseException) -> ForesightError | None:

@@ -1,0 +1,1 @@
+"""Safe reading of files the package did not necessarily write itself (checkpoints)."""
