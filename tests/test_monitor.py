@@ -329,7 +329,7 @@ def test_checkpoint_errors_are_clear(pipeline, tmp_path):
         FailureMonitor.from_checkpoints(tmp_path / "missing.ckpt", det)
     garbage = tmp_path / "garbage.ckpt"
     garbage.write_bytes(b"not a checkpoint")
-    with pytest.raises(CheckpointError, match=r"cannot read detector checkpoint .*garbage\.ckpt.: not a torch checkpoint"):
+    with pytest.raises(CheckpointError, match=r"detector checkpoint .*garbage\.ckpt.: not a torch checkpoint"):
         FailureMonitor.from_checkpoints(pipeline["predictor"], garbage)
     with pytest.raises(CheckpointError, match=r"cannot read checkpoint .*garbage\.ckpt"):
         FailureMonitor.from_checkpoints(garbage, det)

@@ -9,7 +9,6 @@ on torch's default is caught too.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from types import SimpleNamespace
 
