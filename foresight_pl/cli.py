@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+import re
 import sys
 from collections.abc import Callable, Sequence
 
@@ -69,9 +70,47 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"foresight: unknown command {verb!r}\n\n{_usage()}", file=sys.stderr)
             return 2
         return int(_resolve(VERBS[verb][0])(rest) or 0)
-    except ForesightError as err:
-        print(f"foresight: error: {err}", file=sys.stderr)
+    except Exception as err:
+        cause = _foresight_cause(err)
+        if cause is None:
+            raise
+        print(f"foresight: error: {user_message(cause)}", file=sys.stderr)
         return 2
+
+
+def _foresight_cause(err: BaseException) -> ForesightError | None:
+    """`err` itself or the first ForesightError it was raised from (libraries wrap ours in their own)."""
+    seen: set[int] = set()
+    stack: list[BaseException | None] = [err]
+    while stack:
+        e = stack.pop()
+        if e is None or id(e) in seen:
+            continue
+        seen.add(id(e))
+        if isinstance(e, ForesightError):
+            return e
+        stack += [e.__cause__, e.__context__]
+    return None
+
+
+# torch's DataLoader re-raises a worker's exception as the same type with the message
+# "Caught DataError in DataLoader worker process 0.\nOriginal Traceback (most recent call last): ...",
+# ending in the line "foresight_pl.errors.DataError: <our message>".
+_WORKER_RE = re.compile(r"^Caught \w+ in DataLoader worker process \d+\.\nOriginal Traceback", re.S)
+
+
+def user_message(err: ForesightError) -> str:
+    """The one-line message of a ForesightError, also when torch re-raised it from a DataLoader worker."""
+    text = str(err)
+    if _WORKER_RE.match(text):
+        name = type(err).__name__
+        lines = text.rstrip().splitlines()
+        for i in range(len(lines) - 1, -1, -1):
+            head, sep, rest = lines[i].partition(f"{name}: ")
+            if sep and (head == "" or head.endswith(".")) and " " not in head:
+                # the message and any lines it continues on (validate lists problems), never the traceback
+                return "\n".join([rest, *lines[i + 1 :]]).strip()
+    return text
 
 
 def console_main() -> None:

@@ -25,3 +25,7 @@ class PluginError(ForesightError, KeyError):
     def __str__(self) -> str:
         # KeyError.__str__ would wrap the message in quotes.
         return str(self.args[0]) if self.args else ""
+
+
+class TrainingError(ForesightError):
+    """Training that cannot go on: a non-finite loss, or weights that became NaN / infinite."""

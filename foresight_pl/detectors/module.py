@@ -15,6 +15,7 @@ from torchmetrics.classification import BinaryAUROC
 from foresight_pl.detectors.base import DetectorHead
 from foresight_pl.errors import ConfigError
 from foresight_pl.registry import DETECTORS
+from foresight_pl.trainer.finite import check_finite_checkpoint, check_finite_loss
 
 EarlyWeight = Literal["none", "ramp", "decay"]
 
@@ -186,6 +187,7 @@ class FailureDetectorModule(pl.LightningModule):
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:
         """One batch of padded episodes -> loss."""
         loss = self.loss(self(batch["x"], batch["mask"]), batch)
+        check_finite_loss(loss, self.global_step, batch.get("episode_id"), "failure detector")
         self.log("train/loss", loss, on_step=False, on_epoch=True, batch_size=len(batch["label"]), sync_dist=True)
         return loss
 
@@ -232,6 +234,10 @@ class FailureDetectorModule(pl.LightningModule):
         return out
 
     # -- checkpoints -------------------------------------------------------------------------------------
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Refuse to write a checkpoint of diverged (non-finite) weights: the monitor would never alarm."""
+        check_finite_checkpoint(checkpoint, self.global_step, "failure detector")
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         """Build the head before the weights arrive (input_dim is in the saved hyper-parameters); read bands."""

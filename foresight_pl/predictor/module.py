@@ -23,6 +23,7 @@ from foresight_pl.errors import CheckpointError, ConfigError
 from foresight_pl.predictor.losses import copy_last_losses, encode_targets, predictor_losses
 from foresight_pl.predictor.schedule import ScheduleFactor, weight_decay_groups
 from foresight_pl.predictor.tokens import state_dict_digest
+from foresight_pl.trainer.finite import check_finite_checkpoint, check_finite_loss
 
 VAL_METRICS = ("loss", "loss_tf", "loss_ar")
 ENCODER_PREFIX = "backbone.encoder."
@@ -148,7 +149,8 @@ class ACPredictorModule(LightningModule):
 
     # ------------------------------------------------------------------ checkpoints
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        """Record the encoder's digest; drop its weights when save_encoder is False."""
+        """Record the encoder's digest; drop its weights when save_encoder is False; refuse non-finite weights."""
+        check_finite_checkpoint(checkpoint, self.global_step, "AC predictor")
         checkpoint["encoder_digest"] = state_dict_digest(self.encoder)
         if not self.save_encoder:
             state = checkpoint["state_dict"]
@@ -221,6 +223,7 @@ class ACPredictorModule(LightningModule):
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:
         """One optimiser step on a batch of clips; logs the losses and the learning rate."""
         out, _ = self.losses(batch)
+        check_finite_loss(out["loss"], self.global_step, batch.get("episode_id"), "AC predictor")
         bs = batch["chunks"].shape[0]
         self.log("train/loss", out["loss"], prog_bar=True, on_step=True, on_epoch=True, batch_size=bs)
         self.log("train/loss_tf", out["loss_tf"], on_step=True, on_epoch=True, batch_size=bs)
