@@ -34,6 +34,12 @@ def _parser() -> ArgumentParser:
         help="predictor YAML config to build the backbone from, for a checkpoint "
         "that does not record it (trained from Python rather than `foresight fit`)",
     )
+    rp.add_argument(
+        "--on-nonfinite",
+        default="raise",
+        choices=("raise", "alarm"),
+        help="a NaN/inf score: raise (default: stop with an error) or alarm (count it as a crossing); docs/monitor.md",
+    )
     rp.add_argument("--summary", action="store_true", help="print only the summary, not one line per call")
     rp.add_argument("--figure", help="write the score curve with delta_t over a frame strip to this PNG")
     rp.add_argument("--device", default="cpu", help="torch device (default cpu)")
@@ -87,6 +93,7 @@ def replay_main(args: Namespace) -> int:
         dtype=getattr(torch, args.dtype),
         frame_size=tuple(index.image_size),
         record_timings=True,
+        on_nonfinite=args.on_nonfinite,
     )
     episode = next(iter_episodes(args.shards, [args.episode]))
     band = monitor.band

@@ -32,6 +32,7 @@ from foresight_pl.detectors.base import DetectorHead
 from foresight_pl.errors import CheckpointError, ConfigError, DataError, ForesightError
 
 FEATURE_KINDS = ("predicted", "hidden")
+ON_NONFINITE = ("raise", "alarm")  # what a NaN / infinite score does (docs/monitor.md#non-finite-scores)
 COMPONENTS = ("encoder", "predictor", "head")
 
 
@@ -112,6 +113,9 @@ class FailureMonitor:
         frame_size: expected (H, W) of every frame; None takes it from the first frame after each reset.
         record_timings: measure encoder / predictor / head time per step into ``last_timings`` (seconds),
             synchronising CUDA around each part (costs a little on a GPU; free on a CPU).
+        on_nonfinite: a NaN or infinite score is never "no alarm": ``raise`` (default) rejects the call with a
+            DataError and leaves the state unchanged (the caller decides, e.g. stops the robot); ``alarm``
+            accepts the call as a crossing (score nan, alarm latched), for a loop that only reads alarms.
     """
 
     def __init__(
@@ -125,7 +129,13 @@ class FailureMonitor:
         dtype: torch.dtype = torch.float32,
         frame_size: tuple[int, int] | None = None,
         record_timings: bool = False,
+        on_nonfinite: str = "raise",
     ) -> None:
+        if on_nonfinite not in ON_NONFINITE:
+            raise ConfigError(
+                f"FailureMonitor on_nonfinite: expected one of {list(ON_NONFINITE)}, found {on_nonfinite!r}"
+            )
+        self.on_nonfinite = on_nonfinite
         if feature_kind not in FEATURE_KINDS:
             raise ConfigError(
                 f"FailureMonitor feature_kind: expected one of {list(FEATURE_KINDS)} (the monitor computes "
@@ -185,6 +195,7 @@ class FailureMonitor:
         dtype: torch.dtype = torch.float32,
         frame_size: tuple[int, int] | None = None,
         record_timings: bool = False,
+        on_nonfinite: str = "raise",
     ) -> FailureMonitor:
         """Build a monitor from an ACPredictorModule checkpoint, a FailureDetectorModule checkpoint and an α.
 
@@ -199,7 +210,7 @@ class FailureMonitor:
                 the checkpoint's.
             bands: a bands.json (or another checkpoint) to take the band from instead of detector_ckpt.
             feature_kind: override the detector input recorded with the bands ("predicted" / "hidden").
-            device, dtype, frame_size, record_timings: see :class:`FailureMonitor`.
+            device, dtype, frame_size, record_timings, on_nonfinite: see :class:`FailureMonitor`.
         """
         bb = load_backbone(predictor_ckpt, backbone)
         head, payload = load_detector(detector_ckpt)
@@ -230,6 +241,7 @@ class FailureMonitor:
             dtype=dtype,
             frame_size=frame_size,
             record_timings=record_timings,
+            on_nonfinite=on_nonfinite,
         )
 
     # -- the stream ------------------------------------------------------------------------------------
@@ -363,6 +375,13 @@ class FailureMonitor:
             timings["predictor"] = t2 - t1
         logit, head_state = self.head.step(x.to(self.dtype), self._head_state)
         score = float(torch.sigmoid(logit.float())[0])
+        nonfinite = not math.isfinite(score)
+        if nonfinite and self.on_nonfinite == "raise":
+            raise DataError(
+                f"{self._where()}: the failure score is non-finite ({score}; latents finite: "
+                f"{bool(torch.isfinite(x).all())}): the models produced NaN/inf for valid inputs, so no alarm "
+                "decision can be made; the call was not accepted (on_nonfinite: alarm treats it as an alarm)"
+            )
         if clock:
             _sync(self.device)
             timings["head"] = time.perf_counter() - t2
@@ -379,7 +398,7 @@ class FailureMonitor:
             self._frame_size = (int(frame_t.shape[0]), int(frame_t.shape[1]))
         self._t = t + 1
         threshold = self.threshold_at(t)
-        crossed = score >= threshold
+        crossed = nonfinite or score >= threshold  # on_nonfinite: alarm (a NaN never compares as "safe")
         if crossed and self._first_alarm is None:
             self._first_alarm = t
         self.last_timings = timings
@@ -521,8 +540,20 @@ def load_backbone(
             f"{path}: the checkpoint's weights do not match the backbone "
             f"({type(bb).__name__}): missing {missing[:5]}, unexpected {unexpected[:5]}, shape mismatches {shapes[:5]}"
         )
+    _refuse_nonfinite(found, path, "predictor checkpoint")
     module.load_state_dict(found, strict=True)
     return module.backbone.eval()
+
+
+def _refuse_nonfinite(state: Mapping[str, Any], path: Path, what: str) -> None:
+    from foresight_pl.io.checkpoints import nonfinite_tensors
+
+    bad = nonfinite_tensors(state)
+    if bad:
+        raise CheckpointError(
+            f"{what} {str(path)!r}: {len(bad)} weight tensor(s) hold non-finite values ({', '.join(bad[:5])}); "
+            "a monitor built from it would score NaN and never alarm (retrain: the run diverged)"
+        )
 
 
 def load_detector(detector_ckpt: str | Path) -> tuple[DetectorHead, dict[str, Any] | None]:
@@ -531,7 +562,8 @@ def load_detector(detector_ckpt: str | Path) -> tuple[DetectorHead, dict[str, An
     from foresight_pl.io.checkpoints import read_lightning_checkpoint
 
     path = Path(detector_ckpt)
-    read_lightning_checkpoint(path, "detector checkpoint")  # weights_only=True; names the file and the fault
+    ckpt = read_lightning_checkpoint(path, "detector checkpoint")  # weights_only=True; names the file and fault
+    _refuse_nonfinite(ckpt["state_dict"], path, "detector checkpoint")
     try:
         module = FailureDetectorModule.load_from_checkpoint(path, map_location="cpu", weights_only=True)
     except ForesightError:
