@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import io
+import json
+import shutil
 import tarfile
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from foresight_pl.data.shards import decode_call, iter_raw_samples, npy_bytes, read_index
+from foresight_pl.data.shards import decode_call, iter_episodes, iter_raw_samples, npy_bytes, read_index
 from foresight_pl.data.tario import TarFormatError, iter_tar_members
 from foresight_pl.errors import DataError
 from foresight_pl.features.shards import iter_feature_episodes, write_feature_shards
@@ -89,3 +91,66 @@ def test_feature_reader_refuses_non_finite_features(tmp_path):
         list(iter_feature_episodes(tmp_path, kinds=["predicted"]))
     assert f"feature shard {shard.name}, episode 'ep_000': predicted: expected finite values" in str(err.value)
     assert "call t=2" in str(err.value)
+
+
+def drop_last_episode_from_index(src: Path, dst: Path) -> str:
+    """Copy a shard directory and remove its last episode from index.json only (the tar still holds it)."""
+    shutil.copytree(src, dst)
+    raw = json.loads((dst / "index.json").read_text())
+    gone = raw["episodes"].pop()
+    shard = next(s for s in raw["shards"] if s["name"] == gone["shard"])
+    shard["episodes"].remove(gone["episode_id"])
+    shard["num_calls"] -= gone["num_calls"]
+    (dst / "index.json").write_text(json.dumps(raw))
+    (dst / "splits.json").unlink(missing_ok=True)
+    return gone["episode_id"]
+
+
+def test_extract_and_monitor_readers_refuse_a_tar_episode_missing_from_the_index(tiny_rollouts, tmp_path):
+    bad = tmp_path / "rollouts"
+    gone = drop_last_episode_from_index(tiny_rollouts, bad)
+    index = read_index(bad)
+    same_shard = [e.episode_id for e in index.episodes if e.shard == index.shards[-1].name]
+    with pytest.raises(DataError) as err:
+        list(iter_episodes(bad, same_shard))  # the filtered read of extract / monitor replay
+    assert f"episode {gone} is in the tar but not in index.json" in str(err.value)
+    assert "foresight data validate" in str(err.value)
+
+
+def test_fit_reader_refuses_a_tar_episode_missing_from_the_index(tiny_rollouts, tmp_path):
+    from foresight_pl.predictor.datamodule import RolloutDataModule
+
+    bad = tmp_path / "rollouts"
+    gone = drop_last_episode_from_index(tiny_rollouts, bad)
+    dm = RolloutDataModule(str(bad), batch_size=1, num_workers=0, train_parts=("train", "calib", "val"),
+                           val_parts=(), shuffle_buffer=0)  # fmt: skip
+    with pytest.raises(DataError, match=f"episode {gone} is in the tar but not in index.json"):
+        for _ in dm.train_dataloader():
+            pass
+
+
+def test_validate_reports_an_empty_index(tiny_rollouts, tmp_path):
+    from foresight_pl.data.validate import validate_dataset
+
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    raw = json.loads((tiny_rollouts / "index.json").read_text())
+    raw.update(shards=[], episodes=[])
+    (empty / "index.json").write_text(json.dumps(raw))
+    report = validate_dataset(empty)
+    assert not report.ok and "lists no episodes" in str(report.problems[0])
+
+
+def test_fit_and_extract_refuse_a_shard_whose_size_disagrees_with_the_index(tiny_rollouts, tmp_path):
+    from foresight_pl.features.extraction import RolloutEpisodesDataModule
+    from foresight_pl.predictor.datamodule import RolloutDataModule
+
+    bad = tmp_path / "rollouts"
+    shutil.copytree(tiny_rollouts, bad)
+    name = read_index(bad).shards[0].name
+    with open(bad / name, "ab") as f:
+        f.write(bytes(1024))  # e.g. calls appended by hand after the index was written
+    with pytest.raises(DataError, match=f"shard {name}: file size expected .* bytes \\(index.json\\), found"):
+        RolloutDataModule(str(bad), batch_size=1, num_workers=0)
+    with pytest.raises(DataError, match=f"shard {name}: file size expected"):
+        RolloutEpisodesDataModule(str(bad)).setup("predict")

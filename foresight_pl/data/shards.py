@@ -458,15 +458,41 @@ def iter_calls(path: str | os.PathLike, episode_ids: Sequence[str] | None = None
     for shard in index.shards:
         if wanted is not None and wanted.isdisjoint(shard.episodes):
             continue  # the index says this shard holds none of them: skip reading it
+        listed = set(shard.episodes)
         for raw in iter_raw_samples(root / shard.name):
-            if wanted is not None:
-                try:
-                    episode_id = parse_key(raw["__key__"])[0]
-                except DataError as err:
-                    raise DataError(f"{_where(raw)}{err}") from None
-                if episode_id not in wanted:
-                    continue
+            try:
+                episode_id = parse_key(raw["__key__"])[0]
+            except DataError as err:
+                raise DataError(f"{_where(raw)}{err}") from None
+            if episode_id not in listed:
+                # Skipping it would lose data in silence (or read another shard's episode twice).
+                raise not_in_index(raw, episode_id)
+            if wanted is not None and episode_id not in wanted:
+                continue
             yield decode_call(raw, index)
+
+
+def check_shard_files(path: str | os.PathLike, index: ShardIndex) -> None:
+    """DataError unless every shard of index.json exists with its recorded size (validate's cheap checks)."""
+    root = Path(path)
+    for shard in index.shards:
+        file = root / shard.name
+        if not file.is_file():
+            raise DataError(f"shard {shard.name}: listed in {root / 'index.json'} but the file does not exist")
+        size = file.stat().st_size
+        if shard.num_bytes and size != shard.num_bytes:
+            raise DataError(
+                f"shard {shard.name}: file size expected {shard.num_bytes} bytes (index.json), found {size}: the "
+                "shard and its index disagree (`foresight data validate` lists every difference)"
+            )
+
+
+def not_in_index(raw: dict[str, Any], episode_id: str) -> DataError:
+    """The DataError for a call whose episode the index does not list in this shard (tars and index disagree)."""
+    return DataError(
+        f"{_where(raw)}episode {episode_id} is in the tar but not in index.json for this shard: the shards and "
+        "their index disagree (`foresight data validate` lists every difference); rewrite or re-convert them"
+    )
 
 
 def _wanted(index: ShardIndex, episode_ids: Sequence[str] | None) -> set[str] | None:

@@ -83,6 +83,9 @@ def validate_dataset(path: str | os.PathLike) -> ValidationReport:
         report.problems.append(Problem(None, None, str(err)))
         return report
     report.num_shards = len(index.shards)
+    if not index.episodes:
+        # A data set of nothing is never what the user meant; "ok" would hide a failed conversion.
+        report.problems.append(Problem(None, None, "index.json lists no episodes (an empty data set)"))
     listed = {s.name for s in index.shards}
     for extra in sorted(p.name for p in root.glob("*.tar") if p.name not in listed):
         report.problems.append(Problem(extra, None, "tar file is not listed in index.json"))

@@ -24,7 +24,7 @@ from torch.utils.data import DataLoader, IterableDataset
 
 from foresight_pl.backbones.base import Backbone
 from foresight_pl.backbones.checkpoints import read_checkpoint
-from foresight_pl.data.shards import iter_episodes, read_index
+from foresight_pl.data.shards import check_shard_files, iter_episodes, read_index
 from foresight_pl.errors import CheckpointError, ConfigError, DataError
 from foresight_pl.features.latents import extract_episode_features
 from foresight_pl.features.shards import (
@@ -117,6 +117,7 @@ class RolloutEpisodesDataModule(pl.LightningDataModule):
         return [e for e in ids if e in wanted]
 
     def setup(self, stage: str) -> None:
+        check_shard_files(self.shards, read_index(self.shards))  # tars and index.json must agree
         self.episode_ids = self.all_episode_ids()
 
     def predict_dataloader(self) -> DataLoader:

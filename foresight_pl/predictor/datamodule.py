@@ -172,13 +172,23 @@ def expand_shards(shards: Iterable[dict[str, Any]]) -> Iterator[dict[str, Any]]:
 
 
 class KeepEpisodes:
-    """Picklable filter on raw samples: keep calls of the given episodes (checked on the key, before decoding)."""
+    """Picklable filter on raw samples: keep calls of the given episodes (checked on the key, before decoding).
 
-    def __init__(self, episodes: Iterable[str]) -> None:
+    A call of an episode that index.json does not list at all is a DataError, not skipped: the shards and
+    their index disagree, and training on the rest would lose data in silence.
+    """
+
+    def __init__(self, episodes: Iterable[str], known: Iterable[str] | None = None) -> None:
         self.episodes = frozenset(episodes)
+        self.known = None if known is None else frozenset(known)
 
     def __call__(self, sample: dict[str, Any]) -> bool:
-        return parse_key(sample["__key__"])[0] in self.episodes
+        episode_id = parse_key(sample["__key__"])[0]
+        if self.known is not None and episode_id not in self.known:
+            from foresight_pl.data.shards import not_in_index
+
+            raise not_in_index(sample, episode_id)
+        return episode_id in self.episodes
 
 
 def decode_token_call(sample: dict[str, Any]) -> dict[str, Any]:
@@ -382,6 +392,10 @@ class RolloutDataModule(LightningDataModule):
         self.index = self._read_index()
         self.tokens_info: dict[str, Any] | None = self._read_tokens_info()
         self.use_tokens = self.tokens_info is not None
+        if not self.use_tokens:
+            from foresight_pl.data.shards import check_shard_files
+
+            check_shard_files(self.shard_dir, self.index)  # a tar that differs from its index is never read
         self.action_dim = int(self.index.action_dim)
         self.chunk_len = int(self.index.chunk_len)
         self.state_dim = self.index.state_dim
@@ -545,7 +559,7 @@ class RolloutDataModule(LightningDataModule):
             # seed + epoch (the stage counts its runs in each persistent worker): a new, reproducible shard order
             wds.filters.detshuffle(len(plan.shard_files), initial=len(plan.shard_files), seed=self.seed),
             expand_shards,
-            wds.select(KeepEpisodes(plan.num_calls)),
+            wds.select(KeepEpisodes(plan.num_calls, self.index.episode_ids)),
             wds.map(decode),
             assembler,
         ]
@@ -586,7 +600,7 @@ class RolloutDataModule(LightningDataModule):
             wds.SimpleShardList(shards),
             wds.split_by_worker,
             expand_shards,
-            wds.select(KeepEpisodes(mine)),
+            wds.select(KeepEpisodes(mine, self.index.episode_ids)),
             wds.map(decode),
             assembler,
             wds.batched(self.val_batch_size, collation_fn=collate_clips, partial=True),
