@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 
@@ -11,6 +12,9 @@ from foresight_pl.errors import ConfigError
 PAPER_ALPHAS: tuple[float, ...] = (
     0.02, 0.05, 0.10, 0.15, 0.20, 0.25, 0.30, 0.35, 0.40, 0.45, 0.50, 0.60, 0.70, 0.80, 0.90,
 )  # fmt: skip
+
+
+ALPHA_TOLERANCE = 1e-9  # two α closer than this are the same level (band lookup tolerance)
 
 
 def check_alpha(alpha: float, where: str = "alpha") -> float:
@@ -29,6 +33,10 @@ def check_alphas(alphas: Sequence[float], where: str = "alphas") -> tuple[float,
     values = tuple(check_alpha(a, where) for a in alphas)
     if not values:
         raise ConfigError(f"{where}: expected at least one significance level α in (0, 1), found an empty list")
-    if len(set(values)) != len(values):
-        raise ConfigError(f"{where}: α values must be distinct, found {list(values)}")
+    ordered = sorted(values)
+    # Bands are looked up by α to 1e-9 (BandSet.for_alpha): closer values would be the same band twice.
+    if any(b - a <= ALPHA_TOLERANCE for a, b in itertools.pairwise(ordered)):
+        raise ConfigError(
+            f"{where}: α values must be distinct (more than {ALPHA_TOLERANCE:g} apart), found {list(values)}"
+        )
     return values

@@ -64,6 +64,16 @@ class ConformalCalibration(pl.Callback):
         #: Path of bands.json after fit (rank 0 writes it; the same path on every rank).
         self.bands_path: Path | None = None
 
+    def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
+        """Check the calibration split before the first epoch (the datamodule is set up by now)."""
+        if stage == "fit":
+            dm = trainer.datamodule
+            if dm is None or not hasattr(dm, "episodes"):
+                raise ConfigError(
+                    "ConformalCalibration needs a FeatureDataModule (with episodes('calib')) as trainer data"
+                )
+            _check_calib(dm, " (checked before training)")
+
     def on_fit_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
         """Fit the bands with the best weights, store them in the checkpoint and bands.json."""
         dm = trainer.datamodule
@@ -85,17 +95,7 @@ class ConformalCalibration(pl.Callback):
         trainer.strategy.barrier("foresight_bands_written")
 
     def _fit(self, trainer: pl.Trainer, pl_module: Any, dm: Any, best: Path | None) -> dict[str, Any]:
-        episodes = dm.episodes("calib")
-        where = f"calibration split (round {getattr(dm, 'round', '?')})"
-        ids = [e["episode_id"] for e in episodes]
-        labels = [int(e["label"]) for e in episodes]
-        if not episodes:
-            raise DataError(f"{where}: no episodes to calibrate the band on (the split is empty)")
-        if 0 not in labels:
-            raise DataError(
-                f"{where}: the band is calibrated on successful episodes (label 0), found none among "
-                f"{len(episodes)} episodes, all failures (episodes {ids[:5]}{'…' if len(ids) > 5 else ''})"
-            )
+        episodes, where, ids, labels = _check_calib(dm)
         state = None
         if best is not None:
             # Score with the best weights, then put the last ones back: fit end should not swap weights.
@@ -133,6 +133,22 @@ class ConformalCalibration(pl.Callback):
             "calib_episode_ids": [e for e, y in zip(ids, labels) if y == 0],
             "bands": [b.to_dict() for b in bands],
         }
+
+
+def _check_calib(dm: Any, when: str = "") -> tuple[list[dict[str, Any]], str, list[str], list[int]]:
+    """The calibration episodes, their ids and labels; DataError if there is no success to calibrate on."""
+    episodes = dm.episodes("calib")
+    where = f"calibration split (round {getattr(dm, 'round', '?')})"
+    ids = [e["episode_id"] for e in episodes]
+    labels = [int(e["label"]) for e in episodes]
+    if not episodes:
+        raise DataError(f"{where}: no episodes to calibrate the band on (the split is empty){when}")
+    if 0 not in labels:
+        raise DataError(
+            f"{where}: the band is calibrated on successful episodes (label 0), found none among "
+            f"{len(episodes)} episodes, all failures (episodes {ids[:5]}{'…' if len(ids) > 5 else ''}){when}"
+        )
+    return episodes, where, ids, labels
 
 
 def _add_to_checkpoint(path: Path, payload: dict[str, Any]) -> None:
