@@ -334,8 +334,9 @@ def test_truncated_shard_is_reported_by_name(shards, tmp_path):
     shutil.copytree(shards, broken)
     victim = broken / read_index(broken).shards[0].name
     victim.write_bytes(victim.read_bytes()[: victim.stat().st_size // 2])
-    dm = RolloutDataModule(str(broken), batch_size=2, num_workers=0)
+    # The size check against index.json refuses it before any worker starts (issue 12).
     with pytest.raises(DataError, match=victim.name):
+        dm = RolloutDataModule(str(broken), batch_size=2, num_workers=0)
         for _ in fake_rank(dm, 0, 1).train_dataloader():
             pass
 
