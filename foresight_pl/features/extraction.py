@@ -224,6 +224,35 @@ def finished_episodes(out_dir: str | Path) -> set[str]:
     return out
 
 
+def _identity(info: dict[str, Any]) -> dict[str, Any]:
+    """backbone_info without file paths: the same weights moved to another path are the same model."""
+    return {
+        k: ({kk: vv for kk, vv in v.items() if kk != "path"} if isinstance(v, dict) else v) for k, v in info.items()
+    }
+
+
+def _weights(info: dict[str, Any], key: str) -> str:
+    entry = info.get(key)
+    return f"sha256 {entry.get('sha256_16')}" if isinstance(entry, dict) else "none (the backbone's own weights)"
+
+
+def check_same_model(out_dir: str | Path, info: dict[str, Any]) -> None:
+    """DataError if `out_dir` holds features of another backbone or other weights (naming both hashes)."""
+    out_dir = Path(out_dir)
+    for part in sorted(out_dir.glob(f"*{PART_SUFFIX}")):
+        old = FeatureIndex.from_dict(json.loads(part.read_text()), str(part)).backbone
+        if _identity(old) == _identity(info):
+            continue
+        fields = sorted(k for k in set(old) | set(info) if _identity(old).get(k) != _identity(info).get(k))
+        raise DataError(
+            f"{out_dir} holds features of another model ({part.name}): predictor checkpoint "
+            f"{_weights(old, 'predictor_checkpoint')} there vs {_weights(info, 'predictor_checkpoint')} now, encoder "
+            f"{_weights(old, 'encoder_checkpoint')} there vs {_weights(info, 'encoder_checkpoint')} now (differing: "
+            f"{', '.join(fields)}); features of two models must not be mixed: choose another out_dir, or delete it to "
+            "start over (nothing was changed)"
+        )
+
+
 class FeatureShardWriterCallback(BasePredictionWriter):
     """Writes each rank's episode records to its own feature shards; rank 0 merges index.json at the end."""
 
@@ -250,10 +279,24 @@ class FeatureShardWriterCallback(BasePredictionWriter):
         return max(runs, default=-1) + 1
 
     def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
-        self.out_dir.mkdir(parents=True, exist_ok=True)
+        # Every check first: a refused run must leave the directory exactly as it was.
+        check_same_model(self.out_dir, pl_module.backbone_info())
         done = finished_episodes(self.out_dir)
         if done and not self.skip_finished:
             raise DataError(f"{self.out_dir} already holds {len(done)} extracted episodes (skip_finished is false)")
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        if trainer.is_global_zero:
+            # A shard is written to <name>.tar.tmp and renamed when complete, so a *.tar.tmp at the start is a
+            # half-written shard of a killed run: its episodes are not in any index part and are redone.
+            orphans = sorted(self.out_dir.glob("*.tar.tmp"))
+            for tmp in orphans:
+                tmp.unlink()
+            if orphans:
+                print(
+                    f"foresight extract: removed {len(orphans)} unfinished shard(s) of an interrupted run "
+                    f"({orphans[0].name}{', ...' if len(orphans) > 1 else ''})",
+                    flush=True,
+                )
         self._run = self._next_run()
         self._world = trainer.world_size
         # Every rank must agree on the run number before any of them writes a new part.
