@@ -56,3 +56,25 @@ def test_alphas_closer_than_the_lookup_tolerance_are_duplicates():
     with pytest.raises(ConfigError, match="distinct"):
         check_alphas([0.1, 0.1 + 1e-12])  # for_alpha matches to 1e-9: the two bands could not be told apart
     assert check_alphas([0.1, 0.1 + 1e-6]) == (0.1, 0.1 + 1e-6)
+
+
+def test_splits_file_naming_an_unknown_episode_names_it(features, tmp_path):
+    import json
+    from types import SimpleNamespace
+
+    from foresight_pl.data.splits import Splits, make_splits
+    from foresight_pl.features.shards import read_feature_index
+
+    index = read_feature_index(features[0])
+    path = make_splits(SimpleNamespace(episodes=index.episodes, dataset="synthetic"), seed=0).to_path(tmp_path)
+    raw = json.loads(path.read_text())
+    raw["rounds"][0]["test"].append("ghost_7")  # e.g. a hand-edited file, or one of another data set
+    path.write_text(json.dumps(raw))
+    with pytest.raises(DataError) as err:
+        Splits.from_path(path)
+    assert "'ghost_7'" in str(err.value), str(err.value)
+    raw["rounds"][0]["test"].remove("ghost_7")
+    left_out = raw["rounds"][0]["test"].pop()  # and a round that leaves an episode out names it too
+    path.write_text(json.dumps(raw))
+    with pytest.raises(DataError, match=repr(left_out)):
+        Splits.from_path(path)

@@ -105,7 +105,18 @@ class Splits:
                 dup = sorted({i for i in ids if ids.count(i) > 1})[:5]
                 raise DataError(f"{where}: round {r}: parts overlap (episodes {dup} appear twice)")
             if set(ids) != everyone:
-                raise DataError(f"{where}: round {r}: parts cover {len(set(ids))} episodes, expected {len(everyone)}")
+                unknown = sorted(set(ids) - everyone)
+                missing = sorted(everyone - set(ids))
+                detail = []
+                if unknown:
+                    part = next(p for p in PARTS if unknown[0] in parts[p])
+                    detail.append(f"{len(unknown)} not in its folds, e.g. {unknown[0]!r} in part {part}")
+                if missing:
+                    detail.append(f"{len(missing)} of its folds in no part, e.g. {missing[0]!r}")
+                raise DataError(
+                    f"{where}: round {r}: parts cover {len(set(ids))} episodes, expected {len(everyone)} "
+                    f"({'; '.join(detail)})"
+                )
             if set(parts["test"]) != {e for e, f in self.folds.items() if f == r}:
                 raise DataError(f"{where}: round {r}: test episodes differ from the fold assignment")
 
