@@ -25,7 +25,7 @@ from torch.utils.data import DataLoader, IterableDataset
 from foresight_pl.backbones.base import Backbone
 from foresight_pl.backbones.checkpoints import read_checkpoint
 from foresight_pl.data.shards import check_shard_files, iter_episodes, read_index
-from foresight_pl.errors import CheckpointError, ConfigError, DataError
+from foresight_pl.errors import CheckpointError, ConfigError, DataError, ForesightError
 from foresight_pl.features.latents import extract_episode_features
 from foresight_pl.features.shards import (
     PART_SUFFIX,
@@ -199,13 +199,40 @@ def backbone_from_predictor_checkpoint(path: str) -> Backbone:
     from foresight_pl.predictor.module import ACPredictorModule
 
     ckpt = read_checkpoint(path)
-    if "state_dict" not in ckpt or "backbone" not in ckpt.get("hyper_parameters", {}):
+    if "state_dict" not in ckpt or "backbone" not in (ckpt.get("hyper_parameters") or {}):
         raise CheckpointError(
             f"{path}: expected a `foresight fit` checkpoint of ACPredictorModule (with 'state_dict' and the "
             f"backbone config in 'hyper_parameters'), found top-level keys {sorted(ckpt)[:8]}; "
             "pass model.init_args.backbone explicitly"
         )
-    return ACPredictorModule.load_from_checkpoint(path, map_location="cpu", weights_only=True).backbone
+    if "pytorch-lightning_version" not in ckpt:
+        raise CheckpointError(
+            f"{path}: no 'pytorch-lightning_version' entry: not written by `foresight fit`; pass "
+            "model.init_args.backbone explicitly to load its weights into a configured backbone"
+        )
+    spec = ckpt["hyper_parameters"]["backbone"]
+    try:
+        module = ACPredictorModule.load_from_checkpoint(path, map_location="cpu", weights_only=True)
+    except ForesightError:
+        raise
+    except Exception as err:  # jsonargparse / the backbone rejected what the file records
+        raise CheckpointError(
+            f"{path}: cannot rebuild the backbone it records ({_class_path(spec)}): "
+            f"{_first_line(err)}; pass model.init_args.backbone explicitly"
+        ) from None
+    if not isinstance(module.backbone, Backbone):
+        raise CheckpointError(f"{path}: its recorded backbone {_class_path(spec)} is not a foresight Backbone")
+    return module.backbone
+
+
+def _class_path(spec: Any) -> str:
+    return str(spec.get("class_path")) if isinstance(spec, dict) else type(spec).__name__
+
+
+def _first_line(err: BaseException) -> str:
+    """The most specific line of a (jsonargparse) error: the last non-empty one, else the type name."""
+    lines = [line.strip() for line in str(err).splitlines() if line.strip()]
+    return f"{type(err).__name__}: {lines[-1] if lines else ''}"
 
 
 def load_trained_weights(backbone: Backbone, path: str) -> None:

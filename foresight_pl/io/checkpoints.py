@@ -34,7 +34,8 @@ except ImportError:  # pragma: no cover
 def _reason(err: BaseException) -> str:
     """One line saying why torch could not read the file (its own messages span many lines)."""
     text = str(err)
-    if "Unsupported operand" in text or "invalid load key" in text:
+    if "Unsupported operand" in text or "invalid load key" in text or isinstance(err, KeyError):
+        # (a text file read as torch's legacy format fails with KeyError: <its first byte>)
         return "not a torch checkpoint (a text, JSON or other non-torch file)"
     if isinstance(err, pickle.UnpicklingError) and "Weights only load failed" in text:
         m = re.search(r"Unsupported global: GLOBAL [^\s]+", text)

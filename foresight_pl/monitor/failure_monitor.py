@@ -522,7 +522,17 @@ def load_backbone(
                 "(CLI: --backbone-config)"
             )
         backbone = spec
-    bb = _backbone_from_spec(backbone, str(path))
+    try:
+        bb = _backbone_from_spec(backbone, str(path))
+    except ForesightError:
+        raise
+    except Exception as err:  # jsonargparse / the backbone rejected the recorded (or given) spec
+        lines = [line.strip() for line in str(err).splitlines() if line.strip()]
+        what = backbone.get("class_path") if isinstance(backbone, Mapping) else type(backbone).__name__
+        raise CheckpointError(
+            f"{path}: cannot build the backbone {what} for this checkpoint: {type(err).__name__}: "
+            f"{lines[-1] if lines else ''} (not a Backbone, or an option it does not accept)"
+        ) from None
     module = ACPredictorModule(bb)
     checkpoint = {"state_dict": dict(state), "encoder_digest": ckpt.get("encoder_digest")}
     module.on_load_checkpoint(checkpoint)  # re-inserts a dropped encoder after checking its digest
