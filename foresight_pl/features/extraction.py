@@ -117,7 +117,10 @@ class RolloutEpisodesDataModule(pl.LightningDataModule):
         return [e for e in ids if e in wanted]
 
     def setup(self, stage: str) -> None:
-        check_shard_files(self.shards, read_index(self.shards))  # tars and index.json must agree
+        index = read_index(self.shards)
+        if not index.episodes:
+            raise DataError(f"{self.shards}: index.json lists 0 episodes: nothing to extract (an empty data set)")
+        check_shard_files(self.shards, index)  # tars and index.json must agree
         self.episode_ids = self.all_episode_ids()
 
     def predict_dataloader(self) -> DataLoader:
@@ -363,6 +366,12 @@ class FeatureShardWriterCallback(BasePredictionWriter):
             episodes=[e for e in w.index.episodes if e.episode_id in closed],
         )
         part.write(self.out_dir / f"{self._prefix}{PART_SUFFIX}")
+
+    def on_exception(self, trainer: pl.Trainer, pl_module: pl.LightningModule, exception: BaseException) -> None:
+        """A failed or interrupted (Ctrl-C) run: drop the open, half-written shard; closed shards stay indexed."""
+        if self._writer is not None:
+            self._writer.abort()
+            self._writer = None  # teardown must not write an index part or a .done marker for this run
 
     def teardown(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
         # teardown runs on every rank, also on one whose predict loop was skipped for lack of episodes

@@ -312,15 +312,21 @@ class FeatureShardWriter:
         self.index.write(self.out_dir / f"{self.prefix}{PART_SUFFIX}")
         return self.index
 
+    def abort(self) -> None:
+        """Stop without finishing: remove the open shard's temporary file (closed shards and their part stay)."""
+        if self._tar is not None:
+            self._tar.close()
+            self._tmp.unlink(missing_ok=True)
+            self._tar, self._shard = None, None
+
     def __enter__(self) -> FeatureShardWriter:
         return self
 
     def __exit__(self, exc_type: Any, *_: Any) -> None:
         if exc_type is None:
             self.close()
-        elif self._tar is not None:  # leave no half-written shard behind
-            self._tar.close()
-            self._tmp.unlink(missing_ok=True)
+        else:  # leave no half-written shard behind
+            self.abort()
 
 
 def write_feature_shards(

@@ -129,7 +129,8 @@ class ACPredictorModule(LightningModule):
         ckpt = safe_load(path, "init_from predictor checkpoint")  # weights_only=True: cannot run code
         state = ckpt.get("state_dict") if isinstance(ckpt, dict) else None
         if state is None:
-            raise CheckpointError(f"{path} is not a Lightning checkpoint (no 'state_dict' key)")
+            keys = sorted(map(str, ckpt))[:8] if isinstance(ckpt, dict) else type(ckpt).__name__
+            raise CheckpointError(f"{path} is not a Lightning checkpoint (no 'state_dict' key; found {keys})")
         prefix = "backbone.predictor."
         found = {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
         own = self.predictor.state_dict()
