@@ -78,3 +78,18 @@ def test_splits_file_naming_an_unknown_episode_names_it(features, tmp_path):
     path.write_text(json.dumps(raw))
     with pytest.raises(DataError, match=repr(left_out)):
         Splits.from_path(path)
+
+
+def test_scores_file_is_replaced_atomically_and_kept_on_a_bad_record(tmp_path):
+    import numpy as np
+
+    from foresight_pl.evaluation.records import EpisodeScores, write_scores
+
+    path = tmp_path / "scores.jsonl"
+    write_scores(path, [EpisodeScores("mlp", 0, "ep0", 1, np.array([0.2, 0.8]))], [])  # an earlier run's file
+    before = path.read_bytes()
+    good = EpisodeScores("mlp", 0, "ep1", 1, np.array([0.1, 0.9]))
+    bad = EpisodeScores("mlp", 0, "ep2", 0, np.array([0.1, float("nan")]))
+    with pytest.raises(DataError, match="ep2"):
+        write_scores(path, [good, bad], [])  # fails after the first record was written
+    assert path.read_bytes() == before and not list(tmp_path.glob("*.tmp"))

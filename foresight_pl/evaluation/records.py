@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -100,43 +101,50 @@ def write_scores(path: str | Path, episodes: Iterable[EpisodeScores], bands: Ite
     """Write bands then episodes to a JSON-lines file; returns its path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("w") as fh:
-        for band in bands:
-            where = f"band of method {band.method!r} fold {band.fold} alpha {band.alpha}"
-            delta = np.asarray(band.delta, dtype=np.float64)
-            if delta.ndim != 1 or len(delta) == 0:
-                raise DataError(f"{where}: expected a non-empty 1-D band, found shape {delta.shape}")
-            # +inf is legitimate (too few calibration successes for this α: the band never alarms); NaN is not.
-            if np.any(np.isnan(delta)):
-                raise DataError(
-                    f"{where}: band values must not be NaN, found NaN at step {int(np.argmax(np.isnan(delta)))}"
-                )
-            row = {"kind": "band", "method": band.method, "fold": int(band.fold), "alpha": float(band.alpha)}
-            row.update(band.extra)
-            row["delta"] = [v if math.isfinite(v) else str(v) for v in _floats(delta)]
-            fh.write(json.dumps(row) + "\n")
-        for ep in episodes:
-            where = f"episode {ep.episode_id!r} (method {ep.method!r}, fold {ep.fold})"
-            scores = np.asarray(ep.scores, dtype=np.float64)
-            if scores.ndim != 1 or len(scores) == 0:
-                raise DataError(f"{where}: expected non-empty scores of shape (T,), found shape {scores.shape}")
-            _check_finite(scores, "scores", where)
-            if ep.label not in (0, 1):
-                raise DataError(f"{where}: label must be 0 (success) or 1 (failure), found {ep.label!r}")
-            row = {
-                "kind": "episode",
-                "method": ep.method,
-                "fold": int(ep.fold),
-                "episode_id": ep.episode_id,
-                "label": int(ep.label),
-                "task": ep.task,
-                "policy": ep.policy,
-                "num_calls": ep.num_calls,
-                "exec_horizon": int(ep.exec_horizon),
-                "failure_onset": None if ep.failure_onset is None else int(ep.failure_onset),
-                "scores": _floats(scores),
-            }
-            fh.write(json.dumps(row) + "\n")
+    # Written beside and renamed over: an interrupted or refused write leaves the previous file whole.
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        with tmp.open("w") as fh:
+            for band in bands:
+                where = f"band of method {band.method!r} fold {band.fold} alpha {band.alpha}"
+                delta = np.asarray(band.delta, dtype=np.float64)
+                if delta.ndim != 1 or len(delta) == 0:
+                    raise DataError(f"{where}: expected a non-empty 1-D band, found shape {delta.shape}")
+                # +inf is legitimate (too few calibration successes for this α: the band never alarms); NaN is not.
+                if np.any(np.isnan(delta)):
+                    raise DataError(
+                        f"{where}: band values must not be NaN, found NaN at step {int(np.argmax(np.isnan(delta)))}"
+                    )
+                row = {"kind": "band", "method": band.method, "fold": int(band.fold), "alpha": float(band.alpha)}
+                row.update(band.extra)
+                row["delta"] = [v if math.isfinite(v) else str(v) for v in _floats(delta)]
+                fh.write(json.dumps(row) + "\n")
+            for ep in episodes:
+                where = f"episode {ep.episode_id!r} (method {ep.method!r}, fold {ep.fold})"
+                scores = np.asarray(ep.scores, dtype=np.float64)
+                if scores.ndim != 1 or len(scores) == 0:
+                    raise DataError(f"{where}: expected non-empty scores of shape (T,), found shape {scores.shape}")
+                _check_finite(scores, "scores", where)
+                if ep.label not in (0, 1):
+                    raise DataError(f"{where}: label must be 0 (success) or 1 (failure), found {ep.label!r}")
+                row = {
+                    "kind": "episode",
+                    "method": ep.method,
+                    "fold": int(ep.fold),
+                    "episode_id": ep.episode_id,
+                    "label": int(ep.label),
+                    "task": ep.task,
+                    "policy": ep.policy,
+                    "num_calls": ep.num_calls,
+                    "exec_horizon": int(ep.exec_horizon),
+                    "failure_onset": None if ep.failure_onset is None else int(ep.failure_onset),
+                    "scores": _floats(scores),
+                }
+                fh.write(json.dumps(row) + "\n")
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    os.replace(tmp, path)
     return path
 
 
