@@ -11,6 +11,7 @@ import hashlib
 import io
 import json
 import logging
+import os
 import shutil
 import subprocess
 import sys
@@ -231,6 +232,9 @@ def _run_case(command: str, w: dict, tmp_path: Path, capsys, **kw) -> str:
     # A run may have started (fit writes config.yaml first), but it leaves no checkpoint and no partial file.
     assert not [n for n in set(after) - set(before) if n.endswith((".ckpt", ".tmp", ".tar", ".json"))], after
     assert not (w["root"] / "PAYLOAD_RAN").exists()
+    if os.environ.get("FORESIGHT_MATRIX_LOG"):  # how docs/reliability.md's message column was collected
+        with open(os.environ["FORESIGHT_MATRIX_LOG"], "a") as fh:
+            fh.write(json.dumps({"command": command, **{k: str(v) for k, v in kw.items()}, "message": lines[0]}) + "\n")
     return lines[0]
 
 
