@@ -169,3 +169,39 @@ def test_transformer_matches_torch_pre_norm_encoder_layers() -> None:
             h = ref(h, src_mask=causal, is_causal=True)
         expected = head.out(head.final_norm(h)).squeeze(-1)
         torch.testing.assert_close(head(x), expected, atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("name", HEADS)
+def test_registered_head_meets_the_reusable_contract(name: str) -> None:
+    from foresight_pl.testing import check_head_contract
+
+    check_head_contract(lambda input_dim: DETECTORS.create(name, input_dim=input_dim))
+
+
+class _PeekingHead(DetectorHead):
+    """A deliberately broken head: the logit at t also sees step t+1."""
+
+    name = "peek"
+
+    def __init__(self, input_dim: int) -> None:
+        super().__init__()
+        self.input_dim = input_dim
+        self.lin = nn.Linear(input_dim, 1)
+
+    def forward(self, x, mask=None):
+        self.check_input(x, mask)
+        return self.lin(x + torch.roll(x, -1, dims=1)).squeeze(-1)
+
+    def init_state(self, batch_size, device=None, dtype=None):
+        return None
+
+    def step(self, x_t, state):
+        self.check_step_input(x_t)
+        return self.lin(x_t).squeeze(-1), state
+
+
+def test_head_contract_catches_a_non_causal_head() -> None:
+    from foresight_pl.testing import check_head_contract
+
+    with pytest.raises(AssertionError, match="logit at step 0 changed"):
+        check_head_contract(_PeekingHead)
