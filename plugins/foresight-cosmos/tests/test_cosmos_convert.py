@@ -43,8 +43,12 @@ TOP = {
     "proj_out.weight": "final_layer.linear.weight",
     "crossattn_proj.0.weight": "crossattn_proj.0.weight",
     "crossattn_proj.0.bias": "crossattn_proj.0.bias",
-    **{f"time_embed.action_embedder_B_{d}.fc{i}.{p}": f"action_embedder_B_{d}.fc{i}.{p}"
-       for d in ("D", "3D") for i in (1, 2) for p in ("weight", "bias")},
+    **{
+        f"time_embed.action_embedder_B_{d}.fc{i}.{p}": f"action_embedder_B_{d}.fc{i}.{p}"
+        for d in ("D", "3D")
+        for i in (1, 2)
+        for p in ("weight", "bias")
+    },
 }
 
 
@@ -97,8 +101,9 @@ def test_official_checkpoint_file_loads_into_the_backbone_and_reproduces_outputs
     path = tmp_path / "ac_ema_bf16.pt"
     torch.save({k: v.float() for k, v in _official_from(full.state_dict()).items()}, path)
     torch.manual_seed(0)  # same random VAE as the source (the DiT is built on the meta device: no RNG draws)
-    loaded = CosmosACBackbone(action_dim=4, chunk_len=8, solver="euler", num_steps=2, finetune="none",
-                              variant="auto", checkpoint=str(path)).eval()
+    loaded = CosmosACBackbone(
+        action_dim=4, chunk_len=8, solver="euler", num_steps=2, finetune="none", variant="auto", checkpoint=str(path)
+    ).eval()
     assert loaded.variant == "chunk"
     tokens, chunks = torch.randn(2, 2, 64, 16), torch.randn(2, 2, 8, 4)
     with torch.no_grad():
@@ -123,8 +128,10 @@ def test_unknown_and_mismatched_keys_are_errors(tmp_path):
     with pytest.raises(CheckpointError, match="match no rule"):
         convert_state_dict({"net.some_new_module.weight": torch.zeros(1)})
     src = _source()
-    sd = _official_from(src.dit.state_dict() | {"crossattn_proj.0.weight": torch.zeros(32, 64),
-                                                 "crossattn_proj.0.bias": torch.zeros(32)})
+    sd = _official_from(
+        src.dit.state_dict()
+        | {"crossattn_proj.0.weight": torch.zeros(32, 64), "crossattn_proj.0.bias": torch.zeros(32)}
+    )
     del sd["net.blocks.1.mlp.layer2.weight"]
     path = tmp_path / "broken.pt"
     torch.save(sd, path)

@@ -13,8 +13,9 @@ RANK = 4
 
 def _build(**kw):
     torch.manual_seed(0)
-    return CosmosACBackbone(action_dim=4, chunk_len=8, solver="euler", num_steps=3, lora_rank=RANK,
-                            lora_alpha=8.0, **kw)
+    return CosmosACBackbone(
+        action_dim=4, chunk_len=8, solver="euler", num_steps=3, lora_rank=RANK, lora_alpha=8.0, **kw
+    )
 
 
 def test_only_lora_parameters_train_and_their_count_is_r_times_in_plus_out():

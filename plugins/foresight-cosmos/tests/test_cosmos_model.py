@@ -30,7 +30,7 @@ def _patched_and_plain(variant="chunk"):
 
 
 def test_patched_time_embedding_keeps_diffusers_keys_and_adds_eight_action_keys():
-    dit, plain, missing, unexpected = _patched_and_plain()
+    dit, _plain, missing, unexpected = _patched_and_plain()
     assert isinstance(dit.time_embed, ActionCosmosEmbedding)
     assert missing == []
     assert sorted(unexpected) == sorted(
@@ -38,7 +38,10 @@ def test_patched_time_embedding_keeps_diffusers_keys_and_adds_eight_action_keys(
     )
     # The official sizes: fc1 (4D, in), fc2 (D) and (3D) for D = 32.
     emb = dit.time_embed
-    assert emb.action_embedder_B_D.fc1.weight.shape == (128, 16) and emb.action_embedder_B_3D.fc2.weight.shape == (96, 128)
+    assert emb.action_embedder_B_D.fc1.weight.shape == (128, 16) and emb.action_embedder_B_3D.fc2.weight.shape == (
+        96,
+        128,
+    )
 
 
 def test_zero_action_output_equals_plain_diffusers_and_actions_change_it():

@@ -57,8 +57,13 @@ def test_online_equals_offline_with_the_fixed_seed(tiny):
     chunks = torch.randn(5, 8, 4, generator=g).numpy().astype(np.float32)
     with torch.no_grad():
         offline = extract_episode_features(tiny, frames, chunks)
-        online = [tiny.features(torch.from_numpy(frames[max(0, t - 1): t + 1])[None],
-                                torch.from_numpy(chunks[max(0, t - 1): t + 1])[None]) for t in range(5)]
+        online = [
+            tiny.features(
+                torch.from_numpy(frames[max(0, t - 1) : t + 1])[None],
+                torch.from_numpy(chunks[max(0, t - 1) : t + 1])[None],
+            )
+            for t in range(5)
+        ]
     for key in ("hidden", "predicted"):
         torch.testing.assert_close(offline[key], torch.cat([o[key] for o in online]), rtol=1e-5, atol=1e-5)
     assert offline["predicted"].shape == (5, 16)

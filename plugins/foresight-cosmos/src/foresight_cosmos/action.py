@@ -50,9 +50,7 @@ class ActionCosmosEmbedding(CosmosEmbedding):
     diffusers embedding (zero action embedding), which is what the base Video2World model computes.
     """
 
-    def __init__(
-        self, embedding_dim: int, condition_dim: int, action_in: int, variant: Variant
-    ) -> None:
+    def __init__(self, embedding_dim: int, condition_dim: int, action_in: int, variant: Variant) -> None:
         super().__init__(embedding_dim, condition_dim)
         self.variant = variant
         self.action_embedder_B_D = ActionMLP(action_in, 4 * embedding_dim, embedding_dim)
@@ -77,7 +75,10 @@ class ActionCosmosEmbedding(CosmosEmbedding):
         """
         e_d, e_3d = self.action_embedder_B_D(rows), self.action_embedder_B_3D(rows)
         if self.variant == "chunk":
-            zero_d, zero_3d = e_d.new_zeros(e_d.shape[0], 1, e_d.shape[2]), e_3d.new_zeros(e_3d.shape[0], 1, e_3d.shape[2])
+            zero_d, zero_3d = (
+                e_d.new_zeros(e_d.shape[0], 1, e_d.shape[2]),
+                e_3d.new_zeros(e_3d.shape[0], 1, e_3d.shape[2]),
+            )
             return torch.cat([zero_d, e_d], dim=1), torch.cat([zero_3d, e_3d], dim=1)
         return e_d.expand(-1, num_frames, -1), e_3d.expand(-1, num_frames, -1)
 

@@ -139,19 +139,40 @@ class CosmosACBackbone(Backbone):
         official = read_official(checkpoint) if checkpoint else None
         if variant == "auto":
             if official is None:
-                raise ConfigError("variant 'auto' reads the action layout from a checkpoint; set checkpoint or a variant")
-            variant = detect_variant(official, action_dim=action_dim, chunk_len=chunk_len, per_latent=actions_per_latent)
+                raise ConfigError(
+                    "variant 'auto' reads the action layout from a checkpoint; set checkpoint or a variant"
+                )
+            variant = detect_variant(
+                official, action_dim=action_dim, chunk_len=chunk_len, per_latent=actions_per_latent
+            )
         if variant not in ("chunk", "global"):
             raise ConfigError(f"variant must be 'chunk', 'global' or 'auto', found {variant!r}")
 
         self.init_args = dict(
-            preset=preset, vae_preset=vae_name, variant=variant, action_dim=action_dim, chunk_len=chunk_len,
-            actions_per_latent=actions_per_latent, action_scale=scale, image_size=list(size), solver=solver,
-            num_steps=num_steps, shift=shift, seed=seed, finetune=finetune, lora_rank=lora_rank,
-            lora_alpha=lora_alpha, lora_targets=list(lora_targets or DEFAULT_TARGETS),
-            train_action_mlps=train_action_mlps, zero_init_actions=zero_init_actions, context_file=context_file,
-            checkpoint=checkpoint, vae_checkpoint=vae_checkpoint, vae_config=vae_config,
-            lora_checkpoint=lora_checkpoint, context_len=context_len,
+            preset=preset,
+            vae_preset=vae_name,
+            variant=variant,
+            action_dim=action_dim,
+            chunk_len=chunk_len,
+            actions_per_latent=actions_per_latent,
+            action_scale=scale,
+            image_size=list(size),
+            solver=solver,
+            num_steps=num_steps,
+            shift=shift,
+            seed=seed,
+            finetune=finetune,
+            lora_rank=lora_rank,
+            lora_alpha=lora_alpha,
+            lora_targets=list(lora_targets or DEFAULT_TARGETS),
+            train_action_mlps=train_action_mlps,
+            zero_init_actions=zero_init_actions,
+            context_file=context_file,
+            checkpoint=checkpoint,
+            vae_checkpoint=vae_checkpoint,
+            vae_config=vae_config,
+            lora_checkpoint=lora_checkpoint,
+            context_len=context_len,
         )
         self.variant, self.solver, self.num_steps, self.shift, self.seed = variant, solver, num_steps, shift, seed
         self.finetune = finetune
@@ -187,8 +208,12 @@ class CosmosACBackbone(Backbone):
             zero_action_output_(dit)
         # The constant context is projected once; the DiT then skips its 100352 -> 1024 projection per call.
         raw = read_context(context_file) if context_file else None
-        ctx = projected_context(dit.crossattn_proj, dit_kwargs["crossattn_proj_in_channels"],
-                                dit_kwargs["encoder_hidden_states_channels"], raw)
+        ctx = projected_context(
+            dit.crossattn_proj,
+            dit_kwargs["crossattn_proj_in_channels"],
+            dit_kwargs["encoder_hidden_states_channels"],
+            raw,
+        )
         # Persistent: a random tiny projection is not in the state dict once replaced, its context must be.
         self.register_buffer("context", ctx)
         dit.crossattn_proj = nn.Identity()
@@ -209,13 +234,25 @@ class CosmosACBackbone(Backbone):
     @classmethod
     def tiny_for_tests(cls) -> CosmosACBackbone:
         """Tiny random DiT + VAE at 64x64 (64 tokens of 16 channels), chunks of 8 4-D actions, 8 Euler steps."""
-        return cls(preset="tiny", action_dim=4, chunk_len=8, solver="euler", num_steps=8, lora_rank=4,
-                   lora_alpha=4.0, train_action_mlps=True, context_len=2)
+        return cls(
+            preset="tiny",
+            action_dim=4,
+            chunk_len=8,
+            solver="euler",
+            num_steps=8,
+            lora_rank=4,
+            lora_alpha=4.0,
+            train_action_mlps=True,
+            context_len=2,
+        )
 
     def describe(self) -> dict[str, Any]:
         """JSON-ready description: {"backbone": "cosmos_ac", "class_path", "init_args"}."""
-        return {"backbone": "cosmos_ac", "class_path": f"{type(self).__module__}.{type(self).__qualname__}",
-                "init_args": dict(self.init_args)}
+        return {
+            "backbone": "cosmos_ac",
+            "class_path": f"{type(self).__module__}.{type(self).__qualname__}",
+            "init_args": dict(self.init_args),
+        }
 
     def train(self, mode: bool = True) -> CosmosACBackbone:
         """Set train/eval mode; the frozen VAE stays in eval mode."""
@@ -245,7 +282,9 @@ class CosmosACBackbone(Backbone):
     def preprocess(self, frames: torch.Tensor) -> torch.Tensor:
         """uint8 (..., H, W, 3) -> float (..., 3, h, w) in [-1, 1] at image_size, on the model's device."""
         if frames.dtype != torch.uint8 or frames.shape[-1] != 3:
-            raise DataError(f"preprocess expects uint8 frames (..., H, W, 3), found {frames.dtype} {tuple(frames.shape)}")
+            raise DataError(
+                f"preprocess expects uint8 frames (..., H, W, 3), found {frames.dtype} {tuple(frames.shape)}"
+            )
         return preprocess_frames(frames.to(self._param.device), self.image_size)
 
     def _frames(self, frames: torch.Tensor) -> torch.Tensor:
@@ -311,8 +350,15 @@ class CosmosACBackbone(Backbone):
             pad = torch.zeros(1, 1, h, w, device=x.device, dtype=x.dtype)
             timestep = sigma.view(n, 1, 1, 1, 1).expand(n, 1, t, 1, 1)
             with self.dit.time_embed.conditioned(rows, t):
-                return self.dit(x, timestep, self.context.expand(n, -1, -1).to(x.dtype), condition_mask=cond,
-                                padding_mask=pad, fps=None, return_dict=False)[0]
+                return self.dit(
+                    x,
+                    timestep,
+                    self.context.expand(n, -1, -1).to(x.dtype),
+                    condition_mask=cond,
+                    padding_mask=pad,
+                    fps=None,
+                    return_dict=False,
+                )[0]
 
         return call
 
@@ -321,7 +367,7 @@ class CosmosACBackbone(Backbone):
         return action_rows(chunks * self.action_scale, self.variant, self.actions_per_latent)
 
     def noise(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
-        """Initial noise (n, 16, T, h, w): one shared draw from `seed` (common random numbers) or per sample from `generator`."""
+        """Initial noise (n, 16, T, h, w): one `seed` draw shared by all (common random numbers) or from `generator`."""
         shape = (self.feature_dim, self.num_latent_frames, *self.latent_hw)
         if generator is None:
             gen = torch.Generator().manual_seed(self.seed)
@@ -339,8 +385,14 @@ class CosmosACBackbone(Backbone):
     ) -> torch.Tensor:
         """Sampled latent clip: z0 (n, 16, 1, h, w), chunks (n, Hc, A) -> (n, 16, T, h, w) with frame 0 == z0."""
         rows = self.action_inputs(chunks)
-        return sample(self._dit_fn(rows), z0, self.noise(z0.shape[0], generator), solver=solver or self.solver,
-                      num_steps=num_steps or self.num_steps, shift=self.shift)
+        return sample(
+            self._dit_fn(rows),
+            z0,
+            self.noise(z0.shape[0], generator),
+            solver=solver or self.solver,
+            num_steps=num_steps or self.num_steps,
+            shift=self.shift,
+        )
 
     def predict(
         self,
@@ -381,7 +433,7 @@ class CosmosACBackbone(Backbone):
         rollout_steps: int = 2,
         generator: torch.Generator | None = None,
     ) -> dict[str, torch.Tensor]:
-        """Flow-matching loss on consecutive calls: {"tokens" (B, K, N, 16), "chunks" (B, K, Hc, A)} -> {"loss", "loss_fm"}.
+        """Flow matching on consecutive calls: {"tokens" (B, K, N, 16), "chunks" (B, K, Hc, A)} -> {"loss", "loss_fm"}.
 
         For every k < K-1 the clip starts at frame k's latent and every future latent frame has the target
         latent of frame k+1 (rollout shards hold one frame per policy call; see docs/plugins.md). sigma is

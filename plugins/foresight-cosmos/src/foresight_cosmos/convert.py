@@ -68,7 +68,7 @@ def official_to_diffusers_key(key: str) -> str | None:
         return f"transformer_blocks.{block.group(1)}.{rest}"
     for old, new in TOP_LEVEL:
         if key.startswith(old):
-            return new + key[len(old):]
+            return new + key[len(old) :]
     raise KeyError(key)
 
 
@@ -96,7 +96,7 @@ def convert_state_dict(official: dict[str, torch.Tensor], where: str = "checkpoi
 
 
 def detect_variant(official: dict[str, torch.Tensor], *, action_dim: int, chunk_len: int, per_latent: int) -> str:
-    """"chunk" or "global" from the in-width of action fc1 (28 = 4x7 chunk, 84 = 12x7 global for the release)."""
+    """ "chunk" or "global" from the in-width of action fc1 (28 = 4x7 chunk, 84 = 12x7 global for the release)."""
     w = official.get(ACTION_FC1, official.get(ACTION_FC1.removeprefix("net.")))
     if w is None:
         raise CheckpointError(f"no {ACTION_FC1} in the checkpoint: this is not an action-conditioned (AC) model")
@@ -131,8 +131,11 @@ def load_into_dit(dit: torch.nn.Module, converted: dict[str, torch.Tensor], wher
     own = dit.state_dict()
     missing = sorted(set(own) - set(converted))
     unexpected = sorted(set(converted) - set(own))
-    shapes = [f"{k}: file {tuple(converted[k].shape)} vs model {tuple(own[k].shape)}"
-              for k in own if k in converted and converted[k].shape != own[k].shape]
+    shapes = [
+        f"{k}: file {tuple(converted[k].shape)} vs model {tuple(own[k].shape)}"
+        for k in own
+        if k in converted and converted[k].shape != own[k].shape
+    ]
     if missing or unexpected or shapes:
         raise CheckpointError(
             f"{where} does not match the configured Cosmos DiT: {len(missing)} missing, {len(unexpected)} unexpected, "

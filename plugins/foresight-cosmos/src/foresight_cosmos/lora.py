@@ -53,5 +53,6 @@ def load_lora(dit: nn.Module, path: str | Path) -> None:
     unexpected = list(getattr(result, "unexpected_keys", []) or [])
     missing = [k for k in (getattr(result, "missing_keys", []) or []) if "lora_" in k]
     if unexpected or missing:
-        raise CheckpointError(f"LoRA file {path} does not match the adapter: missing {missing[:5]}, "
-                              f"unexpected {unexpected[:5]}")
+        raise CheckpointError(
+            f"LoRA file {path} does not match the adapter: missing {missing[:5]}, unexpected {unexpected[:5]}"
+        )

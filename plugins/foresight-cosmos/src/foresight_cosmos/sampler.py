@@ -8,6 +8,7 @@ exactly and carries no loss.
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Callable
 from typing import Literal
 
@@ -29,7 +30,9 @@ def flow_sigmas(num_steps: int, shift: float) -> torch.Tensor:
     return shift_sigma(base, shift).float()
 
 
-def replaced_velocity(dit: DiTFn, x: torch.Tensor, sigma: torch.Tensor, z0: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
+def replaced_velocity(
+    dit: DiTFn, x: torch.Tensor, sigma: torch.Tensor, z0: torch.Tensor, eps: torch.Tensor
+) -> torch.Tensor:
     """Velocity with frame replacement: DiT input frame 0 := z0, output frame 0 := eps0 - z0. Shapes (B, C, T, h, w)."""
     x_in = torch.cat([z0, x[:, :, 1:]], dim=2)
     v = dit(x_in, sigma)
@@ -58,7 +61,7 @@ def sample(
         x = x - replaced_velocity(dit, x, sigma, z0, eps)
     elif solver == "euler":
         sigmas = flow_sigmas(num_steps, shift).to(z0.device)
-        for s, s_next in zip(sigmas[:-1], sigmas[1:]):
+        for s, s_next in itertools.pairwise(sigmas):
             v = replaced_velocity(dit, x, s.expand(b).to(z0.dtype), z0, eps)
             x = x + (s_next - s).to(x.dtype) * v
     elif solver == "unipc":
@@ -77,16 +80,15 @@ def sample(
     return torch.cat([z0, x[:, :, 1:]], dim=2)
 
 
-def training_sigma(batch: int, *, shift: float, generator: torch.Generator | None = None,
-                   device: torch.device | None = None) -> torch.Tensor:
+def training_sigma(
+    batch: int, *, shift: float, generator: torch.Generator | None = None, device: torch.device | None = None
+) -> torch.Tensor:
     """Training noise levels (B,): logit-normal u = sigmoid(n), n ~ N(0, 1), then the flow shift."""
     n = torch.randn(batch, generator=generator, device=device)
     return shift_sigma(torch.sigmoid(n), shift)
 
 
-def flow_matching_loss(
-    dit: DiTFn, x0: torch.Tensor, sigma: torch.Tensor, eps: torch.Tensor
-) -> torch.Tensor:
+def flow_matching_loss(dit: DiTFn, x0: torch.Tensor, sigma: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
     """MSE of the velocity on the future frames: clean clip x0 (B, C, T, h, w), sigma (B,), noise eps -> scalar.
 
     x_sigma = (1 - sigma) x0 + sigma eps; frame 0 is replaced by the clean z0 (no loss there: its
