@@ -81,6 +81,9 @@ class CosmosACBackbone(Backbone):
         context_len: window K of policy calls `features` accepts (the DiT itself uses the last one only).
     """
 
+    #: predict samples noise: it takes `generator=`; without one the noise comes from `seed` (contract v2).
+    stochastic = True
+
     def __init__(
         self,
         *,
