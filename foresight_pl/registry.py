@@ -91,9 +91,7 @@ class Registry:
         try:
             obj = ep.load()
         except Exception as err:  # any import failure of a plugin is reported with its origin
-            raise PluginError(
-                f"{self.kind} {name!r} from {dist_name!r} ({ep.value}) failed to import: {err}"
-            ) from err
+            raise PluginError(f"{self.kind} {name!r} from {dist_name!r} ({ep.value}) failed to import: {err}") from err
         base = self._base()
         if not (isinstance(obj, type) and issubclass(obj, base)):
             raise PluginError(
@@ -115,3 +113,117 @@ DETECTORS = Registry(DETECTOR_GROUP, "detector head", "foresight_pl.detectors.ba
 def plugin_table() -> list[PluginInfo]:
     """Every plugin of every group, for `foresight plugins`."""
     return BACKBONES.infos() + DETECTORS.infos()
+
+
+# --------------------------------------------------------------------------------------------------
+# Entry-point names as class_path in configs
+# --------------------------------------------------------------------------------------------------
+
+
+def _dotted(value: str) -> str:
+    """Entry-point value `pkg.mod:Attr` -> jsonargparse class_path `pkg.mod.Attr`."""
+    return value.replace(":", ".")
+
+
+def _is_entry_point_style(name: str) -> bool:
+    # Registry names are lowercase (`vjepa2`, `cosmos_ac`); short class names (`CSVLogger`) are left to jsonargparse.
+    return name == name.lower()
+
+
+def _check_importable(path: str, registries: tuple[Registry, ...]) -> None:
+    """Raise a ConfigError with "did you mean" when the dotted class_path `path` does not import."""
+    import importlib
+
+    from foresight_pl.errors import ConfigError
+
+    module_name, _, attr = path.rpartition(".")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as err:
+        known = [_dotted(i.value) for r in registries for i in r.infos()]
+        close = difflib.get_close_matches(path, known, n=3, cutoff=0.6)
+        hint = f" Did you mean {', '.join(repr(c) for c in close)}?" if close else ""
+        raise ConfigError(f"class_path {path!r}: cannot import module {module_name!r} ({err}).{hint}") from None
+    if not hasattr(module, attr):
+        public = [a for a in dir(module) if not a.startswith("_") and isinstance(getattr(module, a), type)]
+        close = difflib.get_close_matches(attr, public, n=3, cutoff=0.5)
+        hint = f" Did you mean {', '.join(repr(f'{module_name}.{c}') for c in close)}?" if close else ""
+        raise ConfigError(f"class_path {path!r}: module {module_name!r} has no class {attr!r}.{hint}")
+
+
+def resolve_class_path(value: str, registries: tuple[Registry, ...] | None = None) -> str:
+    """A class_path as written in a config -> the dotted path jsonargparse imports.
+
+    A registered entry-point name (`cosmos_ac`) becomes its class's path; a lowercase name that is not
+    registered is a PluginError with "did you mean"; a dotted path that does not import is a ConfigError
+    with "did you mean"; a capitalised short class name (`CSVLogger`) is returned unchanged.
+    """
+    registries = registries if registries is not None else (BACKBONES, DETECTORS)
+    if "." in value:
+        _check_importable(value, registries)
+        return value
+    for registry in registries:
+        eps = registry._entry_points()
+        if value in eps:
+            return _dotted(eps[value][0].value)
+    if not _is_entry_point_style(value):
+        return value
+    names = sorted({n for r in registries for n in r.names()})
+    close = difflib.get_close_matches(value, names, n=3, cutoff=0.5)
+    hint = f" Did you mean {', '.join(repr(c) for c in close)}?" if close else ""
+    groups = " / ".join(repr(r.group) for r in registries)
+    raise PluginError(
+        f"class_path {value!r} is neither a registered plugin name nor a dotted class path.{hint} "
+        f"Registered: {', '.join(names) or 'none'} (entry-point groups {groups})."
+    )
+
+
+def resolve_class_paths(config: Any) -> Any:
+    """A copy of a parsed config (dicts / lists) with every `class_path` resolved by :func:`resolve_class_path`."""
+    if isinstance(config, dict):
+        out = {k: resolve_class_paths(v) for k, v in config.items()}
+        if isinstance(out.get("class_path"), str):
+            out["class_path"] = resolve_class_path(out["class_path"])
+        return out
+    if isinstance(config, list):
+        return [resolve_class_paths(v) for v in config]
+    return config
+
+
+def resolve_cli_args(args: list[str]) -> list[str]:
+    """LightningCLI arguments with plugin names resolved in `--config` files and `--*.class_path` / `--*.backbone`.
+
+    A config file that names a plugin is passed on as its resolved YAML text (jsonargparse accepts a
+    YAML string wherever it accepts a config path); other files and arguments pass unchanged.
+    """
+    out: list[str] = []
+    i = 0
+    while i < len(args):
+        arg = args[i]
+        if arg.startswith("--") and "=" in arg:
+            key, value = arg.split("=", 1)
+            out.append(f"{key}={_resolve_arg(key, value)}")
+            i += 1
+        elif arg.startswith("--") and i + 1 < len(args) and not args[i + 1].startswith("--"):
+            out += [arg, _resolve_arg(arg, args[i + 1])]
+            i += 2
+        else:
+            out.append(arg)
+            i += 1
+    return out
+
+
+def _resolve_arg(key: str, value: str) -> str:
+    from pathlib import Path
+
+    import yaml
+
+    if key == "--config" and Path(value).is_file():
+        raw = yaml.safe_load(Path(value).read_text())
+        resolved = resolve_class_paths(raw)
+        return value if resolved == raw else yaml.safe_dump(resolved, sort_keys=False)
+    if (key.endswith(".class_path") or key.endswith(".backbone")) and value.replace("_", "").replace("-", "").replace(
+        ".", ""
+    ).isalnum():
+        return resolve_class_path(value)
+    return value

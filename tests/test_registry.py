@@ -84,4 +84,64 @@ def test_unknown_name_suggests_close_names_and_lists_all(fake_plugin):
 def test_builtins_are_registered_through_entry_points():
     assert "vjepa2" in BACKBONES.names()
     assert {"mlp", "lstm", "transformer"} <= set(DETECTORS.names())
-    assert all(row.distribution == "foresight-pl" for row in DETECTORS.infos() if row.group == DETECTOR_GROUP)
+    # (CI also installs plugin distributions, so only the built-ins' origin is checked.)
+    builtins = {"mlp", "lstm", "transformer", "vjepa2"}
+    rows = [r for r in DETECTORS.infos() + BACKBONES.infos() if r.name in builtins]
+    assert len(rows) == 4 and all(row.distribution == "foresight-pl" for row in rows)
+    assert {r.group for r in rows} == {DETECTOR_GROUP, BACKBONE_GROUP}
+
+
+def test_class_path_names_resolve_through_the_registry_with_did_you_mean():
+    from foresight_pl.errors import ConfigError
+    from foresight_pl.registry import resolve_class_path, resolve_class_paths
+
+    assert resolve_class_path("vjepa2") == "foresight_pl.backbones.vjepa2.backbone.VJEPA2Backbone"
+    assert resolve_class_path("CSVLogger") == "CSVLogger"  # jsonargparse's own short class names pass
+    with pytest.raises(PluginError, match=r"'vjepa'.*Did you mean 'vjepa2'\?"):
+        resolve_class_path("vjepa")
+    with pytest.raises(
+        ConfigError, match=r"has no class 'VJEPA2Backbon'.*Did you mean.*vjepa2\.backbone\.VJEPA2Backbone'"
+    ):
+        resolve_class_path("foresight_pl.backbones.vjepa2.backbone.VJEPA2Backbon")
+    with pytest.raises(ConfigError, match=r"cannot import module 'foresight_pl\.backbones\.vjepa\.backbone'"):
+        resolve_class_path("foresight_pl.backbones.vjepa.backbone.VJEPA2Backbone")
+    cfg = {
+        "model": {"init_args": {"backbone": {"class_path": "vjepa2", "init_args": {"preset": "tiny"}}}},
+        "trainer": {"callbacks": [{"class_path": "lightning.pytorch.callbacks.ModelCheckpoint"}]},
+    }
+    out = resolve_class_paths(cfg)
+    assert out["model"]["init_args"]["backbone"] == {
+        "class_path": "foresight_pl.backbones.vjepa2.backbone.VJEPA2Backbone",
+        "init_args": {"preset": "tiny"},
+    }
+    assert out["trainer"] == cfg["trainer"] and cfg["model"]["init_args"]["backbone"]["class_path"] == "vjepa2"
+
+
+def test_cli_args_resolve_names_in_config_files_and_overrides(tmp_path):
+    import yaml
+
+    from foresight_pl.registry import resolve_cli_args
+
+    plain = tmp_path / "plain.yaml"
+    plain.write_text(yaml.safe_dump({"model": {"class_path": "foresight_pl.backbones.base.Backbone"}}))
+    named = tmp_path / "named.yaml"
+    named.write_text(yaml.safe_dump({"model": {"init_args": {"backbone": {"class_path": "vjepa2"}}}}))
+    args = resolve_cli_args(
+        [
+            "fit",
+            "--config",
+            str(plain),
+            "--config",
+            str(named),
+            "--model.init_args.backbone=vjepa2",
+            "--trainer.max_epochs",
+            "2",
+        ]
+    )
+    assert args[:3] == ["fit", "--config", str(plain)]  # unchanged file: passed as a path
+    assert yaml.safe_load(args[4])["model"]["init_args"]["backbone"]["class_path"].endswith("VJEPA2Backbone")
+    assert args[5:] == [
+        "--model.init_args.backbone=foresight_pl.backbones.vjepa2.backbone.VJEPA2Backbone",
+        "--trainer.max_epochs",
+        "2",
+    ]
