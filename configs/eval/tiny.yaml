@@ -9,7 +9,7 @@ folds: [0, 1, 2]                    # rounds to run; round r trains/calibrates o
 alphas: [0.02, 0.05, 0.10, 0.15, 0.20, 0.25, 0.30, 0.35, 0.40, 0.45, 0.50, 0.60, 0.70, 0.80, 0.90]  # paper grid
 quantile: finite_sample             # band quantile: finite_sample (⌈(n+1)(1−α)⌉-th, guarantee) | linear (reference code)
 methods:                            # heads × feature kinds, all on identical splits
-  - {head: mlp, features: predicted}          # per-call MLP on z_p
+  - {head: mlp, features: predicted}          # per-call MLP on z_p (head_kwargs: {...} sets the head's arguments)
   - {head: lstm, features: predicted}         # 2-layer LSTM on z_p
   - {head: transformer, features: predicted}  # causal Transformer on z_p (the paper's method)
   - {head: mlp, features: hidden}             # ablation: the same heads on z_h

@@ -22,8 +22,21 @@ class MethodConfig:
     """Feature kind the head reads: predicted (z_p), hidden (z_h) or policy (policy embedding)."""
     name: str | None = None
     """Row label in the results table; defaults to `<head>/<features>`."""
+    head_kwargs: dict[str, Any] = field(default_factory=dict)
+    """Keyword arguments of the head besides input_dim (e.g. hidden_dim, num_layers, dropout): the same
+    name and meaning as FailureDetectorModule's `head_kwargs`."""
     head_args: dict[str, Any] = field(default_factory=dict)
-    """Keyword arguments of the head besides input_dim (e.g. hidden_dim, num_layers, dropout)."""
+    """Older name of `head_kwargs`, still accepted (give one of the two)."""
+
+    def __post_init__(self) -> None:
+        if self.head_args and self.head_kwargs and self.head_args != self.head_kwargs:
+            raise ConfigError(
+                f"evaluate method {self.label!r}: give head_kwargs or its older name head_args, not both "
+                f"(found head_kwargs={self.head_kwargs}, head_args={self.head_args})"
+            )
+        merged = dict(self.head_kwargs or self.head_args)
+        # Both attributes hold the merged arguments, so either name reads the same.
+        self.head_kwargs, self.head_args = merged, dict(merged)
 
     @property
     def label(self) -> str:
