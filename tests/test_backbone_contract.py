@@ -51,3 +51,43 @@ def test_contract_catches_an_encoder_with_gradients():
     bb.encoder.requires_grad_(True)
     with pytest.raises(AssertionError, match="encoder parameters require grad"):
         check_backbone_contract(bb)
+
+
+class _NoisyStochastic(_Leaky):
+    """A 'stochastic' backbone that draws fresh global-RNG noise on every call (breaks online == offline)."""
+
+    stochastic = True
+
+    def predict(self, tokens, chunks, states=None, *, generator=None):
+        noise = torch.randn(tokens.shape, generator=generator)
+        return tokens + self.head(chunks[:, :, 0])[:, :, None] + 0.1 * noise
+
+
+def test_contract_catches_a_stochastic_predictor_without_a_fixed_seed():
+    # Fresh noise per call shows up as soon as the same inputs are predicted twice (raw vs preprocessed frames).
+    with pytest.raises(AssertionError, match="raw uint8 frames differ|without a generator is not reproducible"):
+        check_backbone_contract(_NoisyStochastic())
+
+
+class _FrozenEverything(_Leaky):
+    """Declares no trainable parameter group: nothing would train."""
+
+    def parameter_groups(self):
+        return []
+
+
+def test_contract_catches_a_backbone_with_nothing_to_train():
+    with pytest.raises(AssertionError, match="parameter_groups\\(\\) is empty"):
+        check_backbone_contract(_FrozenEverything())
+
+
+class _BadWorker(_Leaky):
+    """A worker preprocessor that disagrees with preprocess (e.g. forgets to scale to [0, 1])."""
+
+    def worker_preprocessor(self):
+        return lambda frames: torch.from_numpy(frames).permute(0, 3, 1, 2).float()
+
+
+def test_contract_catches_a_worker_preprocessor_that_differs_from_preprocess():
+    with pytest.raises(AssertionError, match="worker_preprocessor differs"):
+        check_backbone_contract(_BadWorker())

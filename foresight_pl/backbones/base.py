@@ -18,6 +18,7 @@ override :meth:`Backbone.tiny_for_tests` so that the shared contract test
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from typing import Any
 
 import torch
 from torch import nn
@@ -51,9 +52,7 @@ class Backbone(nn.Module, ABC):
         """Encode preprocessed frames, one per step: (B, K, 3, H, W) -> (B, K, N, D)."""
 
     @abstractmethod
-    def predict(
-        self, tokens: torch.Tensor, chunks: torch.Tensor, states: torch.Tensor | None = None
-    ) -> torch.Tensor:
+    def predict(self, tokens: torch.Tensor, chunks: torch.Tensor, states: torch.Tensor | None = None) -> torch.Tensor:
         """Predict the latent after each chunk: (B, K, N, D), (B, K, H, A), (B, K, S) -> (B, K, N, D)."""
 
     @classmethod
@@ -70,8 +69,8 @@ class Backbone(nn.Module, ABC):
         return tokens.mean(dim=-2)
 
     def encode_frame(self, frame: torch.Tensor) -> torch.Tensor:
-        """Encode one new frame per batch item (for a ring buffer of tokens): (B, 3, H, W) -> (B, N, D)."""
-        return self.encode(frame[:, None])[:, 0]
+        """Encode one new frame per batch item (ring buffers): (B, 3, H, W) or uint8 (B, H, W, 3) -> (B, N, D)."""
+        return self.encode(self.model_input(frame[:, None]))[:, 0]
 
     def features_from_tokens(
         self, tokens: torch.Tensor, chunks: torch.Tensor, states: torch.Tensor | None = None
@@ -83,5 +82,54 @@ class Backbone(nn.Module, ABC):
     def features(
         self, frames: torch.Tensor, chunks: torch.Tensor, states: torch.Tensor | None = None
     ) -> dict[str, torch.Tensor]:
-        """Pooled latents of the last step: (B, K, 3, H, W), (B, K, H, A) -> {"hidden", "predicted"}: (B, D)."""
-        return self.features_from_tokens(self.encode(frames), chunks, states)
+        """Pooled latents of the last step: (B, K, 3, H, W) or uint8 (B, K, H, W, 3), (B, K, Hc, A) -> 2 x (B, D)."""
+        return self.features_from_tokens(self.encode(self.model_input(frames)), chunks, states)
+
+    # -- contract v2: the frame rule, what trains, the objective (docs/plugins.md) -------------------------
+
+    #: True for sampling predictors: ``predict(..., generator=None)`` then draws its noise from a fixed
+    #: seed without a generator (so online equals offline) and from the generator when one is given.
+    stochastic: bool = False
+
+    def model_input(self, frames: torch.Tensor) -> torch.Tensor:
+        """The one frame rule: raw uint8 (..., H, W, 3) goes through :meth:`preprocess`; others pass unchanged."""
+        return self.preprocess(frames) if frames.dtype == torch.uint8 else frames
+
+    def parameter_groups(self) -> list[dict[str, Any]]:
+        """What the predictor training optimises: [{"name", "params": [(name, param), ...]}] (optional keys
+        "lr_scale", "weight_decay"). Default: one group "predictor" of every parameter that requires grad
+        outside ``encoder``."""
+        encoder = {id(p) for p in self.encoder.parameters()}
+        params = [(n, p) for n, p in self.named_parameters() if p.requires_grad and id(p) not in encoder]
+        return [{"name": "predictor", "params": params}] if params else []
+
+    def training_losses(
+        self,
+        batch: dict[str, Any] | torch.Tensor,
+        chunks: torch.Tensor | None = None,
+        states: torch.Tensor | None = None,
+        *,
+        rollout_steps: int = 2,
+    ) -> dict[str, torch.Tensor]:
+        """The training objective: batch {"tokens" (B, K, N, D), "chunks" (B, K, Hc, A), "states" | None} ->
+        {"loss" (backpropagated), other 0-d entries (logged as train/<key>, val/<key>), ...}.
+
+        Default: the V-JEPA 2-AC objective (teacher-forcing + rollout L1) with ``predict`` as the step function:
+        {"loss", "loss_tf", "loss_ar", "loss_ar_steps" (R,)}. (tokens, chunks, states) positionally work too.
+        """
+        from foresight_pl.backbones.vjepa2.losses import ac_training_losses
+
+        if isinstance(batch, dict):
+            tokens, chunks, states = batch["tokens"], batch["chunks"], batch.get("states")
+        else:
+            tokens = batch
+
+        def step(tok, chunk_prefix, state_prefix, _extrinsics):
+            return self.predict(tok, chunk_prefix, state_prefix)
+
+        return ac_training_losses(step, tokens, chunks[:, :-1], states, rollout_steps=rollout_steps)
+
+    def worker_preprocessor(self) -> Any:
+        """Optional picklable numpy uint8 (K, H, W, 3) -> (K, 3, H', W') equal to :meth:`preprocess`, for loader
+        workers (no weights travel); None (default) preprocesses on the device inside the step."""
+        return None

@@ -1,12 +1,16 @@
-"""The contract every Backbone must meet, as one function a plugin's own tests can call.
+"""The contract every Backbone must meet (v2, docs/plugins.md), as one function a plugin's own tests can call.
 
     from foresight_pl.testing import check_backbone_contract
     def test_my_backbone():
         check_backbone_contract(MyBackbone.tiny_for_tests())
 
-It checks attributes, shapes, that the encoder is frozen (no gradients, eval mode even under train()),
-that the trainable part does receive gradients, and causality: the encoding and the prediction of step k
-do not change when frames, chunks or states after k change, while they do change with step k's own chunk.
+It checks attributes and shapes; the frame rule (raw uint8 goes through `preprocess`: features of raw and
+of preprocessed frames agree, a `worker_preprocessor` equals `preprocess`); that the encoder is frozen
+(no gradients, eval mode even under train()) and outside every parameter group; that
+`training_losses(batch)` returns a finite scalar "loss" whose gradient reaches every declared parameter
+group; causality (the encoding and the prediction of step k do not change when frames, chunks or states
+after k change, while they do change with step k's own chunk); and, for `stochastic` backbones, that
+predict without a generator is a fixed function of its inputs while two generators give two samples.
 Failures raise AssertionError with a message saying which property broke.
 """
 
@@ -26,14 +30,10 @@ def _inputs(bb: Backbone, batch: int, steps: int, gen: torch.Generator) -> tuple
 
 
 def _maxdiff(a: torch.Tensor, b: torch.Tensor) -> float:
-    return (a.float() - b.float()).abs().max().item()
+    return (a.float().cpu() - b.float().cpu()).abs().max().item()
 
 
-def check_backbone_contract(
-    backbone: Backbone, *, batch: int = 2, steps: int | None = None, seed: int = 0, atol: float = 1e-5
-) -> dict[str, float]:
-    """Assert the Backbone contract on `backbone`; returns the measured causality leak per check (all <= atol)."""
-    bb = backbone
+def _check_attributes(bb: Backbone) -> None:
     assert isinstance(bb, Backbone), f"{type(bb).__name__} is not a foresight_pl Backbone"
     for attr in ("feature_dim", "action_dim", "chunk_len", "context_len", "tokens_per_frame"):
         value = getattr(bb, attr, None)
@@ -41,18 +41,46 @@ def check_backbone_contract(
     assert bb.state_dim is None or (isinstance(bb.state_dim, int) and bb.state_dim > 0), "bad state_dim"
     assert len(bb.image_size) == 2, f"image_size must be (H, W), found {bb.image_size!r}"
     assert isinstance(bb.encoder, torch.nn.Module), "attribute encoder must be an nn.Module"
-    k = steps if steps is not None else min(bb.context_len, 3)
+
+
+def _check_parameter_groups(bb: Backbone) -> list[dict]:
+    groups = bb.parameter_groups()
+    assert groups, "parameter_groups() is empty: nothing would train"
+    encoder_ids = {id(p) for p in bb.encoder.parameters()}
+    seen: set[int] = set()
+    for g in groups:
+        assert isinstance(g.get("name"), str) and g["params"], f"parameter group {g.get('name')!r} has no parameters"
+        for name, p in g["params"]:
+            assert id(p) not in encoder_ids, f"encoder parameter {name} is in parameter group {g['name']!r}"
+            assert p.requires_grad, f"parameter {name} of group {g['name']!r} does not require grad"
+            assert id(p) not in seen, f"parameter {name} is in two parameter groups"
+            seen.add(id(p))
+    return groups
+
+
+def check_backbone_contract(
+    backbone: Backbone, *, batch: int = 2, steps: int | None = None, seed: int = 0, atol: float = 1e-5
+) -> dict[str, float]:
+    """Assert the Backbone contract on `backbone`; returns the measured causality leak per check (all <= atol)."""
+    bb = backbone
+    _check_attributes(bb)
+    k = steps if steps is not None else max(2, min(bb.context_len, 3))
     assert k >= 2, "the causality check needs at least 2 steps"
     gen = torch.Generator().manual_seed(seed)
     raw, chunks, states = _inputs(bb, batch, k, gen)
     n, d = bb.tokens_per_frame, bb.feature_dim
 
-    # -- shapes ---------------------------------------------------------------------------------------
+    # -- shapes and the frame rule --------------------------------------------------------------------
     bb.eval()
     frames = bb.preprocess(raw)
     assert frames.shape[:2] == (batch, k) and frames.shape[-2:] == tuple(bb.image_size), (
         f"preprocess must give (B, K, C, H, W) at image_size, found {tuple(frames.shape)}"
     )
+    assert torch.equal(bb.model_input(raw), frames), "model_input(uint8 frames) differs from preprocess"
+    worker = bb.worker_preprocessor()
+    if worker is not None:
+        off = worker(raw[0].numpy())
+        assert _maxdiff(off, frames[0]) <= atol, "worker_preprocessor differs from preprocess"
     with torch.no_grad():
         tokens = bb.encode(frames)
         assert tuple(tokens.shape) == (batch, k, n, d), f"encode: {tuple(tokens.shape)}, not {(batch, k, n, d)}"
@@ -60,24 +88,35 @@ def check_backbone_contract(
         assert tuple(pred.shape) == (batch, k, n, d), f"predict: {tuple(pred.shape)}, not {(batch, k, n, d)}"
         feats = bb.features(frames, chunks, states)
         assert set(feats) >= {"hidden", "predicted"}, f"features keys {sorted(feats)} lack hidden/predicted"
+        from_raw = bb.features(raw, chunks, states)
         for key in ("hidden", "predicted"):
             assert tuple(feats[key].shape) == (batch, d), f"features[{key!r}] is {tuple(feats[key].shape)}"
             assert torch.isfinite(feats[key]).all(), f"features[{key!r}] is not finite"
+            diff = _maxdiff(from_raw[key], feats[key])
+            assert diff <= atol, f"features[{key!r}] of raw uint8 frames differ by {diff:.3g} from preprocessed ones"
         one = bb.encode_frame(frames[:, -1])
         assert _maxdiff(one, tokens[:, -1]) <= atol, "encode_frame differs from encode on the same frame"
+        assert _maxdiff(bb.encode_frame(raw[:, -1]), tokens[:, -1]) <= atol, "encode_frame of a raw frame differs"
 
-    # -- frozen encoder, trainable predictor ----------------------------------------------------------
+    # -- frozen encoder, declared trainable groups, the training objective -------------------------------
+    groups = _check_parameter_groups(bb)
     bb.train()
     assert not bb.encoder.training, "the encoder must stay in eval mode under backbone.train()"
     assert all(not p.requires_grad for p in bb.encoder.parameters()), "encoder parameters require grad"
     tokens_t = bb.encode(frames)
     assert not tokens_t.requires_grad, "encode output carries a graph into the frozen encoder"
-    bb.predict(tokens_t, chunks, states).float().square().mean().backward()
-    assert all(p.grad is None for p in bb.encoder.parameters()), "the frozen encoder received gradients"
-    trainable = [p for p in bb.parameters() if p.requires_grad]
-    assert trainable and any(p.grad is not None and p.grad.abs().sum() > 0 for p in trainable), (
-        "no trainable parameter received a gradient from predict()"
+    out = bb.training_losses({"tokens": tokens_t, "chunks": chunks, "states": states, "key": None})
+    loss = out.get("loss")
+    assert isinstance(loss, torch.Tensor) and loss.ndim == 0, (
+        f"training_losses must return a scalar 'loss', got {loss!r}"
     )
+    assert torch.isfinite(loss), "training loss is not finite"
+    loss.backward()
+    assert all(p.grad is None for p in bb.encoder.parameters()), "the frozen encoder received gradients"
+    for g in groups:
+        assert any(p.grad is not None and p.grad.abs().sum() > 0 for _, p in g["params"]), (
+            f"no parameter of group {g['name']!r} received a gradient from training_losses"
+        )
     bb.zero_grad(set_to_none=True)
     bb.eval()
 
@@ -102,4 +141,14 @@ def check_backbone_contract(
         chunks3[:, 0] += 1.0
         moved = _maxdiff(bb.predict(tokens, chunks3, states)[:, 0], pred[:, 0])
         assert moved > atol, "the prediction of step 0 ignores chunk 0"
+
+        # -- stochastic predictors: fixed seed without a generator, fresh samples with one ----------------
+        if getattr(bb, "stochastic", False):
+            again = bb.predict(tokens, chunks, states)
+            assert _maxdiff(again, pred) <= atol, "a stochastic predict without a generator is not reproducible"
+            a = bb.predict(tokens, chunks, states, generator=torch.Generator().manual_seed(seed + 11))
+            b = bb.predict(tokens, chunks, states, generator=torch.Generator().manual_seed(seed + 12))
+            a2 = bb.predict(tokens, chunks, states, generator=torch.Generator().manual_seed(seed + 11))
+            assert _maxdiff(a, a2) <= atol, "the same generator seed gives different predictions"
+            assert _maxdiff(a, b) > atol, "two generator seeds give the same prediction: is the noise used?"
     return leaks

@@ -96,8 +96,10 @@ class VJEPA2Backbone(Backbone):
         if predictor_init not in ("random", "copy_last"):
             raise ConfigError(f"predictor_init must be 'random' or 'copy_last', found {predictor_init!r}")
         if predictor_init == "copy_last" and predictor_checkpoint:
-            raise ConfigError("predictor_init='copy_last' initialises a predictor trained from scratch; it cannot be "
-                              f"combined with predictor_checkpoint={predictor_checkpoint!r}")
+            raise ConfigError(
+                "predictor_init='copy_last' initialises a predictor trained from scratch; it cannot be "
+                f"combined with predictor_checkpoint={predictor_checkpoint!r}"
+            )
         if use_state and (state_dim is None or state_dim < 1):
             raise ConfigError(f"use_state=True needs a positive state_dim, found {state_dim}")
         size = enc_cfg.img_size if img_size is None else img_size
@@ -108,13 +110,28 @@ class VJEPA2Backbone(Backbone):
 
         # Plain constructor arguments, for feature-shard metadata and reproducible configs (see describe()).
         self.init_args = dict(
-            preset=preset, predictor_preset=predictor_preset, action_dim=action_dim, chunk_len=chunk_len,
-            action_token=action_token, exec_horizon=exec_horizon, use_state=use_state, state_dim=state_dim,
-            use_extrinsics=use_extrinsics, extrinsics_dim=extrinsics_dim, context_len=context_len, img_size=size,
-            crop_ratio=crop_ratio, checkpoint=checkpoint, checkpoint_key=checkpoint_key,
-            predictor_checkpoint=predictor_checkpoint, predictor_checkpoint_key=predictor_checkpoint_key,
-            predictor_depth=predictor_depth, predictor_width=predictor_width, predictor_heads=predictor_heads,
-            predictor_init=predictor_init, activation_checkpointing=activation_checkpointing,
+            preset=preset,
+            predictor_preset=predictor_preset,
+            action_dim=action_dim,
+            chunk_len=chunk_len,
+            action_token=action_token,
+            exec_horizon=exec_horizon,
+            use_state=use_state,
+            state_dim=state_dim,
+            use_extrinsics=use_extrinsics,
+            extrinsics_dim=extrinsics_dim,
+            context_len=context_len,
+            img_size=size,
+            crop_ratio=crop_ratio,
+            checkpoint=checkpoint,
+            checkpoint_key=checkpoint_key,
+            predictor_checkpoint=predictor_checkpoint,
+            predictor_checkpoint_key=predictor_checkpoint_key,
+            predictor_depth=predictor_depth,
+            predictor_width=predictor_width,
+            predictor_heads=predictor_heads,
+            predictor_init=predictor_init,
+            activation_checkpointing=activation_checkpointing,
             encode_batch_frames=encode_batch_frames,
         )
         self.preset = preset
@@ -157,8 +174,11 @@ class VJEPA2Backbone(Backbone):
             grid_size=self.grid,
             activation_checkpointing=activation_checkpointing,
         )
-        for name, value in (("depth", predictor_depth), ("predictor_embed_dim", predictor_width),
-                            ("num_heads", predictor_heads)):
+        for name, value in (
+            ("depth", predictor_depth),
+            ("predictor_embed_dim", predictor_width),
+            ("num_heads", predictor_heads),
+        ):
             if value is not None:
                 pred_kwargs[name] = value
         width = pred_kwargs.get("predictor_embed_dim", pred_cfg.embed_dim)
@@ -184,8 +204,15 @@ class VJEPA2Backbone(Backbone):
     @classmethod
     def tiny_for_tests(cls) -> VJEPA2Backbone:
         """Tiny encoder + predictor at 64x64 (16 tokens per frame), state token on, 4-step window."""
-        return cls(preset="tiny", predictor_preset="tiny", action_dim=4, chunk_len=3, use_state=True,
-                   state_dim=5, context_len=4)
+        return cls(
+            preset="tiny",
+            predictor_preset="tiny",
+            action_dim=4,
+            chunk_len=3,
+            use_state=True,
+            state_dim=5,
+            context_len=4,
+        )
 
     def describe(self) -> dict:
         """JSON-ready description: {"backbone": "vjepa2", "class_path", "init_args"} (no file hashing)."""
@@ -361,19 +388,24 @@ class VJEPA2Backbone(Backbone):
 
     def training_losses(
         self,
-        tokens: torch.Tensor,
-        chunks: torch.Tensor,
+        tokens: torch.Tensor | dict,
+        chunks: torch.Tensor | None = None,
         states: torch.Tensor | None = None,
         rollout_steps: int = 2,
         extrinsics: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
         """Teacher-forcing + rollout L1 (spec §5.3) on a clip of K encoded frames.
 
-        tokens (B, K, N, D) from :meth:`encode` (already layer-normed), chunks (B, K-1, Hc, A) or
+        tokens (B, K, N, D) from :meth:`encode` (already layer-normed), or the batch dict {"tokens", "chunks",
+        "states", "extrinsics"} of the Backbone contract; chunks (B, K-1, Hc, A) or
         (B, K, Hc, A) (the last chunk has no target and is ignored), states (B, K, S) ->
         {"loss", "loss_tf", "loss_ar", "loss_ar_steps" (rollout_steps,), "z_tf" (B, K-1, N, D),
          "z_ar" (B, rollout_steps, N, D)}.
         """
+        if isinstance(tokens, dict):  # contract v2: training_losses(batch)
+            batch = tokens
+            tokens, chunks, states = batch["tokens"], batch["chunks"], batch.get("states")
+            extrinsics = batch.get("extrinsics", extrinsics)
         self._check_tokens(tokens)
         tokens = self._cast(tokens)
         b, k = tokens.shape[:2]

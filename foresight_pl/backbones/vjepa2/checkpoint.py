@@ -66,9 +66,7 @@ def _tensor_dict(obj: Any, path: Path, key: str) -> dict[str, torch.Tensor]:
 def select_entry(ckpt: Mapping[str, Any], path: str | os.PathLike, key: str) -> dict[str, torch.Tensor]:
     """The state dict stored under a top-level key, with a CheckpointError listing the keys found."""
     if key not in ckpt:
-        raise CheckpointError(
-            f"Checkpoint {str(path)!r} has no top-level key {key!r}; found {sorted(map(str, ckpt))}."
-        )
+        raise CheckpointError(f"Checkpoint {str(path)!r} has no top-level key {key!r}; found {sorted(map(str, ckpt))}.")
     return _tensor_dict(ckpt[key], Path(path), key)
 
 
@@ -78,9 +76,7 @@ def _list(keys: Iterable[str]) -> str:
     return shown + (f", ... ({len(keys) - SHOW} more)" if len(keys) > SHOW else "")
 
 
-def check_state_dict(
-    model: nn.Module, state: Mapping[str, torch.Tensor], path: str | os.PathLike, what: str
-) -> None:
+def check_state_dict(model: nn.Module, state: Mapping[str, torch.Tensor], path: str | os.PathLike, what: str) -> None:
     """Raise a CheckpointError naming file, counts and the first missing / unexpected / mis-shaped keys."""
     expected = model.state_dict()
     missing = [k for k in expected if k not in state]
@@ -144,17 +140,13 @@ def load_into(model: nn.Module, state: Mapping[str, torch.Tensor], path: str | o
     return model
 
 
-def load_encoder_checkpoint(
-    encoder: nn.Module, path: str | os.PathLike, key: str = "encoder"
-) -> nn.Module:
+def load_encoder_checkpoint(encoder: nn.Module, path: str | os.PathLike, key: str = "encoder") -> nn.Module:
     """Load an official encoder (vitl/vith/vitg/vitg-384/vjepa2-ac-vitg.pt) into `encoder` strictly."""
     ckpt = read_checkpoint(path)
     return load_into(encoder, encoder_state_from_checkpoint(ckpt, path, key), path, f"encoder (key {key!r})")
 
 
-def load_predictor_checkpoint(
-    predictor: nn.Module, path: str | os.PathLike, key: str = "predictor"
-) -> nn.Module:
+def load_predictor_checkpoint(predictor: nn.Module, path: str | os.PathLike, key: str = "predictor") -> nn.Module:
     """Load an AC predictor (vjepa2-ac-vitg.pt or a Lightning checkpoint) into `predictor` strictly."""
     ckpt = read_checkpoint(path)
     keep_ext = getattr(predictor, "extrinsics_encoder", None) is not None

@@ -114,9 +114,7 @@ class VJEPA2Encoder(nn.Module):
         kwargs.update(overrides)
         return cls(**kwargs)
 
-    def forward(
-        self, x: torch.Tensor, masks: torch.Tensor | list[torch.Tensor] | None = None
-    ) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, masks: torch.Tensor | list[torch.Tensor] | None = None) -> torch.Tensor:
         """Video (B, 3, T_in, H, W), optional kept indices (B, M) or a list of them -> (B', N or M, D).
 
         With a list of masks the masked batches are concatenated along the batch (B' = len(masks) * B),

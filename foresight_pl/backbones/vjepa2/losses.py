@@ -11,9 +11,7 @@ from foresight_pl.errors import ConfigError
 
 # step_fn(tokens (B, t, N, D), actions (B, t, Da), states (B, t, Ds) | None, extrinsics | None)
 #   -> layer-normed predictions (B, t, N, D), output step i predicting frame i+1.
-StepFn = Callable[
-    [torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None], torch.Tensor
-]
+StepFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None], torch.Tensor]
 
 
 def normalize_tokens(tokens: torch.Tensor) -> torch.Tensor:

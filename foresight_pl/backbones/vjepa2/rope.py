@@ -98,9 +98,7 @@ def rotate_chunk(x: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
     return (xt * angles.cos() + rotate_pairs(xt) * angles.sin()).to(x.dtype)
 
 
-def grid_positions(
-    frames: int, height: int, width: int, device: torch.device | str | None = None
-) -> torch.Tensor:
+def grid_positions(frames: int, height: int, width: int, device: torch.device | str | None = None) -> torch.Tensor:
     """Integer (t, row, col) of every token in time-major, row-major order: () -> (frames*height*width, 3)."""
     t = torch.arange(frames, device=device)
     i = torch.arange(height, device=device)
