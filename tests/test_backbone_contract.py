@@ -65,7 +65,7 @@ class _NoisyStochastic(_Leaky):
 
 def test_contract_catches_a_stochastic_predictor_without_a_fixed_seed():
     # Fresh noise per call shows up as soon as the same inputs are predicted twice (raw vs preprocessed frames).
-    with pytest.raises(AssertionError, match="raw uint8 frames differ|without a generator is not reproducible"):
+    with pytest.raises(AssertionError, match=r"raw uint8 frames differ|without a generator is not reproducible"):
         check_backbone_contract(_NoisyStochastic())
 
 
@@ -77,7 +77,7 @@ class _FrozenEverything(_Leaky):
 
 
 def test_contract_catches_a_backbone_with_nothing_to_train():
-    with pytest.raises(AssertionError, match="parameter_groups\\(\\) is empty"):
+    with pytest.raises(AssertionError, match=r"parameter_groups\(\) is empty"):
         check_backbone_contract(_FrozenEverything())
 
 
