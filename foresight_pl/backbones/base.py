@@ -18,8 +18,10 @@ override :meth:`Backbone.tiny_for_tests` so that the shared contract test
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -117,19 +119,47 @@ class Backbone(nn.Module, ABC):
         Default: the V-JEPA 2-AC objective (teacher-forcing + rollout L1) with ``predict`` as the step function:
         {"loss", "loss_tf", "loss_ar", "loss_ar_steps" (R,)}. (tokens, chunks, states) positionally work too.
         """
-        from foresight_pl.backbones.vjepa2.losses import ac_training_losses
-
         if isinstance(batch, dict):
             tokens, chunks, states = batch["tokens"], batch["chunks"], batch.get("states")
         else:
             tokens = batch
+        return default_training_losses(self, tokens, chunks, states, rollout_steps=rollout_steps)
 
-        def step(tok, chunk_prefix, state_prefix, _extrinsics):
-            return self.predict(tok, chunk_prefix, state_prefix)
-
-        return ac_training_losses(step, tokens, chunks[:, :-1], states, rollout_steps=rollout_steps)
-
-    def worker_preprocessor(self) -> Any:
-        """Optional picklable numpy uint8 (K, H, W, 3) -> (K, 3, H', W') equal to :meth:`preprocess`, for loader
-        workers (no weights travel); None (default) preprocesses on the device inside the step."""
+    def worker_preprocessor(self) -> Callable[[np.ndarray], torch.Tensor] | None:
+        """A small picklable callable uint8 (K, H, W, 3) -> model input (K, 3, H', W') for loader workers (no
+        weights travel), or None: then ``preprocess`` runs on the device inside the step."""
         return None
+
+    def load_trained_weights(self, path: str) -> None:
+        """Load the weights a `foresight fit` checkpoint (ACPredictorModule) holds for this backbone, strictly:
+        every ``backbone.*`` tensor; the ``backbone.encoder.*`` ones are optional (save_encoder: false drops
+        them, the configured encoder is kept). No attribute name is assumed (contract v2)."""
+        from foresight_pl.backbones.checkpoints import load_into, read_checkpoint
+        from foresight_pl.errors import CheckpointError
+
+        ckpt = read_checkpoint(path)
+        state = ckpt.get("state_dict")
+        if not isinstance(state, dict):
+            raise CheckpointError(f"{path}: expected a Lightning checkpoint with a 'state_dict', found {sorted(ckpt)}")
+        sub = {k[len("backbone.") :]: v for k, v in state.items() if k.startswith("backbone.")}
+        if not any(k.startswith("encoder.") for k in sub):
+            sub.update({f"encoder.{k}": v for k, v in self.encoder.state_dict().items()})
+        load_into(self, sub, path, "backbone (saved by `foresight fit`)")
+
+
+def default_training_losses(
+    backbone: Backbone | Any,
+    targets: torch.Tensor,
+    chunks: torch.Tensor,
+    states: torch.Tensor | None,
+    *,
+    rollout_steps: int = 2,
+) -> dict[str, torch.Tensor]:
+    """The AC objective of any object with ``predict`` (see :meth:`Backbone.training_losses`)."""
+    from foresight_pl.backbones.objective import ac_training_losses
+
+    def step(tokens, chunk_prefix, state_prefix, _extrinsics):
+        return backbone.predict(tokens, chunk_prefix, state_prefix)
+
+    return ac_training_losses(step, targets, chunks[:, :-1], states, rollout_steps=rollout_steps)
+

@@ -16,7 +16,6 @@ not results (timings, best val/auroc, checkpoint paths, the resolved config) go 
 from __future__ import annotations
 
 import contextlib
-import json
 import logging
 import math
 import shutil
@@ -27,9 +26,10 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from foresight_pl.data.io import write_json_atomic
 from foresight_pl.errors import ConfigError, DataError
 from foresight_pl.evaluation.config import EvalConfig, MethodConfig
-from foresight_pl.evaluation.records import SCORES_FILE, Band, EpisodeScores, read_scores, write_scores
+from foresight_pl.evaluation.records import SCORES_FILE, EpisodeScores, FoldBand, read_scores, write_scores
 from foresight_pl.evaluation.report import recompute_results, write_results
 
 RUN_FILE = "run.json"
@@ -40,7 +40,7 @@ class FoldRun:
     """What one (method, fold) produced: test scores, bands and run facts."""
 
     episodes: list[EpisodeScores]
-    bands: list[Band]
+    bands: list[FoldBand]
     info: dict[str, Any] = field(default_factory=dict)
 
 
@@ -163,8 +163,7 @@ def run_fold(
             )
         )
     bands = [
-        Band(method.label, fold, b.alpha, b.delta, {"q_hat": _finite_or_str(b.q_hat), "n_calib": b.n_calib})
-        for b in bandset.bands
+        FoldBand(method.label, fold, b, {"q_hat": _finite_or_str(b.q_hat), "n_calib": b.n_calib}) for b in bandset.bands
     ]
     best_score = ckpt.best_model_score
     info = {
@@ -204,7 +203,10 @@ def fold_features(cfg: EvalConfig, fold: int, splits_file: Path, say: Callable[[
 def run_evaluation(cfg: EvalConfig, say: Callable[[str], None] | None = None) -> EvalOutputs:
     """Run every (fold, method), write scores.jsonl, then the report and figures computed from it."""
     cfg.validate()
-    say = say or (print if cfg.progress else (lambda _msg: None))
+    from tqdm import tqdm
+
+    # tqdm.write keeps the per-fit lines above the bar instead of breaking it.
+    say = say or (tqdm.write if cfg.progress else (lambda _msg: None))
     out = Path(cfg.output_dir)
     out.mkdir(parents=True, exist_ok=True)
     splits_file = cfg.splits_path()
@@ -212,6 +214,7 @@ def run_evaluation(cfg: EvalConfig, say: Callable[[str], None] | None = None) ->
     started = time.perf_counter()
     runs: list[FoldRun] = []
     n_total = len(cfg.folds) * len(cfg.methods)
+    bar = tqdm(total=n_total, desc="evaluate", unit="fit", disable=not cfg.progress, leave=False)
     for fold in cfg.folds:
         features_dir = fold_features(cfg, fold, splits_file, say)
         for method in cfg.methods:
@@ -219,7 +222,9 @@ def run_evaluation(cfg: EvalConfig, say: Callable[[str], None] | None = None) ->
                 cfg, method, fold, features_dir, splits_file, out / "runs" / _safe(method.label) / f"fold{fold}"
             )
             runs.append(run)
+            bar.update(1)
             say(_progress_line(len(runs), n_total, run))
+    bar.close()
     fits_done = time.perf_counter()
     scores_path = write_scores(
         out / SCORES_FILE, [e for r in runs for e in r.episodes], [b for r in runs for b in r.bands]
@@ -246,7 +251,7 @@ def run_evaluation(cfg: EvalConfig, say: Callable[[str], None] | None = None) ->
         "runs": [r.info for r in runs],
     }
     files["run"] = out / RUN_FILE
-    files["run"].write_text(json.dumps(run_info, indent=1, allow_nan=False) + "\n")
+    write_json_atomic(files["run"], run_info)
     return EvalOutputs(out, results, files, figures, run_info)
 
 
