@@ -93,6 +93,10 @@ class Backbone(nn.Module, ABC):
     #: seed without a generator (so online equals offline) and from the generator when one is given.
     stochastic: bool = False
 
+    #: Entries `training_losses` returns besides "loss": scalars logged as train/<key> and val/<key>; a key
+    #: ending in `_steps` is a (rollout_steps,) vector logged as val/err_step1..R. The default objective's:
+    loss_keys: tuple[str, ...] = ("loss_tf", "loss_ar", "loss_ar_steps")
+
     def model_input(self, frames: torch.Tensor) -> torch.Tensor:
         """The one frame rule: raw uint8 (..., H, W, 3) goes through :meth:`preprocess`; others pass unchanged."""
         return self.preprocess(frames) if frames.dtype == torch.uint8 else frames
@@ -162,4 +166,3 @@ def default_training_losses(
         return backbone.predict(tokens, chunk_prefix, state_prefix)
 
     return ac_training_losses(step, targets, chunks[:, :-1], states, rollout_steps=rollout_steps)
-

@@ -28,7 +28,10 @@ def encode_episode(backbone: Backbone, frames: np.ndarray | torch.Tensor, frames
     if frames.ndim != 4:
         raise DataError(f"expected frames (T, H, W, 3), found shape {tuple(frames.shape)}")
     step = frames_per_batch
-    return torch.cat([backbone.encode(frames[i : i + step][None])[0] for i in range(0, len(frames), step)])
+    # The frame rule of the Backbone contract: raw uint8 frames go through `preprocess` before `encode`.
+    return torch.cat(
+        [backbone.encode(backbone.model_input(frames[i : i + step][None]))[0] for i in range(0, len(frames), step)]
+    )
 
 
 @torch.no_grad()

@@ -8,7 +8,7 @@ from typing import Any
 
 from lightning.pytorch import Callback, LightningModule, Trainer
 
-from foresight_pl.predictor.tokens import state_dict_digest
+from foresight_pl.predictor.tokens import trainable_digest
 
 
 class TrainingTrace(Callback):
@@ -39,6 +39,6 @@ class TrainingTrace(Callback):
             "batches_per_epoch": [self.batches[e] for e in epochs],
             "keys": [self.keys[e] for e in epochs],
             "lrs": self.lrs,
-            "predictor_digest": state_dict_digest(pl_module.backbone.predictor),
+            "predictor_digest": trainable_digest(pl_module.backbone),
         }
         (self.dirpath / f"rank{trainer.global_rank}.json").write_text(json.dumps(record))

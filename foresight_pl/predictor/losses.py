@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 
 from foresight_pl.backbones.base import Backbone, default_training_losses
@@ -17,17 +19,24 @@ def encode_targets(backbone: Backbone, frames: torch.Tensor) -> torch.Tensor:
 
 
 def predictor_losses(
-    backbone: Backbone, targets: torch.Tensor, chunks: torch.Tensor, states: torch.Tensor | None, rollout_steps: int
+    backbone: Backbone,
+    targets: torch.Tensor | dict[str, Any],
+    chunks: torch.Tensor | None = None,
+    states: torch.Tensor | None = None,
+    rollout_steps: int = 2,
 ) -> dict[str, torch.Tensor]:
-    """V-JEPA 2-AC objective: targets (B, K, N, D), chunks (B, K, Hc, A), states (B, K, S) | None ->
-    {"loss", "loss_tf", "loss_ar", "loss_ar_steps" (R,), ...}.
+    """The backbone's objective on a clip: {"tokens" (B, K, N, D), "chunks" (B, K, Hc, A), "states"} (contract v2),
+    or targets, chunks, states positionally -> {"loss", ...} (the default: "loss_tf", "loss_ar", "loss_ar_steps").
 
-    The backbone's ``training_losses`` (the Backbone default runs the generic objective with ``predict`` as
-    the step function); an object with only ``predict`` gets that default too.
+    Calls the backbone's ``training_losses(clip)`` (the Backbone default runs the generic objective with
+    ``predict`` as the step function); an object with only ``predict`` gets that default too.
     """
+    clip = targets if isinstance(targets, dict) else {"tokens": targets, "chunks": chunks, "states": states}
     if hasattr(backbone, "training_losses"):
-        return backbone.training_losses(targets, chunks, states, rollout_steps=rollout_steps)
-    return default_training_losses(backbone, targets, chunks, states, rollout_steps=rollout_steps)
+        return backbone.training_losses(clip, rollout_steps=rollout_steps)
+    return default_training_losses(
+        backbone, clip["tokens"], clip["chunks"], clip.get("states"), rollout_steps=rollout_steps
+    )
 
 
 def copy_last_losses(targets: torch.Tensor, rollout_steps: int) -> dict[str, torch.Tensor]:

@@ -102,9 +102,13 @@ class ACPredictorModule(LightningModule):
         return self.backbone.encoder
 
     @property
-    def predictor(self) -> nn.Module:
-        """The backbone's trainable AC predictor."""
-        return self.backbone.predictor
+    def predictor(self) -> nn.Module | None:
+        """The backbone's `predictor` module if it has one (V-JEPA 2); contract v2 does not require it."""
+        return getattr(self.backbone, "predictor", None)
+
+    def trainable(self) -> list[tuple[str, nn.Parameter]]:
+        """The parameters the backbone declares trainable (`parameter_groups`), names relative to the backbone."""
+        return [item for group in self.backbone.parameter_groups() for item in group["params"]]
 
     def freeze_encoder(self) -> None:
         """No gradients for the encoder; the predictor's unused conditioning encoders are frozen too."""
@@ -112,8 +116,9 @@ class ACPredictorModule(LightningModule):
         self.encoder.eval()
         # An encoder that is built but never used (the reference keeps `extrinsics_encoder` for strict
         # checkpoint loading) would get no gradient, which DDP reports as an error.
-        for name in _unused_predictor_modules(self.predictor):
-            getattr(self.predictor, name).requires_grad_(False)
+        if self.predictor is not None:
+            for name in _unused_predictor_modules(self.predictor):
+                getattr(self.predictor, name).requires_grad_(False)
 
     def train(self, mode: bool = True) -> ACPredictorModule:
         """Switch the predictor between train and eval; the encoder always stays in eval mode."""
@@ -122,7 +127,9 @@ class ACPredictorModule(LightningModule):
         return self
 
     def load_predictor_weights(self, path: str) -> None:
-        """Copy `backbone.predictor.*` weights from a Lightning checkpoint of this module, checking every key."""
+        """Copy the trained weights from a Lightning checkpoint of this module, checking every key: the
+        `backbone.predictor.*` tensors for a backbone with a `predictor` module, else every declared trainable
+        parameter (`parameter_groups`)."""
         try:
             ckpt = torch.load(path, map_location="cpu", weights_only=False)
         except (OSError, RuntimeError) as err:
@@ -130,6 +137,9 @@ class ACPredictorModule(LightningModule):
         state = ckpt.get("state_dict") if isinstance(ckpt, dict) else None
         if state is None:
             raise CheckpointError(f"{path} is not a Lightning checkpoint (no 'state_dict' key)")
+        if self.predictor is None:
+            self._load_trainable(state, path)
+            return
         prefix = "backbone.predictor."
         found = {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
         own = self.predictor.state_dict()
@@ -146,6 +156,21 @@ class ACPredictorModule(LightningModule):
                 f"missing {missing[:5]}, unexpected {unexpected[:5]}, shape mismatches {shapes[:5]}"
             )
         self.predictor.load_state_dict(found)
+
+    def _load_trainable(self, state: dict[str, torch.Tensor], path: str) -> None:
+        own = dict(self.trainable())
+        found = {k[len("backbone.") :]: v for k, v in state.items() if k[len("backbone.") :] in own}
+        missing = sorted(set(own) - set(found))
+        shapes = [f"{k}: checkpoint {tuple(v.shape)} vs model {tuple(own[k].shape)}" for k, v in found.items()
+                  if v.shape != own[k].shape]  # fmt: skip
+        if missing or shapes:
+            raise CheckpointError(
+                f"trainable weights in {path} do not match the configured backbone ({type(self.backbone).__name__}): "
+                f"missing {missing[:5]}, shape mismatches {shapes[:5]}"
+            )
+        with torch.no_grad():
+            for name, value in found.items():
+                own[name].copy_(value)
 
     # ------------------------------------------------------------------ checkpoints
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
@@ -213,10 +238,28 @@ class ACPredictorModule(LightningModule):
             return encode_targets(self.backbone, frames)
 
     def losses(self, batch: dict[str, Any]) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
-        """Teacher-forcing + rollout losses of the predictor, and the clip's targets (B, K, N, D)."""
+        """The backbone's `training_losses` on the clip ({"loss", *loss_keys}), and its targets (B, K, N, D)."""
         targets = self.targets(batch)
-        out = predictor_losses(self.backbone, targets, batch["chunks"], batch.get("states"), self.rollout_steps)
+        clip = {"tokens": targets, "chunks": batch["chunks"], "states": batch.get("states"), "key": batch.get("key")}
+        out = predictor_losses(self.backbone, clip, rollout_steps=self.rollout_steps)
+        missing = [k for k in ("loss", *self._loss_keys()) if k not in out]
+        if missing:
+            raise ConfigError(
+                f"{type(self.backbone).__name__}.training_losses returned {sorted(out)}, without {missing} "
+                f"(its loss_keys are {list(self._loss_keys())})"
+            )
         return out, targets
+
+    def _loss_keys(self) -> tuple[str, ...]:
+        return tuple(getattr(self.backbone, "loss_keys", ("loss_tf", "loss_ar", "loss_ar_steps")))
+
+    def _scalar_keys(self) -> list[str]:
+        """Scalar entries logged as train/<key>, val/<key>: "loss" and the backbone's loss_keys not ending in _steps."""
+        return ["loss", *[k for k in self._loss_keys() if not k.endswith("_steps")]]
+
+    def _step_keys(self) -> list[str]:
+        """(rollout_steps,) entries logged as val/err_step1..R (the default objective's "loss_ar_steps")."""
+        return [k for k in self._loss_keys() if k.endswith("_steps")]
 
     # ------------------------------------------------------------------ loops
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:
@@ -224,8 +267,8 @@ class ACPredictorModule(LightningModule):
         out, _ = self.losses(batch)
         bs = batch["chunks"].shape[0]
         self.log("train/loss", out["loss"], prog_bar=True, on_step=True, on_epoch=True, batch_size=bs)
-        self.log("train/loss_tf", out["loss_tf"], on_step=True, on_epoch=True, batch_size=bs)
-        self.log("train/loss_ar", out["loss_ar"], on_step=True, on_epoch=True, batch_size=bs)
+        for key in self._scalar_keys()[1:]:
+            self.log(f"train/{key}", out[key], on_step=True, on_epoch=True, batch_size=bs)
         self.log("train/lr", self.optimizers().param_groups[0]["lr"], on_step=True, on_epoch=False, batch_size=bs)
         return out["loss"]
 
@@ -239,8 +282,8 @@ class ACPredictorModule(LightningModule):
         copy = copy_last_losses(targets, self.rollout_steps)
         row = torch.cat(
             [
-                torch.stack([out[m].detach().float() for m in VAL_METRICS]),
-                out["loss_ar_steps"].detach().float(),
+                torch.stack([out[m].detach().float() for m in self._scalar_keys()]),
+                *[out[m].detach().float().reshape(-1) for m in self._step_keys()],
                 torch.stack([copy[m].float() for m in VAL_METRICS]),
                 copy["loss_ar_steps"].float(),
             ]
@@ -251,12 +294,18 @@ class ACPredictorModule(LightningModule):
 
     def on_validation_epoch_end(self) -> None:
         """Exact clip-weighted means over all ranks (one all-reduce, so uneven per-rank counts are fine)."""
-        width = 2 * (len(VAL_METRICS) + self.rollout_steps) + 1
+        # The layout is known from the backbone's loss_keys, so a rank without validation clips still
+        # contributes a zero row of the right width to the all-reduce.
+        scalars, steps = self._scalar_keys(), self._step_keys()
+        width = len(scalars) + len(steps) * self.rollout_steps + len(VAL_METRICS) + self.rollout_steps + 1
         sums = self._val_sums if self._val_sums is not None else torch.zeros(width, device=self.device)
         sums = self.trainer.strategy.reduce(sums.to(self.device), reduce_op="sum")
         count = sums[-1].clamp_min(1.0)
         means = (sums[:-1] / count).tolist()
-        names = [f"val/{m}" for m in VAL_METRICS] + [f"val/err_step{n + 1}" for n in range(self.rollout_steps)]
+        names = [f"val/{m}" for m in scalars]
+        for key in steps:
+            prefix = "err_step" if key == "loss_ar_steps" else f"{key}_"
+            names += [f"val/{prefix}{n + 1}" for n in range(self.rollout_steps)]
         names += [f"val/copy_{m}" for m in VAL_METRICS]
         names += [f"val/copy_err_step{n + 1}" for n in range(self.rollout_steps)]
         values = dict(zip(names, means))
@@ -267,11 +316,12 @@ class ACPredictorModule(LightningModule):
 
     # ------------------------------------------------------------------ optimiser
     def configure_optimizers(self) -> dict[str, Any]:
-        """AdamW over the trainable predictor parameters with a per-step warm-up + cosine schedule."""
-        groups = weight_decay_groups(self, self.weight_decay)
-        groups = [g for g in groups if g["params"]]
-        if any(n.startswith("backbone.encoder.") for g in groups for n in g["names"]):
-            raise ConfigError("encoder parameters are trainable; the encoder must stay frozen")
+        """AdamW over the backbone's declared parameter groups with a per-step warm-up + cosine schedule.
+
+        Each declared group is split by timm's rule into decayed weight matrices and undecayed biases /
+        1-D tensors; a group's own "weight_decay" replaces the module's, its "lr_scale" scales the lr.
+        """
+        groups = self.optimizer_groups()
         for g in groups:
             g.pop("names")
         optimizer = torch.optim.AdamW(groups, lr=self.lr, betas=self.betas, eps=self.eps)
@@ -285,6 +335,32 @@ class ACPredictorModule(LightningModule):
         )
         scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lam)
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step", "frequency": 1}}
+
+    def optimizer_groups(self) -> list[dict[str, Any]]:
+        """AdamW parameter groups (with "name" and parameter "names" for checks) from the declared groups."""
+        declared = self.backbone.parameter_groups()
+        if not declared:
+            raise ConfigError(f"{type(self.backbone).__name__} declares no trainable parameters (parameter_groups)")
+        encoder = {id(p) for p in self.encoder.parameters()}
+        # timm's split over the whole module, then applied within each declared group.
+        decayed = {
+            id(p) for g in weight_decay_groups(self, self.weight_decay) if g["name"] == "decay" for p in g["params"]
+        }
+        out = []
+        for g in declared:
+            if any(id(p) in encoder for _, p in g["params"]):
+                raise ConfigError("encoder parameters are trainable; the encoder must stay frozen")
+            for kind in ("decay", "no_decay"):
+                named = [(n, p) for n, p in g["params"] if (id(p) in decayed) == (kind == "decay")]
+                if not named:
+                    continue
+                wd = g.get("weight_decay", self.weight_decay) if kind == "decay" else 0.0
+                out.append({
+                    "name": kind if len(declared) == 1 else f"{g['name']}/{kind}",
+                    "params": [p for _, p in named], "names": [f"backbone.{n}" for n, _ in named],
+                    "weight_decay": wd, "lr": self.lr * float(g.get("lr_scale", 1.0)),
+                })  # fmt: skip
+        return out
 
     def _schedule_steps(self) -> tuple[int, int]:
         total = int(self.trainer.estimated_stepping_batches)

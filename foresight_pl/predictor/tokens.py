@@ -21,8 +21,22 @@ from foresight_pl.errors import ConfigError
 
 def state_dict_digest(module: nn.Module) -> str:
     """SHA-1 over the names, shapes, dtypes and bytes of a module's state dict (order-independent of devices)."""
+    return tensors_digest(module.state_dict())
+
+
+def trainable_digest(backbone: Backbone) -> str:
+    """Digest of what training changes: the `predictor` module's state if there is one, else the declared
+    trainable parameters (`parameter_groups`)."""
+    predictor = getattr(backbone, "predictor", None)
+    if predictor is not None:
+        return state_dict_digest(predictor)
+    return tensors_digest({n: p for g in backbone.parameter_groups() for n, p in g["params"]})
+
+
+def tensors_digest(tensors: dict[str, torch.Tensor]) -> str:
+    """SHA-1 over the names, shapes, dtypes and bytes of named tensors (order- and device-independent)."""
     digest = hashlib.sha1()
-    for name, tensor in sorted(module.state_dict().items()):
+    for name, tensor in sorted(tensors.items()):
         t = tensor.detach().cpu().contiguous()
         digest.update(f"{name}:{tuple(t.shape)}:{t.dtype}".encode())
         # bf16 has no numpy dtype: hash the raw bytes through a same-width integer view.
@@ -43,6 +57,9 @@ def build_backbone_from_config(config: dict[str, Any]) -> Backbone:
         spec = config["model"]["init_args"]["backbone"]
     except (KeyError, TypeError):
         raise ConfigError("the config has no model.init_args.backbone (is it a configs/predictor/ file?)") from None
+    from foresight_pl.registry import resolve_class_paths
+
+    spec = resolve_class_paths(spec)  # `class_path: cosmos_ac` -> the plugin's dotted class path
     parser = ArgumentParser(exit_on_error=False)
     parser.add_argument("--backbone", type=Backbone)
     namespace = parser.parse_object({"backbone": spec})

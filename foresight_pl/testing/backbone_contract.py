@@ -105,12 +105,19 @@ def check_backbone_contract(
     assert all(not p.requires_grad for p in bb.encoder.parameters()), "encoder parameters require grad"
     tokens_t = bb.encode(frames)
     assert not tokens_t.requires_grad, "encode output carries a graph into the frozen encoder"
-    out = bb.training_losses({"tokens": tokens_t, "chunks": chunks, "states": states, "key": None})
+    rollout = min(2, k - 1)
+    clip = {"tokens": tokens_t, "chunks": chunks, "states": states, "key": None}
+    out = bb.training_losses(clip, rollout_steps=rollout)
     loss = out.get("loss")
     assert isinstance(loss, torch.Tensor) and loss.ndim == 0, (
         f"training_losses must return a scalar 'loss', got {loss!r}"
     )
     assert torch.isfinite(loss), "training loss is not finite"
+    for key in bb.loss_keys:
+        value = out.get(key)
+        want = (rollout,) if key.endswith("_steps") else ()
+        found = None if value is None else tuple(value.shape)
+        assert found == want, f"training_losses must return {key!r} of shape {want} (loss_keys), found {found}"
     loss.backward()
     assert all(p.grad is None for p in bb.encoder.parameters()), "the frozen encoder received gradients"
     for g in groups:

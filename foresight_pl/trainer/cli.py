@@ -42,11 +42,19 @@ def _foresight_cause(err: BaseException) -> ForesightError | None:
 
 
 def run_lightning_cli(args: list[str]) -> ForesightCLI:
-    """Parse `args` (verb first) and run it: models and data modules are chosen by class_path."""
+    """Parse `args` (verb first) and run it: models and data modules are chosen by class_path.
+
+    A class_path may be a plugin's entry-point name (`class_path: cosmos_ac`): names are resolved through
+    the registries before jsonargparse sees the config, and a misspelt name or dotted path fails with a
+    "did you mean" (foresight_pl.registry.resolve_cli_args).
+    """
+    from foresight_pl.registry import resolve_cli_args
+
+    resolved = resolve_cli_args(list(args))
     with warnings.catch_warnings():
         # Sub-commands such as `extract` rewrite their argv into a Lightning verb on purpose.
         warnings.filterwarnings("ignore", message=".*LightningCLI's args parameter is intended.*")
-        return _build(args)
+        return _build(args if resolved == list(args) else resolved)
 
 
 def _build(args: list[str]) -> ForesightCLI:

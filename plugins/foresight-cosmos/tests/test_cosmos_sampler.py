@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from foresight_cosmos.sampler import flow_sigmas, sample, shift_sigma
-from foresight_pl.features import extract_episode_features
+from foresight_pl.features.latents import extract_episode_features
 
 
 @pytest.mark.parametrize("solver", ["unipc", "euler", "x0"])

@@ -83,6 +83,8 @@ class CosmosACBackbone(Backbone):
 
     #: predict samples noise: it takes `generator=`; without one the noise comes from `seed` (contract v2).
     stochastic = True
+    #: training_losses returns {"loss", "loss_fm"} (logged as train/loss_fm, val/loss_fm).
+    loss_keys = ("loss_fm",)
 
     def __init__(
         self,
