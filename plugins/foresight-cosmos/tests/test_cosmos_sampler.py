@@ -67,3 +67,22 @@ def test_online_equals_offline_with_the_fixed_seed(tiny):
     for key in ("hidden", "predicted"):
         torch.testing.assert_close(offline[key], torch.cat([o[key] for o in online]), rtol=1e-5, atol=1e-5)
     assert offline["predicted"].shape == (5, 16)
+
+
+def test_failure_monitor_scores_equal_the_offline_pipeline(tiny):
+    # The online monitor (ring buffer, one call at a time, incremental head) against offline features
+    # through the same head: the fixed-seed noise makes the sampled z_p identical.
+    from foresight_pl.monitor.failure_monitor import FailureMonitor
+    from foresight_pl.registry import DETECTORS
+
+    torch.manual_seed(0)
+    head = DETECTORS.create("mlp", input_dim=16, hidden_dim=8).eval()
+    g = torch.Generator().manual_seed(4)
+    frames = torch.randint(0, 256, (4, 64, 64, 3), dtype=torch.uint8, generator=g).numpy()
+    chunks = torch.randn(4, 8, 4, generator=g).numpy().astype(np.float32)
+    monitor = FailureMonitor(tiny, head)
+    monitor.reset("ep")
+    online = [monitor.step(frames[t], chunks[t]).score for t in range(4)]
+    with torch.no_grad():
+        offline = head.scores(extract_episode_features(tiny, frames, chunks)["predicted"][None])[0]
+    assert np.allclose(online, offline.numpy(), atol=1e-5), (online, offline)
