@@ -134,6 +134,38 @@ class Backbone(nn.Module, ABC):
         weights travel), or None: then ``preprocess`` runs on the device inside the step."""
         return None
 
+    def frozen_state_prefixes(self) -> tuple[str, ...]:
+        """State-dict prefixes (relative to the backbone) of frozen weights outside ``encoder`` that the
+        backbone rebuilds from its own config (e.g. a 2B DiT under LoRA): with ``save_encoder: false`` they
+        stay out of checkpoints like the encoder (declared trainable parameters under them are kept)."""
+        return ()
+
+    def frozen_state(self) -> dict[str, torch.Tensor]:
+        """The frozen, rebuildable tensors of :meth:`frozen_state_prefixes` (trainable parameters excluded)."""
+        prefixes = self.frozen_state_prefixes()
+        if not prefixes:
+            return {}
+        trainable = {n for g in self.parameter_groups() for n, _ in g["params"]}
+        return {k: v for k, v in self.state_dict().items() if k.startswith(prefixes) and k not in trainable}
+
+    def restore_frozen_state(self, state: dict[str, torch.Tensor], saved_digest: str | None, where: str) -> None:
+        """Fill `state` (backbone-relative names) with this backbone's own frozen tensors that it lacks,
+        after checking their digest against the one recorded when the checkpoint was saved."""
+        from foresight_pl.errors import CheckpointError
+        from foresight_pl.predictor.tokens import tensors_digest
+
+        own = {k: v for k, v in self.frozen_state().items() if k not in state}
+        if not own:
+            return
+        digest = tensors_digest(own)
+        if saved_digest is not None and saved_digest != digest:
+            raise CheckpointError(
+                f"{where} was saved without the frozen weights under {list(self.frozen_state_prefixes())} (digest "
+                f"{saved_digest}), but the configured backbone's are different (digest {digest}): point the "
+                "backbone's checkpoint files at the weights used for training"
+            )
+        state.update(own)
+
     def load_trained_weights(self, path: str) -> None:
         """Load the weights a `foresight fit` checkpoint (ACPredictorModule) holds for this backbone, strictly:
         every ``backbone.*`` tensor; the ``backbone.encoder.*`` ones are optional (save_encoder: false drops
@@ -148,6 +180,7 @@ class Backbone(nn.Module, ABC):
         sub = {k[len("backbone.") :]: v for k, v in state.items() if k.startswith("backbone.")}
         if not any(k.startswith("encoder.") for k in sub):
             sub.update({f"encoder.{k}": v for k, v in self.encoder.state_dict().items()})
+        self.restore_frozen_state(sub, ckpt.get("frozen_digest"), str(path))
         load_into(self, sub, path, "backbone (saved by `foresight fit`)")
 
 

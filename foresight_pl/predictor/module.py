@@ -22,7 +22,7 @@ from foresight_pl.backbones.base import Backbone
 from foresight_pl.errors import CheckpointError, ConfigError
 from foresight_pl.predictor.losses import copy_last_losses, encode_targets, predictor_losses
 from foresight_pl.predictor.schedule import ScheduleFactor, weight_decay_groups
-from foresight_pl.predictor.tokens import state_dict_digest
+from foresight_pl.predictor.tokens import state_dict_digest, tensors_digest
 
 VAL_METRICS = ("loss", "loss_tf", "loss_ar")
 ENCODER_PREFIX = "backbone.encoder."
@@ -174,16 +174,28 @@ class ACPredictorModule(LightningModule):
 
     # ------------------------------------------------------------------ checkpoints
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        """Record the encoder's digest; drop its weights when save_encoder is False."""
+        """Record the encoder's digest; drop its weights (and the backbone's other rebuildable frozen weights,
+        `frozen_state_prefixes`) when save_encoder is False."""
         checkpoint["encoder_digest"] = state_dict_digest(self.encoder)
         if not self.save_encoder:
             state = checkpoint["state_dict"]
             for key in [k for k in state if k.startswith(ENCODER_PREFIX)]:
                 del state[key]
+            frozen = self.backbone.frozen_state()
+            if frozen:
+                checkpoint["frozen_digest"] = tensors_digest(frozen)
+                for key in frozen:
+                    state.pop(f"backbone.{key}", None)
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        """Re-insert the configured encoder's weights into a predictor-only checkpoint, after checking its digest."""
+        """Re-insert the configured encoder's weights into a predictor-only checkpoint, after checking its digest
+        (and the backbone's rebuildable frozen weights, after checking theirs)."""
         state = checkpoint.get("state_dict", {})
+        if "frozen_digest" in checkpoint:
+            rel = {k[len("backbone.") :]: v for k, v in state.items() if k.startswith("backbone.")}
+            before = set(rel)
+            self.backbone.restore_frozen_state(rel, checkpoint["frozen_digest"], "this checkpoint")
+            state.update({f"backbone.{k}": rel[k] for k in set(rel) - before})
         if any(k.startswith(ENCODER_PREFIX) for k in state):
             return
         digest = state_dict_digest(self.encoder)

@@ -61,3 +61,46 @@ def test_loss_falls_on_a_fixed_batch_and_adapter_save_load_reproduces_outputs(tm
     with torch.no_grad():
         assert torch.equal(fresh.predict(tokens, chunks), ref)
         assert (untrained.predict(tokens, chunks) - ref).abs().max() > 1e-5
+
+
+def test_checkpoints_without_frozen_weights_keep_only_what_trains(tmp_path):
+    # save_encoder: false leaves out the VAE and the frozen DiT base weights (rebuilt from the backbone's
+    # own config, here the seed); loading checks their digests and re-inserts them.
+    import pytest
+
+    from foresight_pl.errors import CheckpointError
+    from foresight_pl.predictor.module import ACPredictorModule
+
+    module = ACPredictorModule(_build(train_action_mlps=True), save_encoder=False)
+    with torch.no_grad():
+        for _, p in module.backbone.parameter_groups()[0]["params"]:
+            p.add_(0.01)  # stand-in for training: the adapters differ from their init
+    ckpt = {"state_dict": {k: v.clone() for k, v in module.state_dict().items()}}
+    module.on_save_checkpoint(ckpt)
+    slim, digest = dict(ckpt["state_dict"]), ckpt["frozen_digest"]
+    kept = set(slim)
+    trainable = {f"backbone.{n}" for g in module.backbone.parameter_groups() for n, _ in g["params"]}
+    assert trainable <= kept and "backbone.context" in kept
+    assert not any(k.startswith("backbone.encoder.") for k in kept)
+    assert kept - trainable == {"backbone.context"}  # no frozen DiT weight survives
+
+    fresh = ACPredictorModule(_build(train_action_mlps=True), save_encoder=False)  # same seed: same frozen weights
+    fresh.on_load_checkpoint(ckpt)  # fills ckpt["state_dict"] in place, as Lightning expects
+    fresh.load_state_dict(ckpt["state_dict"], strict=True)
+    tokens, chunks = torch.randn(1, 1, 64, 16), torch.randn(1, 1, 8, 4)
+    with torch.no_grad():
+        assert torch.equal(
+            fresh.backbone.eval().predict(tokens, chunks), module.backbone.eval().predict(tokens, chunks)
+        )
+    path = tmp_path / "slim.ckpt"
+    torch.save({"state_dict": slim, "frozen_digest": digest}, path)
+    again = _build(train_action_mlps=True)
+    again.load_trained_weights(str(path))  # the extraction path
+    with torch.no_grad():
+        assert torch.equal(again.eval().predict(tokens, chunks), module.backbone.predict(tokens, chunks))
+
+    torch.manual_seed(1)  # other random base weights: the digest check refuses them
+    other = ACPredictorModule(CosmosACBackbone(action_dim=4, chunk_len=8, lora_rank=RANK, lora_alpha=8.0,
+                                               train_action_mlps=True), save_encoder=False)  # fmt: skip
+    with pytest.raises(CheckpointError, match=r"frozen weights under \['dit.'\]"):
+        other.on_load_checkpoint({"state_dict": dict(slim), "frozen_digest": digest})

@@ -275,6 +275,11 @@ class CosmosACBackbone(Backbone):
             groups.setdefault(role, []).append((name, p))
         return [{"name": k, "params": v} for k, v in groups.items()]
 
+    def frozen_state_prefixes(self) -> tuple[str, ...]:
+        """The DiT: its frozen base weights come back from `checkpoint` (or the seed), so `save_encoder: false`
+        keeps only the adapters / action MLPs (and the context buffer) in checkpoints."""
+        return ("dit.",)
+
     def worker_preprocessor(self) -> CosmosFramePreprocessor:
         """The preprocessing for loader workers (no weights travel)."""
         return CosmosFramePreprocessor(self.image_size)
