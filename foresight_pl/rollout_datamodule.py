@@ -111,13 +111,15 @@ class EpisodePlan:
 
 def make_plan(shard_dir: str | Path, index: ShardIndex, episodes: Sequence[str]) -> EpisodePlan:
     """Shards and call counts of `episodes`, read from the shard index (no shard is opened)."""
-    shard_dir = Path(shard_dir)
+    from foresight_pl.data.remote import is_url, join
+
+    shard_dir = shard_dir if is_url(shard_dir) else Path(shard_dir)
     wanted = set(episodes)
     num_calls = {rec.episode_id: int(rec.num_calls) for rec in index.episodes if rec.episode_id in wanted}
     missing = sorted(wanted - set(num_calls))
     if missing:
         raise DataError(
-            f"{len(missing)} episode(s) of the split are not in {shard_dir / 'index.json'}: "
+            f"{len(missing)} episode(s) of the split are not in {join(shard_dir, 'index.json')}: "
             f"{', '.join(missing[:5])}{' …' if len(missing) > 5 else ''}. Was the split made for other shards?"
         )
     shard_files: list[str] = []
@@ -125,7 +127,7 @@ def make_plan(shard_dir: str | Path, index: ShardIndex, episodes: Sequence[str])
     for shard in index.shards:
         held = [e for e in shard.episodes if e in wanted]
         if held:
-            path = str(shard_dir / shard.name)
+            path = str(join(shard_dir, shard.name))
             shard_files.append(path)
             shard_episodes[path] = held
     return EpisodePlan(num_calls=num_calls, shard_files=shard_files, shard_episodes=shard_episodes)
@@ -352,7 +354,10 @@ class RolloutDataModule(LightningDataModule):
         seed: int = 0,
     ) -> None:
         super().__init__()
-        self.shard_dir = Path(shards)
+        from foresight_pl.data.remote import is_url, join
+
+        # a URL (http(s), s3, gs, any fsspec URL) stays a string: Path would fold its '//'
+        self.shard_dir: Any = shards if is_url(shards) else Path(shards)
         self.clip_len = int(clip_len)
         self.stride = int(stride) if stride is not None else self.clip_len
         self.cover_tail = cover_tail
@@ -377,9 +382,9 @@ class RolloutDataModule(LightningDataModule):
         self.image_size = tuple(self.index.image_size)
         self.check_compatible(action_dim=action_dim, chunk_len=chunk_len, where="the data config")
         if use_state and self.state_dim is None:
-            raise ConfigError(f"use_state=True but {self.shard_dir / 'index.json'} has state_dim null (no states)")
+            raise ConfigError(f"use_state=True but {join(self.shard_dir, 'index.json')} has state_dim null (no states)")
 
-        self.split_file = Path(split_file) if split_file else self.shard_dir / "splits.json"
+        self.split_file: Any = Path(split_file) if split_file else join(self.shard_dir, "splits.json")
         train_ids, val_ids = self._split_episodes()
         self.skipped_episodes: dict[str, int] = {}
         train_ids = self._handle_short(train_ids, "train")
@@ -413,17 +418,21 @@ class RolloutDataModule(LightningDataModule):
     def _read_index(self) -> ShardIndex:
         from foresight_pl.data.shards import read_index
 
-        if not (self.shard_dir / "index.json").is_file():
-            raise DataError(f"no index.json in {self.shard_dir}: expected a rollout shard directory")
-        return read_index(self.shard_dir)
+        return read_index(self.shard_dir)  # DataError naming index.json when it is missing or bad
 
     def _read_tokens_info(self) -> dict[str, Any] | None:
-        path = self.shard_dir / TOKENS_FILE
+        from foresight_pl.data.remote import exists, is_url, join, read_bytes
+
+        path = join(self.shard_dir, TOKENS_FILE)
+        if is_url(path):
+            return json.loads(read_bytes(path)) if exists(path) else None
         return json.loads(path.read_text()) if path.is_file() else None
 
     def check_compatible(self, *, action_dim: int | None, chunk_len: int | None, where: str) -> None:
         """Raise ConfigError when the configured action width or chunk length differ from the shards'."""
-        index_path = self.shard_dir / "index.json"
+        from foresight_pl.data.remote import join
+
+        index_path = join(self.shard_dir, "index.json")
         if action_dim is not None and int(action_dim) != self.action_dim:
             raise ConfigError(
                 f"action_dim mismatch: {where} says {action_dim} but the shards in {index_path} have "
@@ -436,9 +445,12 @@ class RolloutDataModule(LightningDataModule):
             )
 
     def _split_episodes(self) -> tuple[list[str], list[str]]:
+        from foresight_pl.data.remote import exists, is_url, read_bytes
         from foresight_pl.data.splits import Splits, make_splits
 
-        if self.split_file.is_file():
+        if is_url(self.split_file) and exists(self.split_file):
+            splits = Splits.from_text(read_bytes(self.split_file), str(self.split_file))
+        elif not is_url(self.split_file) and self.split_file.is_file():
             splits = Splits.from_path(self.split_file)
         else:
             # Splits are deterministic from (episode ids, seed), so the default split is reproducible.

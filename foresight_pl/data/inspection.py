@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from foresight_pl.data.remote import is_url, join
 from foresight_pl.data.schema import ShardIndex
 from foresight_pl.data.shards import iter_raw_samples
 from foresight_pl.errors import DataError
@@ -16,7 +17,7 @@ from foresight_pl.errors import DataError
 
 def inspect_dataset(path: str | os.PathLike) -> dict[str, Any]:
     """Summary statistics of a shard directory from its index (and member sizes from its first shard)."""
-    root = Path(path)
+    root = path if is_url(path) else Path(path)
     index = ShardIndex.from_path(root)
     lengths = np.array([e.num_calls for e in index.episodes])
     labels = np.array([e.label for e in index.episodes])
@@ -44,7 +45,7 @@ def inspect_dataset(path: str | os.PathLike) -> dict[str, Any]:
         "policy_dim": index.policy_dim,
         "bytes": total_bytes,
         "bytes_per_call": total_bytes / max(1, index.num_calls),
-        "member_bytes_per_call": _member_sizes(root / index.shards[0].name),
+        "member_bytes_per_call": _member_sizes(join(root, index.shards[0].name)),
     }
     kinds = [e.extra.get("failure_kind") for e in index.episodes if e.label == 1 and "failure_kind" in e.extra]
     if kinds:
@@ -62,7 +63,7 @@ def _counts(items: Any) -> dict[str, int]:
     return dict(sorted(out.items()))
 
 
-def _member_sizes(shard: Path) -> dict[str, float]:
+def _member_sizes(shard: str | Path) -> dict[str, float]:
     """Mean stored bytes per member type over the calls of one shard (without tar headers)."""
     sums: dict[str, int] = {}
     n = 0

@@ -236,14 +236,31 @@ class ShardIndex:
     @classmethod
     def from_path(cls, path: str | os.PathLike) -> ShardIndex:
         """Read and validate index.json from a shard directory (or the file itself); raise DataError if bad."""
-        file = _index_file(path)
-        if not file.is_file():
-            raise DataError(f"{file}: no index.json (expected a rollout shard directory written by foresight)")
+        from foresight_pl.data.remote import is_url, join, read_bytes
+
+        if is_url(path):  # a shard directory by URL (http(s), s3, gs, any fsspec URL)
+            url = str(path)
+            file_name = url if url.endswith(".json") else str(join(url, INDEX_FILE))
+            try:
+                text = read_bytes(file_name)
+            except FileNotFoundError:
+                raise DataError(f"{file_name}: no index.json (expected a rollout shard directory)") from None
+            except OSError as err:
+                raise DataError(f"{file_name}: not readable: {err}") from None
+        else:
+            file = _index_file(path)
+            file_name = str(file)
+            if not file.is_file():
+                raise DataError(f"{file}: no index.json (expected a rollout shard directory written by foresight)")
+            try:
+                text = file.read_bytes()
+            except OSError as err:
+                raise DataError(f"{file}: not readable: {err}") from None
         try:
-            raw = json.loads(file.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-            raise DataError(f"{file}: not readable as JSON: {err}") from None
-        return cls.from_dict(raw, where=str(file))
+            raw = json.loads(text)
+        except (UnicodeDecodeError, json.JSONDecodeError) as err:
+            raise DataError(f"{file_name}: not readable as JSON: {err}") from None
+        return cls.from_dict(raw, where=file_name)
 
     @classmethod
     def from_dict(cls, raw: object, where: str = INDEX_FILE) -> ShardIndex:

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from foresight_pl.data.images import decode_image, encode_image
+from foresight_pl.data.remote import is_url, join
 from foresight_pl.data.schema import (
     IMAGE_FORMATS,
     INDEX_FILE,
@@ -255,9 +256,9 @@ def read_index(path: str | os.PathLike) -> ShardIndex:
 
 
 def shard_paths(path: str | os.PathLike) -> list[str]:
-    """Absolute paths of the shards of a directory, in index order (for wds.WebDataset urls)."""
-    root = Path(path).resolve()
-    return [str(root / s.name) for s in read_index(root).shards]
+    """Absolute paths (or URLs) of the shards of a directory, in index order (for wds.WebDataset urls)."""
+    root = path if is_url(path) else Path(path).resolve()
+    return [str(join(root, s.name)) for s in read_index(root).shards]
 
 
 def split_member_name(name: str) -> tuple[str, str]:
@@ -441,13 +442,13 @@ def _check_against_index(
 
 def iter_calls(path: str | os.PathLike, episode_ids: Sequence[str] | None = None) -> Iterator[Call]:
     """Stream decoded calls of a shard directory in storage order, optionally only of some episodes."""
-    root = Path(path)
+    root = path if is_url(path) else Path(path)
     index = read_index(root)
     wanted = _wanted(index, episode_ids)
     for shard in index.shards:
         if wanted is not None and wanted.isdisjoint(shard.episodes):
             continue  # the index says this shard holds none of them: skip reading it
-        for raw in iter_raw_samples(root / shard.name):
+        for raw in iter_raw_samples(join(root, shard.name)):
             if wanted is not None:
                 try:
                     episode_id = parse_key(raw["__key__"])[0]
@@ -470,7 +471,7 @@ def _wanted(index: ShardIndex, episode_ids: Sequence[str] | None) -> set[str] | 
 
 def iter_episodes(path: str | os.PathLike, episode_ids: Sequence[str] | None = None) -> Iterator[Episode]:
     """Rebuild whole episodes in storage order; DataError on missing, repeated or out-of-order calls."""
-    root = Path(path)
+    root = path if is_url(path) else Path(path)
     index = read_index(root)
     records = {r.episode_id: r for r in index.episodes}
     wanted = _wanted(index, episode_ids)

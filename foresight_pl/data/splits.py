@@ -78,7 +78,16 @@ class Splits:
         if not file.is_file():
             raise DataError(f"{file}: no splits file (make one with `foresight data split DIR`)")
         try:
-            raw = json.loads(file.read_text())
+            text = file.read_text()
+        except OSError as err:
+            raise DataError(f"{file}: not readable: {err}") from None
+        return cls.from_text(text, str(file))
+
+    @classmethod
+    def from_text(cls, text: str | bytes, file: str = SPLITS_FILE) -> Splits:
+        """Parse and check the JSON text of a splits file (`file` names it in errors); DataError if bad."""
+        try:
+            raw = json.loads(text)
             if raw.get("format") != SPLITS_FORMAT:
                 raise DataError(f"{file}: format: expected {SPLITS_FORMAT!r}, found {raw.get('format')!r}")
             splits = cls(

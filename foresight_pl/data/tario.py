@@ -50,8 +50,13 @@ def _pax_path(data: bytes) -> str | None:
 
 
 def iter_tar_members(path: str | os.PathLike) -> Iterator[tuple[str, bytes]]:
-    """(member name, data) of every regular file, in archive order; TarFormatError if truncated or corrupt."""
-    with open(path, "rb", buffering=1 << 20) as f:
+    """(member name, data) of every regular file, in archive order; TarFormatError if truncated or corrupt.
+
+    `path` is a local file or a URL (`data.remote.open_read`: streamed, never copied to disk).
+    """
+    from foresight_pl.data.remote import open_read
+
+    with open_read(path) as f:
         offset = 0
         long_name: str | None = None
         while True:

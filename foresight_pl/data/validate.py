@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from foresight_pl.data.images import decode_image
+from foresight_pl.data.remote import file_size, is_url, join, list_tars
 from foresight_pl.data.schema import ShardIndex, parse_key
 from foresight_pl.data.shards import decode_meta, iter_raw_samples, load_npy
 from foresight_pl.errors import DataError
@@ -75,7 +76,7 @@ class _EpisodeState:
 
 def validate_dataset(path: str | os.PathLike) -> ValidationReport:
     """Check a shard directory against its index.json; returns every problem found (does not raise)."""
-    root = Path(path)
+    root = path if is_url(path) else Path(path)  # a URL stays a string (Path would fold its '//')
     report = ValidationReport(str(root))
     try:
         index = ShardIndex.from_path(root)
@@ -84,7 +85,7 @@ def validate_dataset(path: str | os.PathLike) -> ValidationReport:
         return report
     report.num_shards = len(index.shards)
     listed = {s.name for s in index.shards}
-    for extra in sorted(p.name for p in root.glob("*.tar") if p.name not in listed):
+    for extra in [n for n in list_tars(root) or [] if n not in listed]:  # plain http cannot list: skipped
         report.problems.append(Problem(extra, None, "tar file is not listed in index.json"))
     records = {r.episode_id: r for r in index.episodes}
     seen: dict[str, _EpisodeState] = {}
@@ -102,7 +103,7 @@ def validate_dataset(path: str | os.PathLike) -> ValidationReport:
 
 
 def _validate_shard(
-    root: Path,
+    root: str | Path,
     name: str,
     num_calls: int,
     num_bytes: int,
@@ -116,11 +117,15 @@ def _validate_shard(
     def problem(key: str | None, message: str) -> None:
         problems.append(Problem(name, key, message))
 
-    file = root / name
-    if not file.is_file():
+    file = join(root, name)
+    try:
+        size = file_size(file)
+    except OSError as err:
+        problem(None, f"shard file not readable: {err}")
+        return
+    if size is None:
         problem(None, "shard file listed in index.json does not exist")
         return
-    size = file.stat().st_size
     if size != num_bytes:
         problem(None, f"file size expected {num_bytes} bytes (index.json), found {size}")
     current: _EpisodeState | None = None
