@@ -43,6 +43,8 @@ def inspect_dataset(path: str | os.PathLike) -> dict[str, Any]:
         "image_format": index.image_format,
         "state_dim": index.state_dim,
         "policy_dim": index.policy_dim,
+        "views": {k: list(v) for k, v in index.views.items()},
+        "schema": index.schema,
         "bytes": total_bytes,
         "bytes_per_call": total_bytes / max(1, index.num_calls),
         "member_bytes_per_call": _member_sizes(join(root, index.shards[0].name)),
@@ -93,6 +95,8 @@ def format_inspection(info: dict[str, Any]) -> str:
         f"image            {info['image_size'][0]}x{info['image_size'][1]} {info['image_format']}",
         f"state dim        {info['state_dim']}",
         f"policy dim       {info['policy_dim']}",
+        f"extra views      {_fmt_counts({k: 'x'.join(map(str, v)) for k, v in info['views'].items()}) or 'none'}",
+        f"action schema    {_fmt_schema(info['schema'])}",
         f"bytes/call       {info['bytes_per_call']:.0f} (tar) ; members: {_fmt_counts(info['member_bytes_per_call'])}",
     ]
     if "failure_kinds" in info:
@@ -101,6 +105,15 @@ def format_inspection(info: dict[str, Any]) -> str:
         o = info["failure_onset_fraction"]
         lines.append(f"failure onset    median at {o['median']:.0%} of the episode (known for {o['known_for']})")
     return "\n".join(lines)
+
+
+def _fmt_schema(schema: dict[str, Any] | None) -> str:
+    if not schema:
+        return "not declared"
+    action = schema["action"]
+    names = ", ".join(action["names"]) if action.get("names") else "unnamed"
+    gripper = f"; gripper {action['gripper']}" if action.get("gripper") else ""
+    return f"{action['mode']} [{names}]{gripper}"
 
 
 def _fmt_counts(d: dict[str, Any]) -> str:

@@ -22,6 +22,9 @@ IMAGE_FORMATS = ("png", "jpg")
 # Episode ids become WebDataset keys `<episode_id>__<t:05d>`; WebDataset cuts the key at the first "."
 # of a member name, and "/" would create folders inside the tar, so only these characters are allowed.
 EPISODE_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_\-]*$")
+# Extra camera streams are stored as members `view_<name>.<png|jpg>`; names follow the same rule.
+VIEW_NAME_RE = EPISODE_ID_RE
+ACTION_MODES = ("delta", "absolute", "unknown")
 
 
 class CallMeta(TypedDict):
@@ -50,6 +53,7 @@ class Call(TypedDict):
     chunk: np.ndarray  # float32 (Hc, A)
     state: np.ndarray | None  # float32 (S,)
     policy: np.ndarray | None  # float32 (Dp,)
+    views: dict[str, np.ndarray]  # extra camera streams: name -> uint8 (H', W', 3); {} when none
     meta: CallMeta
 
 
@@ -115,6 +119,7 @@ class Episode:
     policy_features: np.ndarray | None = None  # float32 (T, Dp)
     failure_onset: int | None = None  # first call whose execution contains the failure (failures only)
     extra: dict[str, Any] = field(default_factory=dict)
+    views: dict[str, np.ndarray] = field(default_factory=dict)  # extra cameras: name -> uint8 (T, H', W', 3)
 
     @property
     def num_calls(self) -> int:
@@ -153,6 +158,14 @@ class Episode:
                 raise DataError(
                     f"{where}failure_onset: expected a call index in 0..{T - 1}, found {_describe(self.failure_onset)}"
                 )
+        if not isinstance(self.views, dict):
+            raise DataError(f"{where}views: expected a dict name -> frames, found {_describe(self.views)}")
+        for name, frames in self.views.items():
+            if not isinstance(name, str) or not VIEW_NAME_RE.match(name):
+                raise DataError(f"{where}views: expected names of letters, digits, '_' or '-', found {name!r}")
+            _check_array(f"views[{name}]", frames, np.uint8, 4, "[T, H, W, 3]", where, T)
+            if frames.shape[-1] != 3:
+                raise DataError(f"{where}views[{name}]: expected 3 colour channels, found shape {frames.shape}")
         if not isinstance(self.extra, dict):
             raise DataError(f"{where}extra: expected a dict, found {_describe(self.extra)}")
         try:
@@ -201,6 +214,8 @@ class ShardIndex:
     episodes: list[EpisodeRecord]
     policy_dim: int | None = None
     version: int = INDEX_VERSION
+    views: dict[str, tuple[int, int]] = field(default_factory=dict)  # extra camera name -> (H, W)
+    schema: dict[str, Any] | None = None  # declared action / state meaning (check_data_schema)
 
     @property
     def num_calls(self) -> int:
@@ -223,6 +238,7 @@ class ShardIndex:
         """JSON-ready dict in the on-disk layout."""
         d = asdict(self)
         d["image_size"] = list(self.image_size)
+        d["views"] = {k: list(v) for k, v in self.views.items()}
         return {"format": INDEX_FORMAT, **d}
 
     def to_path(self, path: str | os.PathLike) -> Path:
@@ -288,7 +304,11 @@ class ShardIndex:
             shards=[_shard_info(s, f"{where}: shards[{i}]") for i, s in enumerate(r.get("shards", list))],
             episodes=[_episode_record(e, f"{where}: episodes[{i}]") for i, e in enumerate(r.get("episodes", list))],
             version=version,
+            views=_views(r.get("views", dict, optional=True) or {}, where),
         )
+        schema = r.get("schema", dict, optional=True)
+        if schema is not None:
+            index.schema = check_data_schema(schema, index.action_dim, index.state_dim, f"{where}: schema")
         index.check_consistent(where)
         return index
 
@@ -319,6 +339,73 @@ class ShardIndex:
                     f"{where}: shard {s.name!r}: num_calls expected {calls} (sum over its episodes), "
                     f"found {s.num_calls}"
                 )
+
+
+def _views(raw: dict[str, Any], where: str) -> dict[str, tuple[int, int]]:
+    out = {}
+    for name, size in raw.items():
+        if not VIEW_NAME_RE.match(name) or not isinstance(size, list) or len(size) != 2:
+            raise DataError(f"{where}: views: expected name -> [H, W], found {name!r}: {size!r}")
+        if not all(_is_int(v) and v > 0 for v in size):
+            raise DataError(f"{where}: views[{name}]: expected [H, W] positive ints, found {size!r}")
+        out[name] = (int(size[0]), int(size[1]))
+    return out
+
+
+def _names(raw: object, dim: int | None, where: str) -> list[str] | None:
+    if raw is None:
+        return None
+    if not isinstance(raw, list) or not all(isinstance(n, str) for n in raw):
+        raise DataError(f"{where}: names: expected a list of strings, found {_describe(raw)}")
+    if dim is not None and len(raw) != dim:
+        raise DataError(f"{where}: names: expected {dim} names (one per dimension), found {len(raw)}")
+    return list(raw)
+
+
+def _units(raw: object, dim: int | None, where: str) -> str | list[str] | None:
+    if raw is None or isinstance(raw, str):
+        return raw
+    if isinstance(raw, list) and all(isinstance(u, str) for u in raw) and (dim is None or len(raw) == dim):
+        return list(raw)
+    raise DataError(f"{where}: units: expected a string or one string per dimension ({dim}), found {_describe(raw)}")
+
+
+def check_data_schema(raw: object, action_dim: int, state_dim: int | None, where: str = "schema") -> dict[str, Any]:
+    """Check the declared meaning of actions and states; returns the normalised dict; DataError if bad.
+
+    `{"action": {"names", "units", "mode": delta|absolute|unknown, "gripper"}, "state": {"names", "units"},
+    "camera": source key of frame.*, "views": {name: source key}, "source": {...}}`; every field optional
+    but `action.mode`. Names must have one entry per dimension.
+    """
+    if not isinstance(raw, dict):
+        raise DataError(f"{where}: expected a JSON object, found {_describe(raw)}")
+    action = raw.get("action", {})
+    if not isinstance(action, dict):
+        raise DataError(f"{where}: action: expected a JSON object, found {_describe(action)}")
+    mode = action.get("mode", "unknown")
+    if mode not in ACTION_MODES:
+        raise DataError(f"{where}: action: mode: expected one of {ACTION_MODES}, found {mode!r}")
+    gripper = action.get("gripper")
+    if gripper is not None and not isinstance(gripper, str):
+        raise DataError(f"{where}: action: gripper: expected a string (e.g. '-1 open, +1 close'), found {gripper!r}")
+    out: dict[str, Any] = dict(raw)
+    out["action"] = {
+        "names": _names(action.get("names"), action_dim, f"{where}: action"),
+        "units": _units(action.get("units"), action_dim, f"{where}: action"),
+        "mode": mode,
+        "gripper": gripper,
+    }
+    state = raw.get("state")
+    if state is not None:
+        if not isinstance(state, dict):
+            raise DataError(f"{where}: state: expected a JSON object, found {_describe(state)}")
+        if state_dim is None:
+            raise DataError(f"{where}: state: declared, but the data set has no states (state_dim null)")
+        out["state"] = {
+            "names": _names(state.get("names"), state_dim, f"{where}: state"),
+            "units": _units(state.get("units"), state_dim, f"{where}: state"),
+        }
+    return out
 
 
 def _index_file(path: str | os.PathLike) -> Path:

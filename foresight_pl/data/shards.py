@@ -24,6 +24,7 @@ from foresight_pl.data.schema import (
     ShardIndex,
     ShardInfo,
     call_key,
+    check_data_schema,
     check_episode_id,
     parse_key,
 )
@@ -73,6 +74,8 @@ def encode_episode(episode: Episode, image_format: str = "png", jpg_quality: int
             sample["state.npy"] = npy_bytes(episode.states[t])
         if episode.policy_features is not None:
             sample["policy.npy"] = npy_bytes(episode.policy_features[t])
+        for name, frames in episode.views.items():  # extra cameras, same codec as frame.*
+            sample[f"view_{name}.{image_format}"] = encode_image(frames[t], image_format, jpg_quality)
         samples.append(sample)
     return samples
 
@@ -165,8 +168,11 @@ def write_rollout_shards(
     image_format: str = "png",
     jpg_quality: int = 95,
     overwrite: bool = False,
+    schema: dict[str, Any] | None = None,
 ) -> ShardIndex:
     """Stream episodes into WebDataset shards plus index.json; raise DataError on bad or inconsistent episodes.
+
+    `schema` declares what actions and states mean (`schema.check_data_schema`), stored in index.json.
 
     Episodes are validated, must agree on action dim, chunk length, image size, state and policy dims, and
     are never split across shards. Nothing is written to index.json until every episode is in; on error
@@ -220,7 +226,10 @@ def write_rollout_shards(
         policy_dim=spec["policy_dim"],
         shards=shards,
         episodes=records,
+        views=spec["views"],
     )
+    if schema is not None:
+        index.schema = check_data_schema(schema, index.action_dim, index.state_dim, f"{out / INDEX_FILE}: schema")
     index.check_consistent(str(out / INDEX_FILE))
     index.to_path(out)
     return index
@@ -234,6 +243,7 @@ def episode_spec(ep: Episode) -> dict[str, Any]:
         "image_size": (int(ep.frames.shape[1]), int(ep.frames.shape[2])),
         "state_dim": None if ep.states is None else int(ep.states.shape[1]),
         "policy_dim": None if ep.policy_features is None else int(ep.policy_features.shape[1]),
+        "views": {k: (int(v.shape[1]), int(v.shape[2])) for k, v in ep.views.items()},
     }
 
 
@@ -397,8 +407,16 @@ def decode_call(sample: dict[str, Any], index: ShardIndex | None = None) -> Call
         state = _float_array(load_npy(sample["state.npy"], where, "state.npy"), where, "state.npy", "(S,)", 1)
     if "policy.npy" in sample:
         policy = _float_array(load_npy(sample["policy.npy"], where, "policy.npy"), where, "policy.npy", "(Dp,)", 1)
+    views = {}
+    for member in sample:
+        if member.startswith("view_"):
+            name = member[len("view_") :].split(".", 1)[0]
+            views[name] = decode_image(sample[member], f"{where}{member}: ")
     if index is not None:
         _check_against_index(where, index, frame, chunk, state, policy)
+        found = {k: v.shape[:2] for k, v in views.items()}
+        if found != index.views:
+            raise DataError(f"{where}views: expected {index.views} (index.json), found {found}")
     return {
         "key": key,
         "episode_id": episode_id,
@@ -409,6 +427,7 @@ def decode_call(sample: dict[str, Any], index: ShardIndex | None = None) -> Call
         "chunk": chunk,
         "state": state,
         "policy": policy,
+        "views": views,
         "meta": meta,  # type: ignore[typeddict-item]
     }
 
@@ -541,6 +560,7 @@ def _assemble(calls: list[Call], rec: EpisodeRecord, index: ShardIndex) -> Episo
         policy_features=None if policies[0] is None else np.stack(policies),
         failure_onset=first.get("failure_onset"),
         extra=first.get("extra") or {},
+        views={name: np.stack([c["views"][name] for c in calls]) for name in calls[0]["views"]},
     )
     check_episode_id(ep.episode_id, where)
     return ep

@@ -225,6 +225,8 @@ def _check_members(sample: dict[str, Any], index: ShardIndex, problem: Any) -> d
         expected.add("state.npy")
     if index.policy_dim is not None:
         expected.add("policy.npy")
+    views = {f"view_{name}.{index.image_format}": size for name, size in index.views.items()}
+    expected.update(views)
     present = {k for k in sample if not k.startswith("__")}
     for m in sorted(expected - present):
         problem(f"missing member {m}")
@@ -239,6 +241,14 @@ def _check_members(sample: dict[str, Any], index: ShardIndex, problem: Any) -> d
                 problem(f"{frame_member}: expected shape {want} (index.json image_size), found {frame.shape}")
         except DataError as err:
             problem(f"{frame_member}: {err}")
+    for member, size in views.items():
+        if member in sample:
+            try:
+                view = decode_image(sample[member])
+                if view.shape != (*size, 3):
+                    problem(f"{member}: expected shape {(*size, 3)} (index.json views), found {view.shape}")
+            except DataError as err:
+                problem(f"{member}: {err}")
     arrays = [("chunk.npy", (index.chunk_len, index.action_dim), ("float32",))]
     if index.state_dim is not None:
         arrays.append(("state.npy", (index.state_dim,), ("float32",)))
