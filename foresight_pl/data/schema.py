@@ -390,6 +390,7 @@ def check_data_schema(raw: object, action_dim: int, state_dim: int | None, where
         raise DataError(f"{where}: action: gripper: expected a string (e.g. '-1 open, +1 close'), found {gripper!r}")
     out: dict[str, Any] = dict(raw)
     out["action"] = {
+        **action,
         "names": _names(action.get("names"), action_dim, f"{where}: action"),
         "units": _units(action.get("units"), action_dim, f"{where}: action"),
         "mode": mode,
@@ -402,6 +403,7 @@ def check_data_schema(raw: object, action_dim: int, state_dim: int | None, where
         if state_dim is None:
             raise DataError(f"{where}: state: declared, but the data set has no states (state_dim null)")
         out["state"] = {
+            **state,
             "names": _names(state.get("names"), state_dim, f"{where}: state"),
             "units": _units(state.get("units"), state_dim, f"{where}: state"),
         }

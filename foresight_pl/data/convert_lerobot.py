@@ -1,0 +1,413 @@
+"""`foresight data convert lerobot ROOT OUT`: LeRobot v2.1 / v3.0 data sets (parquet + mp4) into rollout shards.
+
+Read with pyarrow and PyAV only (extra `foresight-pl[lerobot]`; the `lerobot` package pins an old torch).
+Paths come from `meta/info.json`'s `data_path` / `video_path` templates:
+
+* v2.1: one parquet and one mp4 per camera per episode; episodes listed in `meta/episodes.jsonl`;
+  a video's frames start at timestamp 0.
+* v3.0: many episodes per parquet / mp4 file; one row per episode in `meta/episodes/*/*.parquet` with
+  `data/chunk_index|file_index`, `videos/<key>/chunk_index|file_index|from_timestamp|to_timestamp`.
+
+Each episode's N frames become policy calls every `exec_horizon` frames (`convert_common.call_frames`);
+the chunk of a call is the Hc recorded actions from its frame on.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from foresight_pl.data.convert_common import (
+    LabelResolver,
+    call_frames,
+    chunks_at,
+    float_frames,
+    load_label_map,
+    progress,
+    require,
+    view_name,
+)
+from foresight_pl.data.schema import Episode, ShardIndex
+from foresight_pl.data.shards import write_rollout_shards
+from foresight_pl.errors import DataError
+
+VERSIONS = ("v2.1", "v3.0")
+INFO_FILE = "meta/info.json"
+
+
+@dataclass
+class LeRobotOptions:
+    """How LeRobot episodes become rollouts (the CLI flags of `convert lerobot`)."""
+
+    exec_horizon: int  # H': frames (executed actions) per policy call
+    chunk_len: int | None = None  # Hc >= H' (default H')
+    cameras: Sequence[str] = ()  # video feature keys; the first is frame.*, the others views (default: the only one)
+    action_key: str = "action"
+    state_key: str | None = "observation.state"  # None or "": no states
+    labels: str | None = None  # label map file (JSON / CSV episode -> label)
+    default_label: int | None = None  # label of episodes nothing else labels (None: error)
+    success_reward: float = 1.0  # next.reward >= this at any frame = success
+    policy: str = "recorded"  # LeRobot does not record which policy produced an episode
+    task: str | None = None  # task of episodes without one in the metadata
+    schema: dict[str, Any] = field(default_factory=dict)  # action/state meaning merged into index.json
+    progress: bool = True
+
+
+def _info(root: Path) -> dict[str, Any]:
+    file = root / INFO_FILE
+    if not file.is_file():
+        raise DataError(f"{root}: no {INFO_FILE} (expected a LeRobot v2.1 or v3.0 data set root)")
+    try:
+        info = json.loads(file.read_text())
+    except json.JSONDecodeError as err:
+        raise DataError(f"{file}: not valid JSON: {err}") from None
+    version = info.get("codebase_version")
+    if version not in VERSIONS:
+        raise DataError(f"{file}: codebase_version: expected one of {VERSIONS}, found {version!r}")
+    for k in ("fps", "features", "data_path"):
+        if k not in info:
+            raise DataError(f"{file}: missing field {k!r}")
+    return info
+
+
+def _feature_names(feature: dict[str, Any] | None) -> list[str] | None:
+    names = None if feature is None else feature.get("names")
+    if isinstance(names, dict) and len(names) == 1:  # {"motors": [...]} in some data sets
+        names = next(iter(names.values()))
+    return [str(n) for n in names] if isinstance(names, list) and all(isinstance(n, str) for n in names) else None
+
+
+def _choose_cameras(info: dict[str, Any], cameras: Sequence[str], where: str) -> list[str]:
+    videos = [k for k, f in info["features"].items() if isinstance(f, dict) and f.get("dtype") == "video"]
+    images = [k for k, f in info["features"].items() if isinstance(f, dict) and f.get("dtype") == "image"]
+    if not cameras:
+        if len(videos) != 1:
+            raise DataError(
+                f"{where}: expected --camera KEY to choose among the video features {videos or 'none'}"
+                + (f" (image features {images} stored in parquet are not supported)" if images else "")
+            )
+        return videos
+    for key in cameras:
+        if key not in videos:
+            raise DataError(
+                f"{where}: camera {key!r}: expected one of the video features {videos or 'none'}"
+                + (f" ({key} is an image feature stored in parquet, not supported)" if key in images else "")
+            )
+    names = [view_name(k) for k in cameras[1:]]
+    if len(set(names)) != len(names) or len(set(cameras)) != len(cameras):
+        raise DataError(f"{where}: cameras {list(cameras)}: expected distinct keys (extra views named {names})")
+    return list(cameras)
+
+
+@dataclass
+class _EpisodeRef:
+    """Where one episode's rows and video segments are."""
+
+    index: int
+    length: int
+    tasks: list[str]
+    data_file: Path
+    videos: dict[str, tuple[Path, float, float]]  # camera -> (mp4, from_timestamp, to_timestamp)
+
+
+def _episodes_v21(root: Path, info: dict[str, Any], cameras: list[str]) -> list[_EpisodeRef]:
+    file = root / "meta/episodes.jsonl"
+    if not file.is_file():
+        raise DataError(f"{root}: no meta/episodes.jsonl (a v2.1 data set lists its episodes there)")
+    chunks_size = int(info.get("chunks_size", 1000))
+    refs = []
+    for n, line in enumerate(file.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+            i, length = int(row["episode_index"]), int(row["length"])
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
+            raise DataError(f"{file}: line {n}: expected {{episode_index, length, tasks}}, found error {err}") from None
+        chunk = i // chunks_size
+        fmt = {"episode_chunk": chunk, "episode_index": i}
+        videos = {k: (root / info["video_path"].format(video_key=k, **fmt), 0.0, float("inf")) for k in cameras}
+        refs.append(
+            _EpisodeRef(i, length, list(row.get("tasks") or []), root / info["data_path"].format(**fmt), videos)
+        )
+    return refs
+
+
+def _episodes_v30(root: Path, info: dict[str, Any], cameras: list[str]) -> list[_EpisodeRef]:
+    pq = require("pyarrow.parquet", "lerobot")
+    files = sorted((root / "meta/episodes").glob("*/*.parquet"))
+    if not files:
+        raise DataError(f"{root}: no meta/episodes/*/*.parquet (a v3.0 data set lists its episodes there)")
+    refs = []
+    for file in files:
+        table = pq.read_table(file).to_pydict()
+        need = ["episode_index", "length", "data/chunk_index", "data/file_index"]
+        for k in cameras:
+            need += [f"videos/{k}/{c}" for c in ("chunk_index", "file_index", "from_timestamp", "to_timestamp")]
+        missing = [c for c in need if c not in table]
+        if missing:
+            raise DataError(f"{file}: missing episode columns {missing}")
+        for r in range(len(table["episode_index"])):
+            data = root / info["data_path"].format(
+                chunk_index=table["data/chunk_index"][r], file_index=table["data/file_index"][r]
+            )
+            videos = {}
+            for k in cameras:
+                path = root / info["video_path"].format(
+                    video_key=k,
+                    chunk_index=table[f"videos/{k}/chunk_index"][r],
+                    file_index=table[f"videos/{k}/file_index"][r],
+                )
+                videos[k] = (
+                    path,
+                    float(table[f"videos/{k}/from_timestamp"][r]),
+                    float(table[f"videos/{k}/to_timestamp"][r]),
+                )
+            tasks = table["tasks"][r] if "tasks" in table else []
+            refs.append(
+                _EpisodeRef(int(table["episode_index"][r]), int(table["length"][r]), list(tasks or []), data, videos)
+            )
+    return sorted(refs, key=lambda e: e.index)
+
+
+class _Tables:
+    """Parquet data files, read once each (v3.0 files hold many episodes; converted episode by episode)."""
+
+    def __init__(self) -> None:
+        self.path: Path | None = None
+        self.table: dict[str, Any] = {}
+
+    def rows(self, ref: _EpisodeRef, where: str) -> dict[str, Any]:
+        pq = require("pyarrow.parquet", "lerobot")
+        if ref.data_file != self.path:
+            if not ref.data_file.is_file():
+                raise DataError(f"{where}: data file {ref.data_file} does not exist")
+            self.table = pq.read_table(ref.data_file).to_pydict()
+            self.path = ref.data_file
+        table = self.table
+        if "episode_index" not in table:
+            raise DataError(f"{ref.data_file}: no episode_index column")
+        ep = np.asarray(table["episode_index"])
+        (rows,) = np.nonzero(ep == ref.index)
+        if "frame_index" in table:
+            rows = rows[np.argsort(np.asarray(table["frame_index"])[rows], kind="stable")]
+        if len(rows) != ref.length:
+            raise DataError(
+                f"{where}: expected {ref.length} frame rows (episode metadata length), "
+                f"found {len(rows)} in {ref.data_file}"
+            )
+        return {k: [v[i] for i in rows] for k, v in table.items()}
+
+
+def decode_segment(
+    path: Path, start: float, stop: float, want: np.ndarray, fps: float, where: str
+) -> tuple[np.ndarray, int]:
+    """Decode the frames of [start, stop) s of an mp4; keep those at times `want` (s, sorted).
+
+    -> (uint8 (len(want), H, W, 3), number of frames in the segment). PyAV (bundled FFmpeg) decodes
+    sequentially from the key frame before `start`; frames are matched to times within a quarter frame.
+    """
+    av = require("av", "lerobot")
+    if not path.is_file():
+        raise DataError(f"{where}: video file {path} does not exist")
+    tol = 0.25 / fps
+    kept: list[np.ndarray] = []
+    count, j = 0, 0
+    try:
+        with av.open(str(path)) as container:
+            if not container.streams.video:
+                raise DataError(f"{where}: {path} has no video stream")
+            stream = container.streams.video[0]
+            stream.thread_type = "AUTO"
+            if start > 0:
+                container.seek(int(max(start - 1.0, 0) / stream.time_base), stream=stream, backward=True)
+            for frame in container.decode(stream):
+                if frame.pts is None:
+                    continue
+                t = float(frame.pts * stream.time_base)
+                if t < start - tol:
+                    continue
+                if t >= stop - tol:
+                    break
+                count += 1
+                if j < len(want) and abs(t - want[j]) <= tol:
+                    kept.append(frame.to_ndarray(format="rgb24"))
+                    j += 1
+                elif j < len(want) and t > want[j] + tol:
+                    raise DataError(f"{where}: {path}: no video frame at t={want[j]:.4f} s (next frame at {t:.4f} s)")
+    except av.error.FFmpegError as err:
+        raise DataError(f"{where}: {path}: not decodable: {err}") from None
+    if j < len(want):
+        raise DataError(f"{where}: {path}: video ends before t={want[j]:.4f} s ({count} frames decoded)")
+    return np.stack(kept), count
+
+
+def iter_lerobot_episodes(root: str | os.PathLike, opts: LeRobotOptions) -> Iterator[Episode]:
+    """Episodes of a LeRobot v2.1 / v3.0 data set, in episode_index order; DataError on bad input."""
+    root = Path(root)
+    info = _info(root)
+    where_root = str(root)
+    version = info["codebase_version"]
+    fps = float(info["fps"])
+    cameras = _choose_cameras(info, opts.cameras, where_root)
+    if opts.action_key not in info["features"]:
+        raise DataError(f"{root / INFO_FILE}: no feature {opts.action_key!r} (features: {sorted(info['features'])})")
+    state_key = opts.state_key if opts.state_key and opts.state_key in info["features"] else None
+    if opts.state_key and state_key is None and opts.state_key != "observation.state":
+        raise DataError(
+            f"{root / INFO_FILE}: no state feature {opts.state_key!r} (features: {sorted(info['features'])})"
+        )
+    if "video_path" not in info:
+        raise DataError(f"{root / INFO_FILE}: missing field 'video_path'")
+    refs = (_episodes_v21 if version == "v2.1" else _episodes_v30)(root, info, cameras)
+    if not refs:
+        raise DataError(f"{root}: the metadata lists no episodes")
+    chunk_len = opts.chunk_len or opts.exec_horizon
+    labels = LabelResolver(load_label_map(opts.labels), opts.default_label)
+    tasks_by_index = _task_table(root, version)
+    tables = _Tables()
+    for ref in progress(refs, len(refs), f"lerobot {version}", opts.progress):
+        where = f"{root}: episode {ref.index}"
+        rows = tables.rows(ref, where)
+        n = ref.length
+        if opts.action_key not in rows:
+            raise DataError(f"{where}: no {opts.action_key!r} column in {ref.data_file}")
+        actions = float_frames(np.asarray(rows[opts.action_key], dtype=np.float64), where, opts.action_key, n)
+        frames_at = call_frames(n, opts.exec_horizon, chunk_len, where)
+        timestamps = np.asarray(rows["timestamp"], dtype=np.float64) if "timestamp" in rows else np.arange(n) / fps
+        decoded = {}
+        for key in cameras:
+            path, start, stop = ref.videos[key]
+            want = start + timestamps[frames_at]
+            images, count = decode_segment(path, start, stop, want, fps, f"{where}: camera {key}")
+            if count != n:
+                span = "the whole file" if stop == float("inf") else f"[{start:.3f}, {stop:.3f}) s"
+                raise DataError(
+                    f"{where}: camera {key}: expected {n} video frames (one per parquet row), "
+                    f"found {count} in {span} of {path}"
+                )
+            decoded[key] = images
+        label, source = labels.resolve(ref.index, _stored_label(rows, opts.success_reward), where, _label_hint(rows))
+        states = None
+        if state_key is not None:
+            states = float_frames(np.asarray(rows[state_key], dtype=np.float64), where, state_key, n)[frames_at]
+        task = "; ".join(ref.tasks) if ref.tasks else _task_of_rows(rows, tasks_by_index) or opts.task
+        if not task:
+            raise DataError(f"{where}: no task in the metadata; pass --task TEXT")
+        yield Episode(
+            episode_id=f"ep{ref.index:06d}",
+            label=label,
+            task=task,
+            policy=opts.policy,
+            exec_horizon=opts.exec_horizon,
+            frames=decoded[cameras[0]],
+            chunks=chunks_at(actions, frames_at, chunk_len),
+            states=None if states is None else np.ascontiguousarray(states),
+            views={view_name(k): decoded[k] for k in cameras[1:]},
+            extra={
+                "source": "lerobot",
+                "codebase_version": version,
+                "episode_index": ref.index,
+                "frames": n,
+                "fps": fps,
+                "call_frames": [int(frames_at[0]), int(frames_at[-1])],
+                "label_source": source,
+            },
+        )
+    labels.check_all_used(where_root)
+
+
+def _stored_label(rows: dict[str, Any], success_reward: float) -> tuple[int, str] | None:
+    if "next.success" in rows:
+        return (0 if any(bool(v) for v in rows["next.success"]) else 1), "next.success"
+    if "next.reward" in rows:
+        best = max(float(v) for v in rows["next.reward"])
+        return (0 if best >= success_reward else 1), f"next.reward >= {success_reward:g}"
+    return None
+
+
+def _label_hint(rows: dict[str, Any]) -> str:
+    return f"its frame rows have no next.success or next.reward column (columns: {sorted(rows)})"
+
+
+def _task_table(root: Path, version: str) -> dict[int, str]:
+    if version == "v2.1":
+        file = root / "meta/tasks.jsonl"
+        if not file.is_file():
+            return {}
+        out = {}
+        for line in file.read_text().splitlines():
+            if line.strip():
+                row = json.loads(line)
+                out[int(row["task_index"])] = str(row["task"])
+        return out
+    file = root / "meta/tasks.parquet"
+    if not file.is_file():
+        return {}
+    pq = require("pyarrow.parquet", "lerobot")
+    t = pq.read_table(file)
+    cols = t.to_pydict()
+    # the task text is a column `task`, or the pandas index lerobot writes (`__index_level_0__`)
+    index_cols = [c for c in t.column_names if c != "task_index"]
+    if "task_index" not in cols or not index_cols:
+        return {}
+    return {int(i): str(s) for i, s in zip(cols["task_index"], cols[index_cols[0]])}
+
+
+def _task_of_rows(rows: dict[str, Any], tasks: dict[int, str]) -> str | None:
+    if "task_index" not in rows or not rows["task_index"]:
+        return None
+    return tasks.get(int(rows["task_index"][0]))
+
+
+def lerobot_schema(root: str | os.PathLike, opts: LeRobotOptions) -> dict[str, Any]:
+    """The index.json schema: names from info.json's features, meaning (mode, units, gripper) from the user."""
+    info = _info(Path(root))
+    cameras = _choose_cameras(info, opts.cameras, str(root))
+    user = dict(opts.schema)
+    action = {"names": _feature_names(info["features"].get(opts.action_key)), "mode": "unknown"}
+    action.update(user.get("action", {}))
+    schema: dict[str, Any] = {
+        **user,
+        "action": action,
+        "camera": cameras[0],
+        "views": {view_name(k): k for k in cameras[1:]},
+        "source": {
+            "format": "lerobot",
+            "codebase_version": info["codebase_version"],
+            "fps": info["fps"],
+            "robot_type": info.get("robot_type"),
+        },
+    }
+    state_key = opts.state_key if opts.state_key and opts.state_key in info["features"] else None
+    if state_key is not None:
+        state = {"names": _feature_names(info["features"].get(state_key)), "key": state_key}
+        state.update(user.get("state", {}))
+        schema["state"] = state
+    else:
+        schema.pop("state", None)
+    return schema
+
+
+def convert_lerobot(
+    root: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    opts: LeRobotOptions,
+    *,
+    dataset: str | None = None,
+    **writer_kwargs: Any,
+) -> ShardIndex:
+    """Convert a LeRobot v2.1 / v3.0 data set into rollout shards + index.json; DataError on bad input."""
+    require("pyarrow", "lerobot")
+    require("av", "lerobot")
+    name = dataset or Path(root).resolve().name
+    schema = lerobot_schema(root, opts)
+    return write_rollout_shards(
+        iter_lerobot_episodes(root, opts), out_dir, dataset=name, schema=schema, **writer_kwargs
+    )
