@@ -240,8 +240,8 @@ def write_hdf5(
     LIBERO style stores images upside down (rotated 180°, as robosuite renders them), `agentview_rgb` /
     `eye_in_hand_rgb` names, `joint_states` + `gripper_states` and a `problem_info` task; robomimic style uses
     `agentview_image` / `robot0_eye_in_hand_image` and `robot0_eef_pos`. `label`: "rewards" (sparse reward 1
-    at the end of successes), "dones" (done flag 1 at the end of successes), "success" (a per-demo attribute)
-    or "none".
+    and done 1 at the end of successes), "dones" (only the done flag), "success" (a per-demo attribute, no
+    rewards or dones) or "none".
     """
     import h5py
 
@@ -263,8 +263,10 @@ def write_hdf5(
             g.create_dataset("actions", data=ep.actions.astype(np.float64))
             end = np.zeros(n)
             end[-1] = float(ep.success)
-            g.create_dataset("rewards", data=end if label == "rewards" else np.zeros(n))
-            g.create_dataset("dones", data=(end if label == "dones" else np.zeros(n)).astype(np.int64))
+            if label == "rewards":
+                g.create_dataset("rewards", data=end)
+            if label in ("rewards", "dones"):
+                g.create_dataset("dones", data=end.astype(np.int64))
             if label == "success":
                 g.attrs["success"] = bool(ep.success)
             obs = g.create_group("obs")
