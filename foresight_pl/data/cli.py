@@ -9,8 +9,12 @@ from collections.abc import Callable, Sequence
 
 from foresight_pl.errors import DataError
 
-# Converters by source format: `foresight data convert <format> SRC OUT`. LeRobot / HDF5 add entries here.
-CONVERTERS: dict[str, str] = {"npz": "one .npz file per episode (see docs/data.md)"}
+# Converters by source format: `foresight data convert <format> SRC OUT`.
+CONVERTERS: dict[str, str] = {
+    "npz": "one .npz file per episode (see docs/data.md)",
+    "lerobot": "a LeRobot v2.1 / v3.0 data set root (parquet + mp4; extra foresight-pl[lerobot])",
+    "hdf5": "a robomimic / LIBERO HDF5 file (extra foresight-pl[hdf5])",
+}
 
 
 def _add_writer_options(p: argparse.ArgumentParser) -> None:
@@ -59,6 +63,12 @@ def _convert(args: argparse.Namespace) -> int:
         index = convert_npz(
             args.src, args.out, dataset=args.dataset, ignore_keys=args.ignore_key, **_writer_kwargs(args)
         )
+    elif args.format in ("lerobot", "hdf5"):
+        from foresight_pl.data.convert_cli import run_converter
+
+        index = run_converter(args, _writer_kwargs(args))
+        if index is None:  # --preview only
+            return 0
     else:  # argparse choices make this unreachable; kept so a new CONVERTERS entry fails loudly
         raise DataError(f"convert: no converter for {args.format!r} (known: {', '.join(CONVERTERS)})")
     print(
@@ -122,10 +132,15 @@ def build_parser() -> argparse.ArgumentParser:
     conv = p.add_subparsers(dest="format", metavar="{" + ",".join(CONVERTERS) + "}", required=True)
     for fmt, text in CONVERTERS.items():
         c = conv.add_parser(fmt, help=text)
-        c.add_argument("src", help="source directory")
+        c.add_argument("src", help="source file (hdf5) or directory")
         c.add_argument("out", help="output shard directory")
-        c.add_argument("--dataset", default=None, help="data set name in index.json (default: SRC's folder name)")
-        c.add_argument("--ignore-key", action="append", default=[], help="drop this npz key on purpose (repeatable)")
+        c.add_argument("--dataset", default=None, help="data set name in index.json (default: SRC's name)")
+        if fmt == "npz":
+            c.add_argument("--ignore-key", action="append", default=[], help="drop this npz key on purpose")
+        else:
+            from foresight_pl.data.convert_cli import add_robot_options
+
+            add_robot_options(c, fmt)
         _add_writer_options(c)
         c.set_defaults(func=_convert)
 

@@ -147,5 +147,9 @@ def convert_npz(
     **writer_kwargs: Any,
 ) -> ShardIndex:
     """Convert a folder of .npz episodes into rollout shards + index.json; raise DataError on bad input."""
+    from foresight_pl.data.convert_common import progress
+
     name = dataset or Path(src).resolve().name
-    return write_rollout_shards(iter_npz_episodes(src, ignore_keys), out_dir, dataset=name, **writer_kwargs)
+    total = len(list(Path(src).glob("*.npz"))) if Path(src).is_dir() else None
+    episodes = progress(iter_npz_episodes(src, ignore_keys), total, "npz")
+    return write_rollout_shards(episodes, out_dir, dataset=name, **writer_kwargs)
