@@ -14,6 +14,12 @@ from foresight_pl.errors import ForesightError
 class ForesightCLI(LightningCLI):
     """LightningCLI over any LightningModule / LightningDataModule named by class_path in the config."""
 
+    def before_instantiate_classes(self) -> None:
+        """Resolve `auto` dimensions (action_dim, chunk_len, state_dim, exec_horizon, img_size) from data.shards."""
+        from foresight_pl.data.auto_dims import resolve_config_auto
+
+        resolve_config_auto(self.config[self.subcommand] if self.subcommand else self.config)
+
     def instantiate_classes(self) -> None:
         """Instantiate model, data and trainer; a ForesightError raised inside surfaces as itself."""
         try:

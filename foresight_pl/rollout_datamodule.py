@@ -325,8 +325,8 @@ class RolloutDataModule(LightningDataModule):
         short_episodes: what to do with episodes shorter than `clip_len`: ``error`` raises DataError
             listing them; ``skip`` leaves them out and logs their ids (they are reported in
             ``skipped_episodes``).
-        action_dim: expected action width A; shards with another width raise ConfigError (None: no check).
-        chunk_len: expected chunk length H; shards with another length raise ConfigError (None: no check).
+        action_dim: expected action width A; shards with another width raise ConfigError (None or auto: no check).
+        chunk_len: expected chunk length H; shards with another length raise ConfigError (None or auto: no check).
         use_state: also yield the proprioceptive states (the shards must have them).
         shuffle_buffer: clips in each worker's shuffle buffer (0: no clip shuffle).
         seed: seed of the shard and clip shuffles (folded with the epoch inside the workers).
@@ -347,8 +347,8 @@ class RolloutDataModule(LightningDataModule):
         train_parts: Sequence[str] = ("train", "calib"),
         val_parts: Sequence[str] = ("val",),
         short_episodes: Literal["error", "skip"] = "error",
-        action_dim: int | None = None,
-        chunk_len: int | None = None,
+        action_dim: int | Literal["auto"] | None = None,
+        chunk_len: int | Literal["auto"] | None = None,
         use_state: bool = False,
         shuffle_buffer: int = 64,
         seed: int = 0,
@@ -380,6 +380,9 @@ class RolloutDataModule(LightningDataModule):
         self.chunk_len = int(self.index.chunk_len)
         self.state_dim = self.index.state_dim
         self.image_size = tuple(self.index.image_size)
+        # "auto" (the shards' own values) checks nothing, like None
+        action_dim = None if action_dim == "auto" else action_dim
+        chunk_len = None if chunk_len == "auto" else chunk_len
         self.check_compatible(action_dim=action_dim, chunk_len=chunk_len, where="the data config")
         if use_state and self.state_dim is None:
             raise ConfigError(f"use_state=True but {join(self.shard_dir, 'index.json')} has state_dim null (no states)")

@@ -37,7 +37,7 @@ def _parse(path: Path, capsys) -> dict:
 
 
 def test_every_config_is_tested():
-    assert {p.stem for p in CONFIGS.glob("*.yaml")} == set(PAPER) | {"tiny"}
+    assert {p.stem for p in CONFIGS.glob("*.yaml")} == set(PAPER) | {"tiny", "auto"}
 
 
 @pytest.mark.parametrize("name", sorted(PAPER))

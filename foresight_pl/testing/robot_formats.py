@@ -289,7 +289,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     kind, out = args
     if kind.startswith("lerobot"):
-        write_lerobot(out, version=kind.split("-")[1])
+        write_lerobot(out, version=kind.split("-")[1], lengths=(20, 17, 24, 19, 22, 18, 21, 23))
     else:
         write_hdf5(out, style=kind, label="rewards" if kind == "robomimic" else "dones")
     print(f"wrote {kind} test data to {out}")

@@ -59,16 +59,16 @@ class VJEPA2Backbone(Backbone):
         *,
         preset: str = "tiny",
         predictor_preset: str = "tiny",
-        action_dim: int = 4,
-        chunk_len: int = 8,
+        action_dim: int | Literal["auto"] = 4,
+        chunk_len: int | Literal["auto"] = 8,
         action_token: Literal["flatten", "sum"] = "flatten",
-        exec_horizon: int | None = None,
+        exec_horizon: int | Literal["auto"] | None = None,
         use_state: bool = False,
-        state_dim: int | None = None,
+        state_dim: int | Literal["auto"] | None = None,
         use_extrinsics: bool = False,
         extrinsics_dim: int = 6,
         context_len: int = 8,
-        img_size: int | None = None,
+        img_size: int | Literal["auto"] | None = None,
         crop_ratio: float = 1.0,
         checkpoint: str | None = None,
         checkpoint_key: str = "encoder",
@@ -82,6 +82,15 @@ class VJEPA2Backbone(Backbone):
         encode_batch_frames: int | None = None,
     ) -> None:
         super().__init__()
+        dims = {"action_dim": action_dim, "chunk_len": chunk_len, "exec_horizon": exec_horizon,
+                "state_dim": state_dim, "img_size": img_size}
+        auto = [k for k, v in dims.items() if v == "auto"]
+        if auto:
+            raise ConfigError(
+                f"{', '.join(auto)}: 'auto' is read from the shards' index.json by `foresight fit|extract` "
+                "(data.init_args.shards) before the backbone is built; in Python pass numbers, or "
+                "foresight_pl.data.auto_dims.resolve_auto(init_args, ShardIndex.from_path(shards), where)"
+            )
         enc_cfg = presets.encoder_preset(preset)
         pred_cfg = presets.predictor_preset(predictor_preset)
         if action_token not in ("flatten", "sum"):
