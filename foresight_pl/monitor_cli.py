@@ -6,7 +6,6 @@ import argparse
 import math
 import time
 from collections.abc import Sequence
-from pathlib import Path
 
 import numpy as np
 
@@ -28,7 +27,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     rp.add_argument("--predictor", required=True, help="AC predictor checkpoint (ACPredictorModule, `foresight fit`)")
     rp.add_argument("--detector", required=True, help="detector checkpoint with bands (FailureDetectorModule)")
-    rp.add_argument("--shards", required=True, help="rollout-shard directory (index.json + *.tar)")
+    rp.add_argument("--shards", required=True, help="rollout-shard directory or URL (index.json + *.tar)")
     rp.add_argument("--episode", required=True, help="episode id to replay (see `foresight data inspect`)")
     rp.add_argument("--alpha", type=float, default=0.1, help="significance level of the band (default 0.1)")
     rp.add_argument("--bands", help="bands.json to use instead of the bands stored in the detector checkpoint")
@@ -51,6 +50,7 @@ def _outcome(label: int, alarm: int | None) -> str:
 
 def replay_main(args: argparse.Namespace) -> int:
     """Replay one episode and print per-call lines and/or the summary."""
+    from foresight_pl.data.remote import join
     from foresight_pl.data.shards import iter_episodes, read_index
 
     # Cheap checks first: a typo in the episode id should not wait for torch and the checkpoints.
@@ -59,7 +59,7 @@ def replay_main(args: argparse.Namespace) -> int:
     if args.episode not in ids:
         shown = ", ".join(ids[:5]) + (" ..." if len(ids) > 5 else "")
         raise DataError(
-            f"episode {args.episode!r} is not in {Path(args.shards) / 'index.json'} "
+            f"episode {args.episode!r} is not in {join(args.shards, 'index.json')} "
             f"(it lists {len(ids)} episodes: {shown})"
         )
     import torch

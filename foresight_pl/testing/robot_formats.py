@@ -40,10 +40,11 @@ def smooth_frames(n: int, h: int, w: int, seed: int) -> np.ndarray:
     yy, xx = np.meshgrid(np.linspace(0, 1, h), np.linspace(0, 1, w), indexing="ij")
     base = np.stack([0.3 + 0.4 * xx, 0.3 + 0.4 * yy, 0.5 + 0.2 * (xx - yy)], -1)
     out = np.empty((n, h, w, 3), np.uint8)
-    c0, v = rng.uniform(0.3, 0.7, 2), rng.uniform(-0.02, 0.02, 2)
+    # the blob circles the centre in 9-13 frames, so neighbouring frames always differ (alignment tests)
+    phase, omega = rng.uniform(0, 2 * np.pi), 2 * np.pi / rng.uniform(9, 13)
     for t in range(n):
-        cy, cx = c0 + v * t
-        blob = np.exp(-((yy - cy) ** 2 + (xx - cx) ** 2) / 0.02)[..., None] * np.array([0.4, -0.2, -0.2])
+        cy, cx = 0.5 + 0.25 * np.sin(omega * t + phase), 0.5 + 0.25 * np.cos(omega * t + phase)
+        blob = np.exp(-((yy - cy) ** 2 + (xx - cx) ** 2) / 0.01)[..., None] * np.array([0.5, -0.3, -0.3])
         out[t] = np.clip((base + blob) * 255, 0, 255).astype(np.uint8)
     return out
 
