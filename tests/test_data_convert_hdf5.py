@@ -117,3 +117,39 @@ def test_cli_convert_hdf5_then_validate(files, tmp_path, capsys):
     assert data_main(["validate", str(out)]) == 0
     assert read_index(out).schema["action"] == {"mode": "delta", "units": "m, rad, gripper", "names": None,
                                                  "gripper": None}  # fmt: skip
+
+
+def test_views_and_schema_are_checked_on_read(files, tmp_path):
+    import io
+    import json
+    import tarfile
+
+    from foresight_pl.data.schema import ShardIndex
+    from foresight_pl.data.shards import decode_call, iter_raw_samples
+    from foresight_pl.data.tario import iter_tar_members
+
+    file, _ = files["libero"]
+    opts = HDF5Options(exec_horizon=4, cameras=["agentview_rgb", "eye_in_hand_rgb"], progress=False)
+    out = tmp_path / "out"
+    index = convert_hdf5(file, out, opts)
+    shard = out / index.shards[0].name
+    raw = next(iter(iter_raw_samples(shard)))
+    call = decode_call(raw, index)
+    assert call["views"]["eye_in_hand_rgb"].shape == (32, 32, 3)
+    assert decode_call(raw, index, decode_views=False)["views"] == {}
+    # drop one call's extra view: validate names the missing member
+    members = list(iter_tar_members(shard))
+    dropped = next(name for name, _ in members if name.endswith("view_eye_in_hand_rgb.png"))
+    with tarfile.open(shard, "w", format=tarfile.USTAR_FORMAT) as tar:
+        for name, data in members:
+            if name != dropped:
+                info = tarfile.TarInfo(name)
+                info.size = len(data)
+                tar.addfile(info, io.BytesIO(data))
+    problems = [str(p) for p in validate_dataset(out).problems]
+    assert any("missing member view_eye_in_hand_rgb.png" in p for p in problems), problems
+    # a schema whose names do not match the action dim is refused when the index is read
+    raw_index = json.loads((out / "index.json").read_text())
+    raw_index["schema"]["action"]["names"] = ["x", "y"]
+    with pytest.raises(DataError, match=r"schema: action: names: expected 7 names \(one per dimension\), found 2"):
+        ShardIndex.from_dict(raw_index)

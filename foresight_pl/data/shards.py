@@ -367,10 +367,11 @@ def decode_meta(data: bytes, where: str) -> dict[str, Any]:
     return meta
 
 
-def decode_call(sample: dict[str, Any], index: ShardIndex | None = None) -> Call:
+def decode_call(sample: dict[str, Any], index: ShardIndex | None = None, decode_views: bool = True) -> Call:
     """Decode one raw WebDataset sample (bytes values) into a Call dict; usable as `wds.WebDataset(...).map`.
 
-    frame uint8 (H, W, 3), chunk float32 (Hc, A), state float32 (S,) or None, policy float32 (Dp,) or None.
+    frame uint8 (H, W, 3), chunk float32 (Hc, A), state float32 (S,) or None, policy float32 (Dp,) or None,
+    views {name: uint8 (H', W', 3)} (extra cameras; left undecoded, {}, with decode_views=False).
     With `index`, shapes are checked against the data set's action dim, chunk length, image size and dims.
     """
     where = _where(sample)
@@ -408,14 +409,14 @@ def decode_call(sample: dict[str, Any], index: ShardIndex | None = None) -> Call
     if "policy.npy" in sample:
         policy = _float_array(load_npy(sample["policy.npy"], where, "policy.npy"), where, "policy.npy", "(Dp,)", 1)
     views = {}
-    for member in sample:
+    for member in sample if decode_views else ():
         if member.startswith("view_"):
             name = member[len("view_") :].split(".", 1)[0]
             views[name] = decode_image(sample[member], f"{where}{member}: ")
     if index is not None:
         _check_against_index(where, index, frame, chunk, state, policy)
         found = {k: v.shape[:2] for k, v in views.items()}
-        if found != index.views:
+        if decode_views and found != index.views:
             raise DataError(f"{where}views: expected {index.views} (index.json), found {found}")
     return {
         "key": key,
