@@ -208,7 +208,7 @@ class DecodeRolloutCall:
     def __call__(self, sample: dict[str, Any]) -> dict[str, Any]:
         from foresight_pl.data.shards import decode_call
 
-        call = dict(decode_call(sample, self.index))
+        call = dict(decode_call(sample, self.index, decode_views=False))  # the predictor sees frame.* only
         call["url"] = sample.get("__url__")
         return call
 
