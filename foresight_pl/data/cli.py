@@ -102,9 +102,12 @@ def _inspect(args: argparse.Namespace) -> int:
 
 
 def _split(args: argparse.Namespace) -> int:
+    from foresight_pl.data.remote import is_url
     from foresight_pl.data.shards import read_index
     from foresight_pl.data.splits import PARTS, make_splits
 
+    if is_url(args.out or args.dir):  # shards may be read from a URL, but splits.json is written locally
+        raise DataError(f"split: cannot write splits.json to {args.out or args.dir}; pass --out FILE (a local path)")
     splits = make_splits(read_index(args.dir), n_folds=args.folds, seed=args.seed, by=args.by)
     file = splits.to_path(args.out or args.dir)
     for r in range(splits.num_rounds):
