@@ -12,7 +12,7 @@ from foresight_pl.data.auto_dims import resolve_auto, resolve_config_dict
 from foresight_pl.data.schema import Episode
 from foresight_pl.data.shards import read_index, write_rollout_shards
 from foresight_pl.errors import ConfigError, DataError
-from foresight_pl.lightning_cli import run_lightning_cli
+from foresight_pl.trainer.cli import run_lightning_cli
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "predictor" / "auto.yaml"
 

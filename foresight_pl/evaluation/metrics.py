@@ -88,30 +88,43 @@ def max_scores(scores: Sequence[Any], limits: int | Sequence[int | None] | None 
     return np.array(out, dtype=np.float64)
 
 
+def _rollout_scores(scores: Any, where: str = "scores") -> np.ndarray:
+    s = np.asarray(scores, dtype=np.float64)
+    if s.ndim != 1:
+        raise DataError(f"{where}: expected a 1-D array of rollout scores (N,), found shape {s.shape}")
+    if np.any(np.isnan(s)):
+        raise DataError(f"{where}: rollout scores must not be NaN, found NaN at index {int(np.argmax(np.isnan(s)))}")
+    return s
+
+
+def roc_curve(labels: Any, scores: Any) -> tuple[np.ndarray, np.ndarray]:
+    """ROC curve of rollout scores, failure positive, one point per distinct threshold, from (0, 0):
+    labels (N,), scores (N,) -> fpr (K+1,), tpr (K+1,). A missing class gives a rate of 0 throughout."""
+    y = _labels(labels)
+    s = _rollout_scores(scores)
+    _same_length(y, s, "labels", "scores")
+    n_pos, n_neg = int(y.sum()), int((1 - y).sum())
+    order = np.argsort(-s, kind="mergesort")
+    s, y = s[order], y[order]
+    # The last index of each run of tied scores: a threshold cannot separate ties.
+    cut = np.r_[np.flatnonzero(np.diff(s)), len(s) - 1] if len(s) else np.zeros(0, dtype=np.int64)
+    tp, fp = np.cumsum(y)[cut], np.cumsum(1 - y)[cut]
+    fpr = np.r_[0.0, fp / n_neg] if n_neg else np.zeros(len(cut) + 1)
+    tpr = np.r_[0.0, tp / n_pos] if n_pos else np.zeros(len(cut) + 1)
+    return fpr, tpr
+
+
 def roc_auc(labels: Any, scores: Any) -> float:
     """ROC-AUC of rollout scores (N,) against labels (N,), failure positive; NaN if one class is missing.
 
-    Computed as the Mann–Whitney statistic with average ranks for ties, which equals the trapezoidal
-    area under the ROC curve (sklearn.metrics.roc_auc_score).
+    The trapezoidal area under :func:`roc_curve` (ties form one diagonal step, i.e. count one half), which
+    is sklearn.metrics.roc_auc_score and the Mann–Whitney statistic with average ranks. NaN scores raise
+    DataError.
     """
-    y = _labels(labels)
-    s = np.asarray(scores, dtype=np.float64)
-    _same_length(y, s, "labels", "scores")
-    n_pos, n_neg = int(y.sum()), int((1 - y).sum())
-    if n_pos == 0 or n_neg == 0:
+    fpr, tpr = roc_curve(labels, scores)
+    if fpr[-1] == 0.0 or tpr[-1] == 0.0:  # no successes or no failures: the curve is undefined
         return math.nan
-    order = np.argsort(s, kind="mergesort")
-    ranks = np.empty(len(s), dtype=np.float64)
-    sorted_s = s[order]
-    # Average rank (1-based) over each run of tied scores.
-    start = 0
-    while start < len(s):
-        stop = start
-        while stop + 1 < len(s) and sorted_s[stop + 1] == sorted_s[start]:
-            stop += 1
-        ranks[order[start : stop + 1]] = (start + stop) / 2.0 + 1.0
-        start = stop + 1
-    return float((ranks[y == 1].sum() - n_pos * (n_pos + 1) / 2.0) / (n_pos * n_neg))
+    return float(np.sum(np.diff(fpr) * (tpr[1:] + tpr[:-1]) / 2.0))
 
 
 def rollout_roc_auc(
@@ -218,7 +231,8 @@ def detection_time_normalized(first_alarms: Any, labels: Any, lengths: int | Seq
 
 def detection_time_detected(first_alarms: Any, labels: Any, steps_per_call: float = 1.0) -> tuple[float, float]:
     """FAIL-Detect's Detect Time: mean first alarm over detected failures only, × steps_per_call, and its
-    standard error (std ddof=1 / √n): -> (mean, se); NaN when no failure was detected (se NaN for one)."""
+    standard error (sample std, ddof=1, / √n; FAIL-Detect does not fix ddof): -> (mean, se); NaN when no
+    failure was detected (se NaN for one)."""
     a = _alarms(first_alarms)
     y = _labels(labels)
     _same_length(a, y, "first alarms", "labels")
@@ -268,8 +282,9 @@ def band_metrics(
 ) -> dict[str, float]:
     """Alarm every rollout against one band δ (L,) (held beyond L) and compute every threshold metric.
 
-    mode "end": an alarm may come at any call of the rollout, detection time normalised by the longest
-    rollout of the set (SAFE's padded T). mode "early": only calls t < the task's shortest rollout count,
+    mode "end": an alarm may come at any call of the rollout, detection time normalised by SAFE's padded
+    T = the longest of calibration ∪ test, i.e. max(len(δ), longest test rollout) (δ spans the longest
+    calibration success). mode "early": only calls t < the task's shortest rollout count,
     normalised by that length. Alarms only happen at real calls (SAFE also pads test rollouts with their
     last score, which can raise an alarm after the episode ended; we do not).
     """
@@ -280,7 +295,10 @@ def band_metrics(
     _same_length(np.arange(len(seqs)), y, "rollouts", "labels")
     limits = _limits(seqs, mode, tasks)
     alarms = _first_alarms(seqs, delta, limits)
-    L = max(len(s) for s in seqs) if limits is None else np.asarray(limits)
+    if limits is None:
+        L = max(len(np.atleast_1d(np.asarray(delta))), max(len(s) for s in seqs))
+    else:
+        L = np.asarray(limits)
     out = classification_metrics(y, alarms >= 0)
     out["det_time"] = detection_time_normalized(alarms, y, L)
     out["detect_time_steps"], out["detect_time_steps_se"] = detection_time_detected(alarms, y, steps_per_call)

@@ -2,25 +2,22 @@
 
 from __future__ import annotations
 
-import argparse
 import math
 import time
 from collections.abc import Sequence
 
 import numpy as np
+from jsonargparse import ArgumentParser, Namespace
 
 from foresight_pl.errors import ConfigError, DataError
 
 DTYPES = ("float32", "float64", "bfloat16", "float16")
 
 
-def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="foresight monitor", description="Run the online FailureMonitor.")
-    sub = parser.add_subparsers(dest="action", metavar="ACTION")
-    sub.required = True
-    rp = sub.add_parser(
-        "replay",
-        help="replay an episode of rollout shards through the monitor",
+def _parser() -> ArgumentParser:
+    parser = ArgumentParser(prog="foresight monitor", description="Run the online FailureMonitor.")
+    sub = parser.add_subcommands(dest="action", required=True)
+    rp = ArgumentParser(
         description="Replay one episode of a rollout-shard directory through the FailureMonitor, one policy call "
         "at a time, exactly as it would run beside the policy: prints t, the failure score s_t, the band "
         "threshold delta_t and the latched alarm per call (or only a summary), and can draw the score figure.",
@@ -31,14 +28,22 @@ def _parser() -> argparse.ArgumentParser:
     rp.add_argument("--episode", required=True, help="episode id to replay (see `foresight data inspect`)")
     rp.add_argument("--alpha", type=float, default=0.1, help="significance level of the band (default 0.1)")
     rp.add_argument("--bands", help="bands.json to use instead of the bands stored in the detector checkpoint")
-    rp.add_argument("--backbone-config", help="predictor YAML config to build the backbone from, for a checkpoint "
-                    "that does not record it (trained from Python rather than `foresight fit`)")
+    rp.add_argument(
+        "--backbone-config",
+        help="predictor YAML config to build the backbone from, for a checkpoint "
+        "that does not record it (trained from Python rather than `foresight fit`)",
+    )
     rp.add_argument("--summary", action="store_true", help="print only the summary, not one line per call")
     rp.add_argument("--figure", help="write the score curve with delta_t over a frame strip to this PNG")
     rp.add_argument("--device", default="cpu", help="torch device (default cpu)")
     rp.add_argument("--dtype", default="float32", choices=DTYPES, help="model dtype (default float32)")
-    rp.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice); beside a policy on "
-                    "the same CPU, give the monitor its own cores")
+    rp.add_argument(
+        "--threads",
+        type=int,
+        help="torch CPU threads (default: torch's choice); beside a policy on "
+        "the same CPU, give the monitor its own cores",
+    )
+    sub.add_subcommand("replay", rp, help="replay an episode of rollout shards through the monitor")
     return parser
 
 
@@ -48,7 +53,7 @@ def _outcome(label: int, alarm: int | None) -> str:
     return "false positive (success flagged)" if alarm is not None else "true negative (success not flagged)"
 
 
-def replay_main(args: argparse.Namespace) -> int:
+def replay_main(args: Namespace) -> int:
     """Replay one episode and print per-call lines and/or the summary."""
     from foresight_pl.data.remote import join
     from foresight_pl.data.shards import iter_episodes, read_index
@@ -64,7 +69,7 @@ def replay_main(args: argparse.Namespace) -> int:
         )
     import torch
 
-    from foresight_pl.monitor import FailureMonitor
+    from foresight_pl.monitor.failure_monitor import FailureMonitor
 
     if args.threads is not None:
         if args.threads < 1:
@@ -73,8 +78,14 @@ def replay_main(args: argparse.Namespace) -> int:
     if not 0.0 < args.alpha < 1.0 or math.isnan(args.alpha):
         raise ConfigError(f"--alpha: expected a significance level strictly between 0 and 1, found {args.alpha}")
     monitor = FailureMonitor.from_checkpoints(
-        args.predictor, args.detector, alpha=args.alpha, backbone=args.backbone_config, bands=args.bands,
-        device=args.device, dtype=getattr(torch, args.dtype), frame_size=tuple(index.image_size),
+        args.predictor,
+        args.detector,
+        alpha=args.alpha,
+        backbone=args.backbone_config,
+        bands=args.bands,
+        device=args.device,
+        dtype=getattr(torch, args.dtype),
+        frame_size=tuple(index.image_size),
         record_timings=True,
     )
     episode = next(iter_episodes(args.shards, [args.episode]))
@@ -122,7 +133,12 @@ def replay_main(args: argparse.Namespace) -> int:
         thresholds = np.array([s.threshold for s in steps])
         outcome = "failure" if episode.label else "success"
         path = plot_score_curve(
-            args.figure, scores, thresholds, alarm, frames=episode.frames, onset=episode.failure_onset,
+            args.figure,
+            scores,
+            thresholds,
+            alarm,
+            frames=episode.frames,
+            onset=episode.failure_onset,
             title=f"{episode.episode_id} ({outcome}), alpha={args.alpha}: online FailureMonitor",
         )
         print(f"wrote {path}")
@@ -133,5 +149,5 @@ def main(argv: Sequence[str] = ()) -> int:
     """`foresight monitor ACTION ...` (ACTION: replay)."""
     args = _parser().parse_args(list(argv))
     if args.action == "replay":
-        return replay_main(args)
-    raise ConfigError(f"unknown monitor action {args.action!r}")  # pragma: no cover (argparse rejects it first)
+        return replay_main(args.replay)
+    raise ConfigError(f"unknown monitor action {args.action!r}")  # pragma: no cover (the parser rejects it first)
