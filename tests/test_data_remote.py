@@ -91,7 +91,7 @@ def test_missing_remote_directory_is_a_clear_error(served):
 
 
 def test_fit_and_extract_by_url_with_auto_dims(served, tmp_path, one_thread):
-    _, base = served
+    root, base = served
     url = f"{base}/rollouts"
     runs = tmp_path / "runs"
     fit = ["fit", "--config", str(CONFIGS / "predictor" / "auto.yaml"), f"--data.init_args.shards={url}",
@@ -107,12 +107,23 @@ def test_fit_and_extract_by_url_with_auto_dims(served, tmp_path, one_thread):
     args = backbone.init_args if hasattr(backbone, "init_args") else backbone["init_args"]
     # 7-D actions, chunks of 4, 5-D states, 48x64 frames -> the short side 48, all from index.json
     assert (args["action_dim"], args["chunk_len"], args["state_dim"], args["img_size"]) == (7, 4, 5, 48)
-    features = tmp_path / "features"
+    features = root / "features"  # under the served root: the detector's data module then reads it by URL
     extract = ["extract", "--config", str(CONFIGS / "extract" / "auto.yaml"), f"--data.init_args.shards={url}",
                f"--model.init_args.predictor_checkpoint={ckpt}",
                f"--trainer.callbacks.init_args.out_dir={features}"]  # fmt: skip
     assert foresight_main(extract) in (0, None)
     assert (features / "index.json").is_file()
+    from foresight_pl.detectors.datamodule import FeatureDataModule, _load_split
+
+    # the detector's data module reads feature shards (and a split file) by URL too
+    assert _load_split(f"{base}/rollouts/splits.json", 0) == _load_split(root / "rollouts" / "splits.json", 0)
+    ids = [f"ep{i:06d}" for i in range(8)]  # labels alternate: even = success
+    parts = {"train": ids[:4], "val": ids[4:6], "calib": ids[6:7], "test": ids[7:]}
+    remote = FeatureDataModule(f"{base}/features", kind="predicted", split_episodes=parts)
+    local = FeatureDataModule(str(features), kind="predicted", split_episodes=parts)
+    for a, b in zip(remote.episodes("train"), local.episodes("train"), strict=True):
+        assert a["episode_id"] == b["episode_id"]
+        np.testing.assert_array_equal(a["x"], b["x"])
 
 
 def test_any_fsspec_url_memory(served):

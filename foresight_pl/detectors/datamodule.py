@@ -51,12 +51,13 @@ def pad_collate(items: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     }
 
 
-def _load_split(path: Path, round: int) -> dict[str, list[str]]:
+def _load_split(path: str | Path, round: int) -> dict[str, list[str]]:
+    from foresight_pl.data.remote import exists, is_url, read_bytes
     from foresight_pl.data.splits import Splits  # the DATA helper's split file format
 
-    if not path.is_file():
+    if not (exists(path) if is_url(path) else Path(path).is_file()):
         raise DataError(f"split file {path} not found (run `foresight data split`, or pass --data.splits)")
-    splits = Splits.from_path(path)
+    splits = Splits.from_text(read_bytes(path), str(path)) if is_url(path) else Splits.from_path(path)
     return {part: list(splits.episodes(round, part)) for part in PARTS}
 
 
@@ -97,8 +98,13 @@ class FeatureDataModule(pl.LightningDataModule):
             raise ConfigError(f"data.batch_size: expected a positive integer, found {batch_size}/{eval_batch_size}")
         if round < 0:
             raise ConfigError(f"data.round: expected a non-negative round, found {round}")
-        self.features_dir = Path(features_dir)
-        self.splits_path = Path(splits) if splits else self.features_dir / "splits.json"
+        from foresight_pl.data.remote import is_url, join
+
+        # a URL (http(s), s3, gs, any fsspec URL) stays a string: Path would fold its '//'
+        self.features_dir: Any = features_dir if is_url(features_dir) else Path(features_dir)
+        self.splits_path: Any = (
+            (splits if is_url(splits) else Path(splits)) if splits else join(self.features_dir, "splits.json")
+        )
         self.round = round
         self.kind = kind
         self.batch_size = batch_size

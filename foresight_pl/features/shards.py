@@ -380,13 +380,20 @@ def merge_feature_indexes(directory: str | Path) -> FeatureIndex:
 
 
 def read_feature_index(directory: str | Path) -> FeatureIndex:
-    """Read `<dir>/index.json`; DataError if missing or malformed."""
-    path = Path(directory) / INDEX_FILE
-    if not path.is_file():
-        raise DataError(f"feature directory {directory}: no {INDEX_FILE} (write or merge the feature shards first)")
+    """Read `<dir>/index.json` (a directory or a URL); DataError if missing or malformed."""
+    from foresight_pl.data.remote import is_url, join, read_bytes
+
+    path = join(directory, INDEX_FILE)
+    missing = f"feature directory {directory}: no {INDEX_FILE} (write or merge the feature shards first)"
+    if not is_url(path) and not path.is_file():
+        raise DataError(missing)
     try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as err:
+        data = json.loads(read_bytes(path))
+    except FileNotFoundError:
+        raise DataError(missing) from None
+    except OSError as err:
+        raise DataError(f"{path}: not readable: {err}") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
         raise DataError(f"{path}: not valid JSON ({err})") from err
     return FeatureIndex.from_dict(data, where=str(path))
 
@@ -417,7 +424,9 @@ def iter_feature_episodes(
     `dtype`}. A requested id that is not in the index, a shard missing the requested kind, or an array
     whose shape disagrees with the index raise DataError naming shard, episode and kind.
     """
-    directory = Path(directory)
+    from foresight_pl.data.remote import file_size, is_url, join
+
+    directory = directory if is_url(directory) else Path(directory)  # a URL is streamed like a local file
     index = read_feature_index(directory)
     kinds = _check_kinds(index, kinds, str(directory))
     rows = {r.episode_id: r for r in index.episodes}
@@ -435,15 +444,15 @@ def iter_feature_episodes(
         todo = [e for e in shard.episodes if e in wanted]
         if not todo:
             continue
-        path = directory / shard.name
-        if not path.is_file():
+        path = join(directory, shard.name)
+        if file_size(path) is None:
             raise DataError(f"feature shard {path} listed in index.json is missing")
         members = _read_members(path, set(todo))
         for episode_id in todo:
             yield _decode_episode(members.get(episode_id, {}), rows[episode_id], kinds, index, shard.name, dtype)
 
 
-def _read_members(path: Path, wanted: set[str]) -> dict[str, dict[str, bytes]]:
+def _read_members(path: str | Path, wanted: set[str]) -> dict[str, dict[str, bytes]]:
     """{episode key: {ext: bytes}} of the wanted samples, through the strict tar reader of the rollout shards.
 
     A truncated or corrupt feature shard raises DataError naming the shard and the last complete key.
