@@ -17,6 +17,7 @@ import functools
 import os
 import platform
 import re
+import shutil
 import tempfile
 import threading
 import time
@@ -108,6 +109,7 @@ def main() -> None:
             remote = (cpu_r, wall_r)
     server.shutdown()
     server.server_close()
+    shutil.rmtree(tmp)
     calls = r_local.num_calls
 
     machine = f"{platform.machine()}, {os.cpu_count()} CPUs (shared), Python {platform.python_version()}, no GPU"
