@@ -177,32 +177,38 @@ def _episodes_v30(root: Path, info: dict[str, Any], cameras: list[str]) -> list[
 
 
 class _Tables:
-    """Parquet data files, read once each (v3.0 files hold many episodes; converted episode by episode)."""
+    """Parquet data files, read once each (v3.0 files hold many episodes; converted episode by episode).
+
+    The table stays in Arrow; only one episode's rows are turned into Python / numpy values at a time.
+    """
 
     def __init__(self) -> None:
         self.path: Path | None = None
-        self.table: dict[str, Any] = {}
+        self.table: Any = None
+        self.episode_index: np.ndarray = np.empty(0, np.int64)
+        self.frame_index: np.ndarray | None = None
 
     def rows(self, ref: _EpisodeRef, where: str) -> dict[str, Any]:
         pq = require("pyarrow.parquet", "lerobot")
         if ref.data_file != self.path:
             if not ref.data_file.is_file():
                 raise DataError(f"{where}: data file {ref.data_file} does not exist")
-            self.table = pq.read_table(ref.data_file).to_pydict()
+            self.table = pq.read_table(ref.data_file)
             self.path = ref.data_file
-        table = self.table
-        if "episode_index" not in table:
-            raise DataError(f"{ref.data_file}: no episode_index column")
-        ep = np.asarray(table["episode_index"])
-        (rows,) = np.nonzero(ep == ref.index)
-        if "frame_index" in table:
-            rows = rows[np.argsort(np.asarray(table["frame_index"])[rows], kind="stable")]
+            if "episode_index" not in self.table.column_names:
+                raise DataError(f"{ref.data_file}: no episode_index column")
+            self.episode_index = self.table.column("episode_index").to_numpy()
+            names = self.table.column_names
+            self.frame_index = self.table.column("frame_index").to_numpy() if "frame_index" in names else None
+        (rows,) = np.nonzero(self.episode_index == ref.index)
+        if self.frame_index is not None:
+            rows = rows[np.argsort(self.frame_index[rows], kind="stable")]
         if len(rows) != ref.length:
             raise DataError(
                 f"{where}: expected {ref.length} frame rows (episode metadata length), "
                 f"found {len(rows)} in {ref.data_file}"
             )
-        return {k: [v[i] for i in rows] for k, v in table.items()}
+        return self.table.take(rows).to_pydict()
 
 
 def decode_segment(
