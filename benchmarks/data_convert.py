@@ -92,7 +92,8 @@ def main() -> None:
     rows = []
     for name, (cpu, wall, calls, frames) in best.items():
         rows.append(
-            f"| {name} | {calls} | {frames} | {cpu:.2f} | {wall:.2f} | {calls / wall:.0f} | {frames / wall:.0f} |"
+            f"| {name} | {calls} | {frames} | {cpu:.2f} | {wall:.2f} | {calls / cpu:.0f} | {calls / wall:.0f} | "
+            f"{frames / wall:.0f} |"
         )
 
     server = ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(_Quiet, directory=str(tmp)))
@@ -117,10 +118,11 @@ def main() -> None:
         SECTION,
         "",
         f"`python benchmarks/data_convert.py` ({n} episodes of ~{args.frames} frames, exec_horizon {h}, "
-        f"chunk_len {c}, png frames; {machine}). Best of 2 alternating rounds; CPU includes PyAV's decode threads.",
+        f"chunk_len {c}, png frames; {machine}). Best of 2 alternating rounds; CPU includes PyAV's decode threads. "
+        "On the shared machine wall time is 2-3x the CPU time (other jobs); calls / CPU s is the stable figure.",
         "",
-        "| source | calls | frames | CPU s | wall s | calls/s (wall) | source frames/s (wall) |",
-        "|---|---:|---:|---:|---:|---:|---:|",
+        "| source | calls | frames | CPU s | wall s | calls / CPU s | calls/s (wall) | source frames/s (wall) |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
         *rows,
         "",
         "| validate the LeRobot v2.1 shards | calls | CPU s | wall s | calls/s (wall) |",
