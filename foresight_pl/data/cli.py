@@ -10,8 +10,12 @@ from jsonargparse import ArgumentParser, Namespace
 
 from foresight_pl.errors import DataError
 
-# Converters by source format: `foresight data convert <format> SRC OUT`. LeRobot / HDF5 add entries here.
-CONVERTERS: dict[str, str] = {"npz": "one .npz file per episode (see docs/data.md)"}
+# Converters by source format: `foresight data convert <format> SRC OUT`.
+CONVERTERS: dict[str, str] = {
+    "npz": "one .npz file per episode (see docs/data.md)",
+    "lerobot": "a LeRobot v2.1 / v3.0 data set root (parquet + mp4; extra foresight-pl[lerobot])",
+    "hdf5": "a robomimic / LIBERO HDF5 file (extra foresight-pl[hdf5])",
+}
 
 
 def _add_writer_options(p: ArgumentParser) -> None:
@@ -60,6 +64,12 @@ def _convert(args: Namespace) -> int:
         index = convert_npz(
             args.src, args.out, dataset=args.dataset, ignore_keys=args.ignore_key, progress=True, **_writer_kwargs(args)
         )
+    elif args.format in ("lerobot", "hdf5"):
+        from foresight_pl.data.convert_cli import run_converter
+
+        index = run_converter(args, _writer_kwargs(args))
+        if index is None:  # --preview only
+            return 0
     else:  # the sub-commands make this unreachable; kept so a new CONVERTERS entry fails loudly
         raise DataError(f"convert: no converter for {args.format!r} (known: {', '.join(CONVERTERS)})")
     print(
@@ -93,9 +103,12 @@ def _inspect(args: Namespace) -> int:
 
 
 def _split(args: Namespace) -> int:
+    from foresight_pl.data.remote import is_url
     from foresight_pl.data.shards import read_index
     from foresight_pl.data.splits import PARTS, make_splits
 
+    if is_url(args.out or args.dir):  # shards may be read from a URL, but splits.json is written locally
+        raise DataError(f"split: cannot write splits.json to {args.out or args.dir}; pass --out FILE (a local path)")
     splits = make_splits(read_index(args.dir), n_folds=args.folds, seed=args.seed, by=args.by)
     file = splits.to_path(args.out or args.dir)
     for r in range(splits.num_rounds):
@@ -128,10 +141,15 @@ def build_parser() -> ArgumentParser:
     conv = p.add_subcommands(dest="format", required=True)
     for fmt, text in CONVERTERS.items():
         c = _parser(text)
-        c.add_argument("src", help="source directory")
+        c.add_argument("src", help="source file (hdf5) or directory")
         c.add_argument("out", help="output shard directory")
-        c.add_argument("--dataset", default=None, help="data set name in index.json (default: SRC's folder name)")
-        c.add_argument("--ignore-key", action="append", default=[], help="drop this npz key on purpose (repeatable)")
+        c.add_argument("--dataset", default=None, help="data set name in index.json (default: SRC's name)")
+        if fmt == "npz":
+            c.add_argument("--ignore-key", action="append", default=[], help="drop this npz key on purpose")
+        else:
+            from foresight_pl.data.convert_cli import add_robot_options
+
+            add_robot_options(c, fmt)
         _add_writer_options(c)
         conv.add_subcommand(fmt, c, help=text)
 
