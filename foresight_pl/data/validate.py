@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from foresight_pl.data.images import decode_image
+from foresight_pl.data.remote import file_size, is_url, join, list_tars
 from foresight_pl.data.schema import ShardIndex, parse_key
 from foresight_pl.data.shards import decode_meta, iter_raw_samples, load_npy
 from foresight_pl.errors import DataError
@@ -75,7 +76,7 @@ class _EpisodeState:
 
 def validate_dataset(path: str | os.PathLike) -> ValidationReport:
     """Check a shard directory against its index.json; returns every problem found (does not raise)."""
-    root = Path(path)
+    root = path if is_url(path) else Path(path)  # a URL stays a string (Path would fold its '//')
     report = ValidationReport(str(root))
     try:
         index = ShardIndex.from_path(root)
@@ -87,7 +88,7 @@ def validate_dataset(path: str | os.PathLike) -> ValidationReport:
         # A data set of nothing is never what the user meant; "ok" would hide a failed conversion.
         report.problems.append(Problem(None, None, "index.json lists no episodes (an empty data set)"))
     listed = {s.name for s in index.shards}
-    for extra in sorted(p.name for p in root.glob("*.tar") if p.name not in listed):
+    for extra in [n for n in list_tars(root) or [] if n not in listed]:  # plain http cannot list: skipped
         report.problems.append(Problem(extra, None, "tar file is not listed in index.json"))
     records = {r.episode_id: r for r in index.episodes}
     seen: dict[str, _EpisodeState] = {}
@@ -105,7 +106,7 @@ def validate_dataset(path: str | os.PathLike) -> ValidationReport:
 
 
 def _validate_shard(
-    root: Path,
+    root: str | Path,
     name: str,
     num_calls: int,
     num_bytes: int,
@@ -119,11 +120,15 @@ def _validate_shard(
     def problem(key: str | None, message: str) -> None:
         problems.append(Problem(name, key, message))
 
-    file = root / name
-    if not file.is_file():
+    file = join(root, name)
+    try:
+        size = file_size(file)
+    except OSError as err:
+        problem(None, f"shard file not readable: {err}")
+        return
+    if size is None:
         problem(None, "shard file listed in index.json does not exist")
         return
-    size = file.stat().st_size
     if size != num_bytes:
         problem(None, f"file size expected {num_bytes} bytes (index.json), found {size}")
     current: _EpisodeState | None = None
@@ -223,6 +228,8 @@ def _check_members(sample: dict[str, Any], index: ShardIndex, problem: Any) -> d
         expected.add("state.npy")
     if index.policy_dim is not None:
         expected.add("policy.npy")
+    views = {f"view_{name}.{index.image_format}": size for name, size in index.views.items()}
+    expected.update(views)
     present = {k for k in sample if not k.startswith("__")}
     for m in sorted(expected - present):
         problem(f"missing member {m}")
@@ -237,6 +244,14 @@ def _check_members(sample: dict[str, Any], index: ShardIndex, problem: Any) -> d
                 problem(f"{frame_member}: expected shape {want} (index.json image_size), found {frame.shape}")
         except DataError as err:
             problem(f"{frame_member}: {err}")
+    for member, size in views.items():
+        if member in sample:
+            try:
+                view = decode_image(sample[member])
+                if view.shape != (*size, 3):
+                    problem(f"{member}: expected shape {(*size, 3)} (index.json views), found {view.shape}")
+            except DataError as err:
+                problem(f"{member}: {err}")
     arrays = [("chunk.npy", (index.chunk_len, index.action_dim), ("float32",))]
     if index.state_dim is not None:
         arrays.append(("state.npy", (index.state_dim,), ("float32",)))
