@@ -132,6 +132,9 @@ def world(tiny_rollouts, tmp_path_factory):
         {**good, "hyper_parameters": {**good["hyper_parameters"], "backbone": not_bb}}, ck / "not_a_backbone.ckpt"
     )
     w["ckpt"] = ck
+    # extract with the backbone rebuilt from the checkpoint (as docs/reproducing.md's `backbone: null`)
+    (root / "no_backbone.yaml").write_text("model:\n  init_args:\n    backbone: null\n")
+    w["no_backbone"] = root / "no_backbone.yaml"
     # -- detector features (for fit/validate --ckpt_path through a detector config)
     from types import SimpleNamespace
 
@@ -164,7 +167,8 @@ def _cmd(command: str, w: dict, out: Path, ckpt: Path | None = None, data: Path 
         "extract": [
             "extract",
             *ext,
-            "--model.init_args.backbone=null",
+            "--config",
+            str(w["no_backbone"]),
             f"--model.init_args.predictor_checkpoint={ckpt}",
         ],
         "monitor replay": [
