@@ -1,4 +1,4 @@
-"""`foresight data ...`: synth, convert, validate, inspect and split rollout shards."""
+"""`foresight data ...`: synth, sim, convert, validate, inspect and split rollout shards."""
 
 from __future__ import annotations
 
@@ -50,6 +50,12 @@ def _synth(args: argparse.Namespace) -> int:
         f"({took:.1f} s)"
     )
     return 0
+
+
+def _sim(args: argparse.Namespace) -> int:
+    from foresight_pl.data.sim.cli import run_sim
+
+    return run_sim(args, _writer_kwargs(args))
 
 
 def _convert(args: argparse.Namespace) -> int:
@@ -108,7 +114,7 @@ def _split(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     """The argparse tree of `foresight data`."""
     parser = argparse.ArgumentParser(prog="foresight data", description=__doc__)
-    sub = parser.add_subparsers(dest="command", metavar="{synth,convert,validate,inspect,split}", required=True)
+    sub = parser.add_subparsers(dest="command", metavar="{synth,sim,convert,validate,inspect,split}", required=True)
 
     p = sub.add_parser("synth", help="generate synthetic long-horizon tabletop rollouts")
     p.add_argument("--out", required=True, help="output shard directory")
@@ -117,6 +123,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--size", type=int, default=64, help="image side in pixels")
     _add_writer_options(p)
     p.set_defaults(func=_synth)
+
+    p = sub.add_parser("sim", help="simulate PyBullet Franka Panda rollouts (needs foresight-pl[sim])")
+    from foresight_pl.data.sim.cli import add_sim_options
+
+    add_sim_options(p)
+    _add_writer_options(p)
+    p.set_defaults(func=_sim)
 
     p = sub.add_parser("convert", help="import rollouts from another format")
     conv = p.add_subparsers(dest="format", metavar="{" + ",".join(CONVERTERS) + "}", required=True)

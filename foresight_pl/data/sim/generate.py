@@ -1,0 +1,213 @@
+"""`foresight data sim`: simulate episodes in worker processes, cache each one, then write rollout shards.
+
+Resumable: every finished episode is kept in OUT/.sim-parts/ (one .npz each) until the shards and
+index.json are written, so a re-run with the same settings simulates only the missing episodes.
+Deterministic: episode i depends only on (settings, seed, i), never on the worker or on the others.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from foresight_pl.data.schema import INDEX_FILE, Episode, ShardIndex
+from foresight_pl.data.sim.rollout import GENERATOR, SimConfig, simulate_episode
+from foresight_pl.errors import DataError
+
+PARTS = ".sim-parts"
+WRIST_DIR = "wrist"
+
+_WORLD: Any = None  # one physics client per worker process
+_CFG: SimConfig | None = None
+
+
+def _init_worker(cfg: SimConfig) -> None:
+    global _WORLD, _CFG
+    from foresight_pl.data.sim.engine import World
+
+    _CFG = cfg
+    _WORLD = World(cfg.size, cfg.camera, orient=cfg.action == "pose")
+
+
+def _part_path(parts: Path, index: int) -> Path:
+    return parts / f"ep{index:05d}.npz"
+
+
+def _save_part(parts: Path, index: int, result) -> None:
+    ep: Episode = result.episode
+    arrays = {
+        "frames": ep.frames,
+        "chunks": ep.chunks,
+        "states": ep.states,
+        "policy": ep.policy_features,
+        "meta": np.frombuffer(
+            json.dumps(
+                {
+                    "label": ep.label,
+                    "onset": ep.failure_onset,
+                    "extra": ep.extra,
+                    "seconds": result.seconds,
+                    "counterfactuals": result.counterfactuals,
+                }
+            ).encode(),
+            np.uint8,
+        ),
+    }
+    if result.wrist is not None:
+        arrays["wrist"] = result.wrist
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    tmp = _part_path(parts, index).with_suffix(".tmp")
+    tmp.write_bytes(buf.getvalue())
+    os.replace(tmp, _part_path(parts, index))  # atomic: a killed run never leaves half a part
+
+
+def _work(args: tuple[Path, int, int]) -> tuple[int, int, int, float, str | None]:
+    parts, seed, index = args
+    result = simulate_episode(_WORLD, _CFG, seed, index)
+    _save_part(parts, index, result)
+    ep = result.episode
+    return index, ep.label, ep.num_calls, result.seconds, ep.extra["failure_kind"]
+
+
+def load_part(parts: Path, index: int, cfg: SimConfig, wrist: bool = False) -> tuple[Episode, dict[str, Any]]:
+    """Episode `index` from its cached part (wrist frames instead of the scene frames with `wrist`)."""
+    with np.load(_part_path(parts, index), allow_pickle=False) as z:
+        meta = json.loads(z["meta"].tobytes())
+        ep = Episode(
+            episode_id=f"ep{index:05d}",
+            label=int(meta["label"]),
+            task=cfg.task,
+            policy="scripted-ik",
+            exec_horizon=cfg.exec_horizon,
+            frames=z["wrist" if wrist else "frames"],
+            chunks=z["chunks"],
+            states=z["states"],
+            policy_features=z["policy"],
+            failure_onset=meta["onset"],
+            extra=meta["extra"],
+        )
+    return ep, meta
+
+
+def _settings(cfg: SimConfig, seed: int) -> dict[str, Any]:
+    return {"generator": GENERATOR, "seed": int(seed), **cfg.describe()}
+
+
+def _open_parts(out: Path, cfg: SimConfig, seed: int, overwrite: bool) -> Path:
+    if (out / INDEX_FILE).exists() and not overwrite:
+        raise DataError(f"{out}: already holds a data set (index.json); choose an empty directory or --overwrite")
+    parts = out / PARTS
+    settings = _settings(cfg, seed)
+    file = parts / "settings.json"
+    if parts.is_dir() and file.is_file():
+        old = json.loads(file.read_text())
+        if old != settings and not overwrite:
+            changed = sorted(k for k in set(old) | set(settings) if old.get(k) != settings.get(k))
+            raise DataError(
+                f"{parts}: holds a partial run with other settings ({', '.join(changed)} differ); "
+                "re-run with the same settings to resume, or --overwrite to start again"
+            )
+        if old != settings:
+            shutil.rmtree(parts)
+    parts.mkdir(parents=True, exist_ok=True)
+    file.write_text(json.dumps(settings, indent=1) + "\n")
+    return parts
+
+
+def simulate_parts(
+    out: Path, cfg: SimConfig, episodes: int, seed: int, workers: int = 1, overwrite: bool = False,
+    progress: bool = True,
+) -> tuple[Path, list[int]]:  # fmt: skip
+    """Simulate the episodes missing from OUT/.sim-parts; returns the parts folder and the indices done now."""
+    parts = _open_parts(out, cfg, seed, overwrite)
+    todo = [i for i in range(episodes) if not _part_path(parts, i).is_file()]
+    from tqdm import tqdm
+
+    bar = tqdm(total=episodes, initial=episodes - len(todo), desc=f"sim {cfg.task}", unit="ep", disable=not progress)
+    fails = sum(
+        json.loads(np.load(_part_path(parts, i))["meta"].tobytes())["label"]
+        for i in range(episodes)
+        if i not in set(todo)
+    )
+    done = episodes - len(todo)
+    jobs = [(parts, seed, i) for i in todo]
+    if workers <= 1 or len(todo) <= 1:
+        _init_worker(cfg)
+        results: Iterator = map(_work, jobs)
+    else:
+        import multiprocessing as mp
+
+        # spawn: a forked child would share the parent's state (and any threads torch started)
+        pool = mp.get_context("spawn").Pool(min(workers, len(todo)), initializer=_init_worker, initargs=(cfg,))
+        results = pool.imap_unordered(_work, jobs)
+    try:
+        for _, label, _, _, _ in results:
+            done += 1
+            fails += label
+            bar.update(1)
+            bar.set_postfix(failures=f"{fails / done:.0%}")
+    finally:
+        bar.close()
+        if workers > 1 and len(todo) > 1:
+            pool.close()
+            pool.join()
+    return parts, todo
+
+
+def write_sim(
+    out_dir: str | os.PathLike,
+    cfg: SimConfig,
+    episodes: int,
+    seed: int = 0,
+    workers: int = 1,
+    *,
+    overwrite: bool = False,
+    progress: bool = True,
+    keep_parts: bool = False,
+    **writer_kwargs: Any,
+) -> ShardIndex:
+    """Simulate `episodes` episodes of `cfg` and write them as rollout shards (+ OUT/wrist with cfg.wrist)."""
+    from foresight_pl.data.shards import write_rollout_shards
+
+    cfg.check()
+    if episodes < 1:
+        raise DataError(f"--episodes: expected at least 1, found {episodes}")
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise DataError(f"{out}: expected a directory for the shards, found a file")
+    parts, _ = simulate_parts(out, cfg, episodes, seed, workers, overwrite, progress)
+    name = f"sim-{cfg.task}"
+    index = write_rollout_shards(
+        (load_part(parts, i, cfg)[0] for i in range(episodes)), out, dataset=name, overwrite=True, **writer_kwargs
+    )
+    if cfg.wrist:
+        write_rollout_shards(
+            (load_part(parts, i, cfg, wrist=True)[0] for i in range(episodes)),
+            out / WRIST_DIR,
+            dataset=f"{name}-wrist",
+            overwrite=True,
+            **writer_kwargs,
+        )
+    stats = [load_part(parts, i, cfg)[1] for i in range(episodes)]
+    (out / "sim_settings.json").write_text(
+        json.dumps(
+            {
+                **_settings(cfg, seed),
+                "episodes": episodes,
+                "seconds_per_episode": [round(m["seconds"], 3) for m in stats],
+            },
+            indent=1,
+        )
+        + "\n"
+    )
+    if not keep_parts:
+        shutil.rmtree(parts)
+    return index
