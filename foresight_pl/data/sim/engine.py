@@ -67,10 +67,8 @@ def _quiet_stdout():
         os.dup2(null, 1)
         yield
     finally:
-        try:  # the C library buffers stdout: flush it while it still points at /dev/null
+        with contextlib.suppress(OSError, AttributeError):  # flush C stdio while it points at /dev/null
             ctypes.CDLL(None).fflush(None)
-        except (OSError, AttributeError):  # pragma: no cover - no libc symbol table (not Linux/macOS)
-            pass
         os.dup2(saved, 1)
         os.close(saved)
         os.close(null)
@@ -133,11 +131,12 @@ class World:
         )  # fmt: skip
         c.changeConstraint(gear, gearRatio=-1, erp=0.1, maxForce=50)
         self.bodies = []
-        pos, orn = self.eef_pose()
+        pos, _ = self.eef_pose()
         self.target = np.array(pos)
         self.target_yaw = 0.0
         self.down = c.getQuaternionFromEuler((math.pi, 0.0, 0.0))
         self.grip_cmd = -1.0
+        self.finger_force = FINGER_FORCE  # lowered by the slip perturbation
         self._command()
 
     def _static_box(self, half, pos, rgba, collide: bool = True) -> int:
@@ -239,7 +238,7 @@ class World:
         width = 0.0 if self.grip_cmd > 0 else FINGER_OPEN
         c.setJointMotorControlArray(
             self.robot, FINGER_JOINTS, self.pb.POSITION_CONTROL, targetPositions=[width, width],
-            forces=[FINGER_FORCE] * 2,
+            forces=[self.finger_force] * 2,
         )  # fmt: skip
 
     def act(self, action: np.ndarray) -> None:

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from foresight_pl.data.sim.engine import FRICTION, World
+from foresight_pl.data.sim.engine import FINGER_FORCE, FRICTION, World
 from foresight_pl.data.sim.expert import CARRY, LOWER, ExpertState, knock_sweep
 from foresight_pl.data.sim.tasks import Scene
 
@@ -33,7 +33,8 @@ class Levels:
     noise_rho: float = 0.9  # per-action correlation of the noise
     grasp_offset: tuple[float, float] = (0.028, 0.042)  # m, horizontal offset of one grasp
     release_at: tuple[float, float] = (0.15, 0.95)  # fraction of the carry after which the fingers open
-    slip_friction: float = 0.02  # lateral friction of the slipping object
+    slip_friction: float = 0.3  # lateral friction of the slipping object ...
+    slip_force: float = 0.5  # ... and the finger force (N) while it slips: 2 x 0.5 x 0.45 N < its weight
     stall_start: tuple[float, float] = (0.05, 0.6)  # the policy freezes at this fraction of the budget ...
     stall_length: tuple[float, float] = (0.3, 0.7)  # ... for this fraction of the budget (then times out or not)
 
@@ -54,7 +55,8 @@ class Perturbation:
     noise: np.ndarray = field(default_factory=lambda: np.zeros(3))
     slipped_body: int | None = None
     fire_step: int = -1  # executed step of first_call at which a release / slip fires
-    slip_friction: float = 0.02
+    slip_friction: float = 0.3
+    slip_force: float = 0.5
     stalled: bool = False  # the current call is frozen (timeout): the expert does not advance
 
     def params(self) -> dict:
@@ -94,6 +96,7 @@ def sample(task: str, n_sub: int, levels: Levels, rng: np.random.Generator) -> P
         fraction=lerp(levels.release_at, u[6]),
         stall=(lerp(levels.stall_start, u[7]), lerp(levels.stall_length, u[8])),
         slip_friction=levels.slip_friction,
+        slip_force=levels.slip_force,
     )
 
 
@@ -162,6 +165,7 @@ def before_step(p: Perturbation, world: World, scene: Scene, k: int, call: int) 
         body = world.held()
         if body is not None:
             world.c.changeDynamics(body, -1, lateralFriction=p.slip_friction)
+            world.finger_force = p.slip_force
             p.slipped_body = body
 
 
@@ -172,6 +176,7 @@ def after_call(
     """Perturbations that act at a call boundary: the knock sweep, restoring a slipped object's friction."""
     if p.slipped_body is not None and world.held() != p.slipped_body:
         world.c.changeDynamics(p.slipped_body, -1, lateralFriction=FRICTION)
+        world.finger_force = FINGER_FORCE
         p.slipped_body = None
     if p.kind == "knock" and not p.fired and st.check == p.sub:
         p.fired = True

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from foresight_pl.data.schema import Episode
-from foresight_pl.data.sim.engine import FRICTION, STATE_DIM, World
+from foresight_pl.data.sim.engine import FINGER_FORCE, FRICTION, STATE_DIM, World
 from foresight_pl.data.sim.expert import Expert, ExpertState
 from foresight_pl.data.sim.perturb import (
     Levels,
@@ -164,8 +164,9 @@ def _run_calls(
 def _counterfactual(world: World, cfg: SimConfig, scene: Scene, snap, st: ExpertState, start: int, budget: int) -> bool:
     """Does the unperturbed expert reach the goal from a snapshot, within the remaining budget?"""
     world.restore(snap)
-    for b in scene.bodies:  # no perturbation from here on (a slip's low friction ends)
+    for b in scene.bodies:  # no perturbation from here on (a slip's low friction and force end)
         world.c.changeDynamics(b, -1, lateralFriction=FRICTION)
+    world.finger_force = FINGER_FORCE
     expert = Expert(TASKS[cfg.task], scene, scene.subgoals, orient=cfg.action == "pose")
     _run_calls(world, cfg, scene, expert, replace(st, knock=()), start, budget)
     world.settle(SETTLE_STEPS)
