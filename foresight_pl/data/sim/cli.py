@@ -29,6 +29,9 @@ def add_sim_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--perturb-prob", type=float, default=Levels().prob, help="share of episodes with a perturbation (0.6)"
     )
+    p.add_argument(
+        "--perturbations", default=None, help="comma-separated kinds to draw from (default: all of the task's)"
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -47,6 +50,7 @@ def run_sim(args: argparse.Namespace, writer_kwargs: dict[str, Any]) -> int:
         max_calls=args.max_calls,
         wrist=args.wrist,
         levels=Levels(prob=args.perturb_prob),
+        kinds=None if args.perturbations is None else tuple(k.strip() for k in args.perturbations.split(",")),
     ).check()
     start = time.perf_counter()
     overwrite = writer_kwargs.pop("overwrite")

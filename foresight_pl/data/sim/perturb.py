@@ -75,12 +75,14 @@ class Perturbation:
         return d
 
 
-def sample(task: str, n_sub: int, levels: Levels, rng: np.random.Generator) -> Perturbation:
-    """Draw the perturbation of one episode (None kind with probability 1 - prob)."""
+def sample(
+    task: str, n_sub: int, levels: Levels, rng: np.random.Generator, kinds: tuple[str, ...] | None = None
+) -> Perturbation:
+    """Draw the perturbation of one episode (None kind with probability 1 - prob) from `kinds` (default all)."""
     u = rng.random(9)  # a fixed number of draws: levels never shift the random stream
     if u[0] >= levels.prob:
         return Perturbation(None)
-    kinds = TASK_KINDS[task]
+    kinds = kinds or TASK_KINDS[task]
     kind = kinds[int(u[1] * len(kinds))]
     sub = int(u[2] * n_sub)
     if kind == "wrong_order":

@@ -18,6 +18,7 @@ from foresight_pl.data.schema import Episode
 from foresight_pl.data.sim.engine import FINGER_FORCE, FRICTION, STATE_DIM, World
 from foresight_pl.data.sim.expert import Expert, ExpertState
 from foresight_pl.data.sim.perturb import (
+    TASK_KINDS,
     Levels,
     Perturbation,
     after_call,
@@ -52,6 +53,7 @@ class SimConfig:
     max_calls: int | None = None  # time budget (None = 30 per subgoal + 15)
     wrist: bool = False
     levels: Levels = field(default_factory=Levels)
+    kinds: tuple[str, ...] | None = None  # perturbation kinds to draw from (None = all of the task's)
 
     @property
     def num_objects(self) -> int:
@@ -82,6 +84,11 @@ class SimConfig:
             )
         if self.max_calls is not None and self.max_calls < 2:
             raise ConfigError(f"sim max_calls: expected at least 2, found {self.max_calls}")
+        allowed = TASK_KINDS[self.task]
+        if self.kinds is not None and (not self.kinds or any(k not in allowed for k in self.kinds)):
+            raise ConfigError(
+                f"sim perturbations for task {self.task!r}: expected some of {list(allowed)}, found {list(self.kinds)}"
+            )
         if not 0.0 <= self.levels.prob <= 1.0:
             raise ConfigError(f"sim perturbation probability: expected 0..1, found {self.levels.prob}")
         return self
@@ -92,6 +99,7 @@ class SimConfig:
         d["n"] = self.num_objects
         d["max_calls"] = self.budget
         d["levels"] = {k: list(v) if isinstance(v, tuple) else v for k, v in self.levels.__dict__.items()}
+        d["kinds"] = list(self.kinds or TASK_KINDS[self.task])
         return d
 
 
@@ -179,7 +187,7 @@ def simulate_episode(world: World, cfg: SimConfig, seed: int, index: int) -> Sim
     task = TASKS[cfg.task]
     budget = cfg.budget
     scene, rng_p = _setup(world, cfg, seed, index)
-    p = sample(cfg.task, len(scene.subgoals), cfg.levels, rng_p)
+    p = sample(cfg.task, len(scene.subgoals), cfg.levels, rng_p, cfg.kinds)
     believed = believed_subgoals(p, scene.subgoals, cfg.task)
     expert = Expert(task, scene, believed, orient=cfg.action == "pose")
     if p.kind == "grasp_offset":
@@ -189,6 +197,9 @@ def simulate_episode(world: World, cfg: SimConfig, seed: int, index: int) -> Sim
     world.settle(SETTLE_STEPS)
     success = task.success(world, scene)
     label = 0 if success else 1
+    final_objects = [
+        [*(round(float(v), 4) for v in world.body_pose(b)[0]), round(world.tilt(b), 3)] for b in scene.bodies
+    ]
     T = len(rec["chunks"])
     onset, n_cf = None, 0
     if label == 1:
@@ -217,6 +228,10 @@ def simulate_episode(world: World, cfg: SimConfig, seed: int, index: int) -> Sim
         "perturbation": p.params(),
         "failure_kind": kind,
         "budget": int(budget),
+        "perturbation_call": p.first_call,
+        # final simulator state (after settling): x, y, z and tilt (rad) of every object, in object order
+        "final_objects": final_objects,
+        "targets": [[round(float(v), 4) for v in xy] for xy in scene.targets],
         "camera": cfg.camera,
         "action_space": cfg.action,
     }
