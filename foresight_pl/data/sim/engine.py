@@ -37,7 +37,7 @@ STATE_DIM = 16  # 7 joint angles, 2 finger positions, EEF xyz, EEF quaternion (x
 
 # name -> (eye, target, fov in degrees) of the scene camera
 CAMERAS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float], float]] = {
-    "front": ((0.88, 0.0, 0.58), (0.46, 0.0, 0.0), 56.0),  # facing the robot across the table
+    "front": ((0.9, 0.0, 0.7), (0.45, 0.0, 0.02), 44.0),  # facing the robot across the table
     "side": ((0.5, -1.0, 0.7), (0.5, 0.0, 0.02), 50.0),  # from the robot's right
     "top": ((0.5, 0.0, 1.3), (0.5, 0.0, 0.0), 50.0),  # straight down
 }
@@ -89,6 +89,28 @@ def _pb():
     return pybullet, pybullet_data, bullet_client
 
 
+LINK_RGBA = (0.93, 0.93, 0.95, 1.0)  # the Panda's white shells
+DARK_RGBA = (0.22, 0.22, 0.25, 1.0)  # joints 7 and 8 and the fingers
+_DARK_LINKS = (6, 7, 9, 10)
+
+
+def low_poly_panda(data_dir: str, cache_dir: str) -> str:
+    """A copy of pybullet_data's panda.urdf whose visuals are its collision meshes (3.5k instead of 100k
+    triangles: the CPU renderer draws a frame about 4x faster); returns the file path."""
+    src = os.path.join(data_dir, "franka_panda", "panda.urdf")
+    meshes = os.path.join(data_dir, "franka_panda", "meshes")
+    out = os.path.join(cache_dir, "panda_low_poly.urdf")
+    if not os.path.isfile(out):
+        text = open(src).read()
+        text = text.replace("package://meshes/visual/", "package://meshes/collision/")
+        text = text.replace("package://meshes/", meshes + "/")
+        tmp = f"{out}.{os.getpid()}.tmp"
+        with open(tmp, "w") as f:
+            f.write(text)
+        os.replace(tmp, out)  # atomic: parallel workers may write it at the same time
+    return out
+
+
 class World:
     """One PyBullet physics client (DIRECT, CPU) holding the Panda, the table and the task's bodies."""
 
@@ -98,6 +120,11 @@ class World:
         with _quiet_stdout():
             self.c = bc.BulletClient(connection_mode=pb.DIRECT)
         self.c.setAdditionalSearchPath(data.getDataPath())
+        import tempfile
+
+        cache = os.path.join(tempfile.gettempdir(), f"foresight-sim-{os.getuid()}")
+        os.makedirs(cache, exist_ok=True)
+        self.urdf = low_poly_panda(data.getDataPath(), cache)
         self.size = size
         self.orient = orient  # 7-D delta pose actions (else orientation stays pointing down, yaw fixed)
         eye, target, fov = CAMERAS[camera]
@@ -118,7 +145,9 @@ class World:
         c.changeVisualShape(floor, -1, rgbaColor=FLOOR_RGBA)
         half = (TABLE_HALF[0], TABLE_HALF[1], TABLE_HEIGHT / 2)
         self.table = self._static_box(half, (*TABLE_CENTRE, -TABLE_HEIGHT / 2), TABLE_RGBA)
-        self.robot = c.loadURDF("franka_panda/panda.urdf", (0, 0, 0), useFixedBase=True)
+        self.robot = c.loadURDF(self.urdf, (0, 0, 0), useFixedBase=True)
+        for link in range(-1, c.getNumJoints(self.robot)):
+            c.changeVisualShape(self.robot, link, rgbaColor=DARK_RGBA if link in _DARK_LINKS else LINK_RGBA)
         for j, q in zip(ARM_JOINTS, REST_Q):
             c.resetJointState(self.robot, j, q)
         for j in FINGER_JOINTS:

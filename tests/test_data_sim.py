@@ -1,0 +1,173 @@
+"""`foresight data sim`: PyBullet Franka rollouts — expert, perturbations, labels, onsets, determinism, CLI.
+
+Small settings keep it fast: 16 px frames, two objects per task. Outcomes are checked against the final
+object poses with geometry written out here (not the tasks' own predicates).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pybullet", reason="the `sim` extra (pip install -e '.[sim]') is not installed")
+
+from foresight_pl.data.shards import iter_episodes, read_index  # noqa: E402
+from foresight_pl.data.sim.engine import World  # noqa: E402
+from foresight_pl.data.sim.generate import simulate_parts, write_sim  # noqa: E402
+from foresight_pl.data.sim.perturb import Levels  # noqa: E402
+from foresight_pl.data.sim.rollout import SimConfig, simulate_episode  # noqa: E402
+from foresight_pl.data.sim.tasks import BAR_HALF, BIN_INNER, CUBE_H, PAD_HALF  # noqa: E402
+from foresight_pl.data.validate import validate_dataset  # noqa: E402
+from foresight_pl.errors import ConfigError  # noqa: E402
+
+SIZE = 16
+
+
+def _cfg(task: str, prob: float = 0.0, kinds: tuple[str, ...] | None = None) -> SimConfig:
+    return SimConfig(task=task, n=2, size=SIZE, levels=Levels(prob=prob), kinds=kinds).check()
+
+
+def goal_holds(task: str, extra: dict) -> bool:
+    """The goal, recomputed from the final poses [x, y, z, tilt] and targets in the episode's meta."""
+    objs, targets, order = extra["final_objects"], extra["targets"], extra["order"]
+    if task == "stack":  # cube order[i] sits at level i on the pad, each on the one below
+        for level, j in enumerate(order):
+            x, y, z, tilt = objs[j]
+            ref = targets[0] if level == 0 else objs[order[level - 1]][:2]
+            tol = PAD_HALF if level == 0 else 0.6 * CUBE_H
+            if abs(z - (2 * level + 1) * CUBE_H) > 0.012 or tilt > 0.15 or max(abs(x - ref[0]), abs(y - ref[1])) > tol:
+                return False
+        return True
+    if task == "bins":  # cube j inside bin j
+        return all(max(abs(o[0] - t[0]), abs(o[1] - t[1])) < BIN_INNER for o, t in zip(objs, targets))
+    # upright: bar j standing on pad j
+    return all(
+        max(abs(o[0] - t[0]), abs(o[1] - t[1])) < PAD_HALF and o[3] < 0.15 and abs(o[2] - BAR_HALF[2]) < 0.01
+        for o, t in zip(objs, targets)
+    )
+
+
+@pytest.fixture(scope="module")
+def world():
+    w = World(SIZE)
+    yield w
+    w.close()
+
+
+@pytest.mark.parametrize("task", ["stack", "bins", "upright"])
+def test_unperturbed_expert_succeeds(world, task):
+    for index in (0, 1):
+        ep = simulate_episode(world, _cfg(task), seed=3, index=index).episode
+        ep.validate()
+        assert ep.label == 0 and ep.failure_onset is None and ep.extra["failure_kind"] is None
+        assert goal_holds(task, ep.extra), ep.extra["final_objects"]
+        assert ep.frames.shape[1:] == (SIZE, SIZE, 3) and ep.chunks.shape[1:] == (8, 4) and ep.states.shape[1] == 16
+        assert 15 < ep.num_calls < ep.extra["budget"]  # multi-stage: dozens of calls, done before the budget
+
+
+# (task, kind, episode index): under this perturbation this episode fails (found once; the data are deterministic)
+FAILURES = [
+    ("stack", "action_noise", 0),
+    ("stack", "grasp_offset", 1),
+    ("stack", "premature_release", 0),
+    ("stack", "slip", 0),
+    ("stack", "knock", 0),
+    ("stack", "wrong_order", 0),
+    ("bins", "timeout", 0),
+    ("bins", "wrong_order", 0),
+    ("upright", "knock", 0),
+]
+
+
+@pytest.mark.parametrize(("task", "kind", "index"), FAILURES)
+def test_each_failure_kind_happens_under_its_perturbation(world, task, kind, index):
+    ep = simulate_episode(world, _cfg(task, 1.0, (kind,)), seed=0, index=index).episode
+    ep.validate()
+    assert ep.label == 1 and ep.extra["failure_kind"] == kind
+    assert not goal_holds(task, ep.extra)  # the final state really misses the goal
+    first = ep.extra["perturbation_call"]
+    assert first is not None and first <= ep.failure_onset < ep.num_calls - 1 or ep.failure_onset < ep.num_calls
+    assert ep.failure_onset >= first  # nothing is lost before the perturbation acts
+    assert ep.failure_onset < ep.num_calls  # the onset lies inside the episode
+
+
+def test_same_seed_same_episode_whatever_came_before(world):
+    cfg = _cfg("stack", 0.6)
+    fresh = World(SIZE)
+    try:
+        a = simulate_episode(fresh, cfg, seed=7, index=2).episode
+    finally:
+        fresh.close()
+    simulate_episode(world, cfg, seed=7, index=5)  # another episode first, in the same physics client
+    b = simulate_episode(world, cfg, seed=7, index=2).episode
+    assert np.array_equal(a.frames, b.frames) and np.array_equal(a.chunks, b.chunks)
+    assert a.label == b.label and a.failure_onset == b.failure_onset and a.extra == b.extra
+    c = simulate_episode(world, cfg, seed=8, index=2).episode
+    assert c.frames.shape != a.frames.shape or not np.array_equal(c.frames, a.frames)
+
+
+def test_write_resume_and_validate(tmp_path):
+    cfg = _cfg("bins", 0.0)
+    out = tmp_path / "sim"
+    _, todo = simulate_parts(out, cfg, 1, seed=1, progress=False)  # an interrupted run: one episode cached
+    assert todo == [0]
+    _, todo = simulate_parts(out, cfg, 2, seed=1, progress=False)
+    assert todo == [1]  # the cached episode is not simulated again
+    index = write_sim(out, cfg, 2, seed=1, progress=False)
+    assert [e.episode_id for e in index.episodes] == ["ep00000", "ep00001"] and index.dataset == "sim-bins"
+    assert validate_dataset(out).ok and not (out / ".sim-parts").exists()
+    assert read_index(out).action_dim == 4 and json.loads((out / "sim_settings.json").read_text())["seed"] == 1
+    eps = list(iter_episodes(out))
+    w = World(SIZE)
+    try:
+        again = simulate_episode(w, cfg, seed=1, index=1).episode
+    finally:
+        w.close()
+    assert np.array_equal(eps[1].frames, again.frames) and np.array_equal(eps[1].chunks, again.chunks)
+
+
+def test_config_errors_name_the_field():
+    with pytest.raises(ConfigError, match="expected one of"):
+        SimConfig(task="juggle").check()
+    with pytest.raises(ConfigError, match=r"expected 2\.\.5, found 9"):
+        SimConfig(task="stack", n=9).check()
+    with pytest.raises(ConfigError, match=r"expected 16\.\.512 pixels, found 8"):
+        SimConfig(size=8).check()
+    with pytest.raises(ConfigError, match="knock"):
+        SimConfig(task="bins", kinds=("knock",)).check()
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["--task", "juggle"], "sim task: expected one of"),
+        (["--task", "stack", "--objects", "7"], "number of objects expected 2..5, found 7"),
+        (["--size", "4"], "sim image size: expected 16..512 pixels, found 4"),
+    ],
+)
+def test_console_script_reports_bad_settings_in_one_line(tmp_path, args, needle):
+    result = subprocess.run(
+        [sys.executable, "-m", "foresight_pl", "data", "sim", "--out", str(tmp_path / "o"), *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("foresight: error: ") and needle in lines[0], result.stderr
+    assert not (tmp_path / "o").exists()  # nothing written
+
+
+def test_wrong_order_onset_is_when_the_wrong_cube_lands(world):
+    """Hand-checkable onset: stacking the wrong cube is lost once it is released on the pad or tower."""
+    ep = simulate_episode(world, _cfg("stack", 1.0, ("wrong_order",)), seed=0, index=0).episode
+    grip = ep.chunks[:, : ep.exec_horizon, -1]  # executed gripper commands per call
+    releases = [t for t in range(1, ep.num_calls) if grip[t - 1].max() > 0 and grip[t].min() < 0]
+    k = ep.extra["perturbation"]["subgoal"]
+    # the wrong cube is the one placed at level k: its release is the (k+1)-th release
+    assert math.isclose(ep.failure_onset, releases[k], abs_tol=2), (ep.failure_onset, releases)
