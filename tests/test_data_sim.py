@@ -6,8 +6,8 @@ object poses with geometry written out here (not the tasks' own predicates).
 
 from __future__ import annotations
 
+import functools
 import json
-import math
 import subprocess
 import sys
 
@@ -16,14 +16,14 @@ import pytest
 
 pytest.importorskip("pybullet", reason="the `sim` extra (pip install -e '.[sim]') is not installed")
 
-from foresight_pl.data.shards import iter_episodes, read_index  # noqa: E402
-from foresight_pl.data.sim.engine import World  # noqa: E402
-from foresight_pl.data.sim.generate import simulate_parts, write_sim  # noqa: E402
-from foresight_pl.data.sim.perturb import Levels  # noqa: E402
-from foresight_pl.data.sim.rollout import SimConfig, simulate_episode  # noqa: E402
-from foresight_pl.data.sim.tasks import BAR_HALF, BIN_INNER, CUBE_H, PAD_HALF  # noqa: E402
-from foresight_pl.data.validate import validate_dataset  # noqa: E402
-from foresight_pl.errors import ConfigError  # noqa: E402
+from foresight_pl.data.shards import iter_episodes, read_index
+from foresight_pl.data.sim.engine import World
+from foresight_pl.data.sim.generate import simulate_parts, write_sim
+from foresight_pl.data.sim.perturb import Levels
+from foresight_pl.data.sim.rollout import SimConfig, simulate_episode
+from foresight_pl.data.sim.tasks import BAR_HALF, BIN_INNER, CUBE_H, PAD_HALF
+from foresight_pl.data.validate import validate_dataset
+from foresight_pl.errors import ConfigError
 
 SIZE = 16
 
@@ -52,17 +52,21 @@ def goal_holds(task: str, extra: dict) -> bool:
     )
 
 
-@pytest.fixture(scope="module")
-def world():
-    w = World(SIZE)
-    yield w
-    w.close()
+_WORLD: list[World] = []
+
+
+@functools.cache
+def episode(task: str, seed: int, index: int, prob: float = 0.0, kind: str | None = None):
+    """One simulated episode (cached: several tests read the same one), in one shared physics client."""
+    if not _WORLD:
+        _WORLD.append(World(SIZE))
+    return simulate_episode(_WORLD[0], _cfg(task, prob, None if kind is None else (kind,)), seed, index).episode
 
 
 @pytest.mark.parametrize("task", ["stack", "bins", "upright"])
-def test_unperturbed_expert_succeeds(world, task):
+def test_unperturbed_expert_succeeds(task):
     for index in (0, 1):
-        ep = simulate_episode(world, _cfg(task), seed=3, index=index).episode
+        ep = episode(task, 3, index)
         ep.validate()
         assert ep.label == 0 and ep.failure_onset is None and ep.extra["failure_kind"] is None
         assert goal_holds(task, ep.extra), ep.extra["final_objects"]
@@ -74,41 +78,66 @@ def test_unperturbed_expert_succeeds(world, task):
 FAILURES = [
     ("stack", "action_noise", 0),
     ("stack", "grasp_offset", 1),
-    ("stack", "premature_release", 0),
+    ("upright", "premature_release", 1),
     ("stack", "slip", 0),
-    ("stack", "knock", 0),
-    ("stack", "wrong_order", 0),
-    ("bins", "timeout", 0),
-    ("bins", "wrong_order", 0),
     ("upright", "knock", 0),
+    ("bins", "wrong_order", 0),
+    ("bins", "timeout", 0),
 ]
 
 
 @pytest.mark.parametrize(("task", "kind", "index"), FAILURES)
-def test_each_failure_kind_happens_under_its_perturbation(world, task, kind, index):
-    ep = simulate_episode(world, _cfg(task, 1.0, (kind,)), seed=0, index=index).episode
+def test_each_failure_kind_happens_under_its_perturbation(task, kind, index):
+    ep = episode(task, 0, index, 1.0, kind)
     ep.validate()
     assert ep.label == 1 and ep.extra["failure_kind"] == kind
     assert not goal_holds(task, ep.extra)  # the final state really misses the goal
     first = ep.extra["perturbation_call"]
-    assert first is not None and first <= ep.failure_onset < ep.num_calls - 1 or ep.failure_onset < ep.num_calls
-    assert ep.failure_onset >= first  # nothing is lost before the perturbation acts
-    assert ep.failure_onset < ep.num_calls  # the onset lies inside the episode
+    assert first is not None and first <= ep.failure_onset < ep.num_calls  # after the perturbation acts, in the episode
+    clean = episode(task, 0, index, 0.0)  # the same scene without the perturbation succeeds
+    assert clean.label == 0 and goal_holds(task, clean.extra)
+    # before the perturbation acted the rollout is the unperturbed one, frame for frame
+    assert np.array_equal(ep.frames[: first + 1], clean.frames[: first + 1])
 
 
-def test_same_seed_same_episode_whatever_came_before(world):
-    cfg = _cfg("stack", 0.6)
+def _release_calls(ep) -> list[int]:
+    """Calls at which the executed gripper commands (+1 closes) first open after holding."""
+    grip = ep.chunks[:, : ep.exec_horizon, -1]
+    opening = [t for t in range(1, ep.num_calls) if grip[t - 1].max() > 0 and grip[t].min() < 0]
+    return [t for t in opening if t - 1 not in opening]
+
+
+def test_wrong_order_onset_is_when_the_wrong_cube_drops_into_a_bin():
+    """Hand-checkable onset: the goal is lost once a cube is released over the wrong bin (it is never taken out)."""
+    ep = episode("bins", 0, 0, 1.0, "wrong_order")
+    releases = _release_calls(ep)
+    k = ep.extra["perturbation"]["subgoal"]  # subgoals k and k+1 swap bins: the (k+1)-th release is the first wrong one
+    assert abs(ep.failure_onset - releases[k]) <= 1, (ep.failure_onset, releases)
+
+
+def test_timeout_onset_is_when_the_remaining_budget_no_longer_suffices():
+    ep = episode("bins", 0, 0, 1.0, "timeout")
+    clean = episode("bins", 0, 0, 0.0)
+    start = ep.extra["perturbation_call"]
+    assert ep.num_calls == ep.extra["budget"]  # it ran out of calls
+    # Frozen from `start`, the expert still needs the calls the clean run took from `start` to its last release
+    # (the goal holds once that cube is in). Resuming after call t it releases at t + 1 + needed, which must be
+    # a call of the episode: the goal is lost from t = T - needed - 1 on.
+    needed = _release_calls(clean)[-1] - start
+    assert abs(ep.failure_onset - (ep.num_calls - needed - 1)) <= 1, (ep.failure_onset, ep.num_calls, needed)
+
+
+def test_same_seed_same_episode_whatever_came_before():
+    a = episode("stack", 0, 0, 1.0, "slip")  # after many other episodes in the shared physics client
     fresh = World(SIZE)
     try:
-        a = simulate_episode(fresh, cfg, seed=7, index=2).episode
+        b = simulate_episode(fresh, _cfg("stack", 1.0, ("slip",)), seed=0, index=0).episode
     finally:
         fresh.close()
-    simulate_episode(world, cfg, seed=7, index=5)  # another episode first, in the same physics client
-    b = simulate_episode(world, cfg, seed=7, index=2).episode
     assert np.array_equal(a.frames, b.frames) and np.array_equal(a.chunks, b.chunks)
-    assert a.label == b.label and a.failure_onset == b.failure_onset and a.extra == b.extra
-    c = simulate_episode(world, cfg, seed=8, index=2).episode
-    assert c.frames.shape != a.frames.shape or not np.array_equal(c.frames, a.frames)
+    assert np.array_equal(a.states, b.states) and a.failure_onset == b.failure_onset and a.extra == b.extra
+    other = episode("stack", 3, 0)  # another seed: another scene
+    assert not np.array_equal(other.frames[0], a.frames[0])
 
 
 def test_write_resume_and_validate(tmp_path):
@@ -122,13 +151,10 @@ def test_write_resume_and_validate(tmp_path):
     assert [e.episode_id for e in index.episodes] == ["ep00000", "ep00001"] and index.dataset == "sim-bins"
     assert validate_dataset(out).ok and not (out / ".sim-parts").exists()
     assert read_index(out).action_dim == 4 and json.loads((out / "sim_settings.json").read_text())["seed"] == 1
-    eps = list(iter_episodes(out))
-    w = World(SIZE)
-    try:
-        again = simulate_episode(w, cfg, seed=1, index=1).episode
-    finally:
-        w.close()
-    assert np.array_equal(eps[1].frames, again.frames) and np.array_equal(eps[1].chunks, again.chunks)
+    stored = list(iter_episodes(out))[1]
+    again = episode("bins", 1, 1)  # the same episode simulated here, in another process and client
+    assert np.array_equal(stored.frames, again.frames) and np.array_equal(stored.chunks, again.chunks)
+    assert stored.extra == again.extra
 
 
 def test_config_errors_name_the_field():
@@ -161,13 +187,3 @@ def test_console_script_reports_bad_settings_in_one_line(tmp_path, args, needle)
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("foresight: error: ") and needle in lines[0], result.stderr
     assert not (tmp_path / "o").exists()  # nothing written
-
-
-def test_wrong_order_onset_is_when_the_wrong_cube_lands(world):
-    """Hand-checkable onset: stacking the wrong cube is lost once it is released on the pad or tower."""
-    ep = simulate_episode(world, _cfg("stack", 1.0, ("wrong_order",)), seed=0, index=0).episode
-    grip = ep.chunks[:, : ep.exec_horizon, -1]  # executed gripper commands per call
-    releases = [t for t in range(1, ep.num_calls) if grip[t - 1].max() > 0 and grip[t].min() < 0]
-    k = ep.extra["perturbation"]["subgoal"]
-    # the wrong cube is the one placed at level k: its release is the (k+1)-th release
-    assert math.isclose(ep.failure_onset, releases[k], abs_tol=2), (ep.failure_onset, releases)

@@ -8,6 +8,7 @@ import math
 import os
 import sys
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -101,12 +102,11 @@ def low_poly_panda(data_dir: str, cache_dir: str) -> str:
     meshes = os.path.join(data_dir, "franka_panda", "meshes")
     out = os.path.join(cache_dir, "panda_low_poly.urdf")
     if not os.path.isfile(out):
-        text = open(src).read()
+        text = Path(src).read_text()
         text = text.replace("package://meshes/visual/", "package://meshes/collision/")
         text = text.replace("package://meshes/", meshes + "/")
         tmp = f"{out}.{os.getpid()}.tmp"
-        with open(tmp, "w") as f:
-            f.write(text)
+        Path(tmp).write_text(text)
         os.replace(tmp, out)  # atomic: parallel workers may write it at the same time
     return out
 
