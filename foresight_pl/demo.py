@@ -3,7 +3,9 @@
 Stages (each reads what the previous one wrote under --out, so any of them can be re-run alone with
 ``--stages``):
 
-1-4. data      synthesise rollouts, validate, inspect, split into 3 folds (6:1:1 inside the non-test folds)
+1-4. data      simulate rollouts (PyBullet Franka Panda: stack, bins, upright; `--data synthetic` draws the
+               fast 2-D generator instead), validate, inspect, split into 3 folds (6:1:1 inside the
+               non-test folds)
 5.   predictor fit the tiny AC predictor (configs/predictor/tiny.yaml + configs/demo/predictor.yaml) on
                separately generated rollouts (another seed), so it has never seen a frame of the
                evaluation episodes
@@ -31,6 +33,8 @@ LATER_STAGES = (
     "evaluate with 3-fold cross-validation (foresight evaluate)",
 )
 STAGES = ("data", "predictor", "extract", "evaluate")
+DATA_KINDS = ("sim", "synthetic")
+SIM_TASKS = ("stack", "bins", "upright")  # the sim demo cycles through the three tasks, episode by episode
 TOTAL = 7  # numbered steps of the full demo
 MIN_EPISODES = 30
 
@@ -40,20 +44,43 @@ def _step(n: int, total: int, text: str) -> float:
     return time.perf_counter()
 
 
+def write_data(out: Path, data: str, episodes: int, seed: int, size: int, workers: int = 2):
+    """Demo rollouts into `out` (replacing what is there): PyBullet sim (three tasks) or the 2-D synthetic set."""
+    if data not in DATA_KINDS:
+        raise ConfigError(f"foresight demo --data: expected one of {list(DATA_KINDS)}, found {data!r}")
+    if data == "synthetic":
+        from foresight_pl.data.synthetic import write_synthetic
+
+        return write_synthetic(out, episodes, seed, size, overwrite=True)
+    from foresight_pl.data.sim.generate import write_sim
+    from foresight_pl.data.sim.rollout import SimConfig
+
+    cfgs = [SimConfig(task=t, size=size) for t in SIM_TASKS]
+    return write_sim(out, cfgs, episodes, seed, workers, overwrite=True)
+
+
 def run_demo(
-    out_dir: str | Path, episodes: int = 150, seed: int = 0, size: int = 64, *, total: int = 4, show_next: bool = True
+    out_dir: str | Path,
+    episodes: int = 150,
+    seed: int = 0,
+    size: int = 64,
+    *,
+    total: int = 4,
+    show_next: bool = True,
+    data: str = "sim",
+    workers: int = 2,
 ) -> dict[str, Any]:
-    """Synthesise rollouts into out_dir/rollouts, validate, inspect and split them; returns what was made."""
+    """Make rollouts in out_dir/rollouts, validate, inspect and split them; returns what was made."""
     from foresight_pl.data.inspection import format_inspection, inspect_dataset
     from foresight_pl.data.splits import make_splits
-    from foresight_pl.data.synthetic import write_synthetic
     from foresight_pl.data.validate import validate_dataset
 
     out = Path(out_dir)
     rollouts = out / "rollouts"
-    t0 = _step(1, total, f"synthesising {episodes} rollouts (seed {seed}, {size}x{size} px) -> {rollouts}")
+    what = "simulating" if data == "sim" else "synthesising"
+    t0 = _step(1, total, f"{what} {episodes} rollouts ({data}, seed {seed}, {size}x{size} px) -> {rollouts}")
     # the demo owns its output folder, so a re-run replaces the previous shards
-    index = write_synthetic(rollouts, episodes, seed, size, overwrite=True)
+    index = write_data(rollouts, data, episodes, seed, size, workers)
     print(f"      {index.num_calls} calls in {len(index.shards)} shards ({time.perf_counter() - t0:.1f} s)")
 
     t0 = _step(2, total, "validating every shard against index.json")
@@ -98,10 +125,12 @@ def _show(cmd: list[str]) -> None:
     print("      $ foresight " + " ".join(cmd), flush=True)
 
 
-def fit_predictor(out: Path, cfg: Path, pretrain_episodes: int, seed: int, size: int, epochs: int | None) -> Path:
+def fit_predictor(
+    out: Path, cfg: Path, pretrain_episodes: int, seed: int, size: int, epochs: int | None, data: str = "sim",
+    workers: int = 2,
+) -> Path:  # fmt: skip
     """Stage 5: generate the predictor's own rollouts, split them, fit the tiny AC predictor: -> best.ckpt."""
     from foresight_pl.data.splits import make_splits
-    from foresight_pl.data.synthetic import write_synthetic
     from foresight_pl.lightning_cli import run_lightning_cli
 
     if pretrain_episodes < 6:
@@ -110,7 +139,7 @@ def fit_predictor(out: Path, cfg: Path, pretrain_episodes: int, seed: int, size:
         )
     pretrain = out / "pretrain"
     t0 = time.perf_counter()
-    index = write_synthetic(pretrain, pretrain_episodes, seed, size, overwrite=True)
+    index = write_data(pretrain, data, pretrain_episodes, seed, size, workers)
     # The predictor never reads a test fold: with 10 folds round 0 leaves only 10 % of these rollouts unused.
     make_splits(index, n_folds=10 if pretrain_episodes >= 30 else 3, seed=seed).to_path(pretrain)
     print(f"      {pretrain_episodes} rollouts (seed {seed}) -> {pretrain} ({time.perf_counter() - t0:.1f} s)")
@@ -187,6 +216,8 @@ def run_full_demo(
     predictor_epochs: int | None = None,
     detector_epochs: int | None = None,
     eval_args: Sequence[str] = (),
+    data: str = "sim",
+    workers: int = 2,
 ) -> dict[str, Any]:
     """Run the chosen stages in order; returns what each produced and its wall time in seconds."""
     bad = [s for s in stages if s not in STAGES]
@@ -205,12 +236,12 @@ def run_full_demo(
     result: dict[str, Any] = {"seconds": {}}
     if "data" in stages:
         t0 = time.perf_counter()
-        result["data"] = run_demo(out, episodes, seed, size, total=TOTAL, show_next=False)
+        result["data"] = run_demo(out, episodes, seed, size, total=TOTAL, show_next=False, data=data, workers=workers)
         result["seconds"]["data"] = time.perf_counter() - t0
     checkpoint = out / "predictor" / "checkpoints" / "best.ckpt"
     if "predictor" in stages:
         t0 = _step(5, TOTAL, f"fitting the tiny AC predictor on {pretrain_episodes} separately generated rollouts")
-        checkpoint = fit_predictor(out, cfg, pretrain_episodes, seed + 1, size, predictor_epochs)
+        checkpoint = fit_predictor(out, cfg, pretrain_episodes, seed + 1, size, predictor_epochs, data, workers)
         result["seconds"]["predictor"] = time.perf_counter() - t0
         print(f"      predictor checkpoint {checkpoint} ({result['seconds']['predictor']:.1f} s)")
     if "extract" in stages:
@@ -233,7 +264,13 @@ def main(argv: Sequence[str] = ()) -> int:
         prog="foresight demo", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--out", default="foresight-demo", help="output folder (default ./foresight-demo)")
-    parser.add_argument("--episodes", type=int, default=150, help="number of synthetic evaluation episodes")
+    parser.add_argument(
+        "--data", choices=DATA_KINDS, default="sim",
+        help="sim: PyBullet Franka rollouts of stack / bins / upright (default; needs foresight-pl[sim]); "
+        "synthetic: the 2-D numpy generator (fastest)",
+    )  # fmt: skip
+    parser.add_argument("--episodes", type=int, default=150, help="number of evaluation episodes")
+    parser.add_argument("--workers", type=int, default=2, help="simulator processes for --data sim")
     parser.add_argument("--seed", type=int, default=0, help="seed of the data and the splits")
     parser.add_argument(
         "--stages", default="all", help=f"comma-separated subset of {','.join(STAGES)}, or 'all' (default)"
@@ -272,6 +309,8 @@ def main(argv: Sequence[str] = ()) -> int:
             configs=args.configs,
             predictor_epochs=args.predictor_epochs,
             detector_epochs=args.detector_epochs,
+            data=args.data,
+            workers=args.workers,
         )
     times = ", ".join(f"{k} {v:.0f} s" for k, v in result["seconds"].items())
     print(f"\ndemo finished in {time.perf_counter() - start:.1f} s ({times}); outputs in {args.out}")

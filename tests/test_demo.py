@@ -23,9 +23,10 @@ def test_data_stage_only(tmp_path, capsys):
     import torch
 
     before = torch.get_num_threads()
-    assert foresight(["demo", "--out", str(tmp_path / "d"), "--episodes", "3", "--stages", "data"]) == 0
+    argv = ["demo", "--out", str(tmp_path / "d"), "--episodes", "3", "--stages", "data", "--workers", "1"]
+    assert foresight(argv) == 0  # the default data: PyBullet sim
     out = capsys.readouterr().out
-    assert "[1/7] synthesising 3 rollouts" in out and "[4/7] splitting" in out and "demo finished" in out
+    assert "[1/7] simulating 3 rollouts (sim" in out and "[4/7] splitting" in out and "demo finished" in out
     assert "[5/7]" not in out  # later stages were not asked for
     assert (tmp_path / "d" / "rollouts" / "splits.json").is_file()
     assert torch.get_num_threads() == before  # --threads 1 is undone for the rest of this process
@@ -35,7 +36,7 @@ def test_data_stage_only(tmp_path, capsys):
 def test_predictor_and_extract_stages_chain_through_disk(tmp_path, capsys):
     out = tmp_path / "demo"
     argv = ["demo", "--out", str(out), "--episodes", "4", "--pretrain-episodes", "6", "--predictor-epochs", "1",
-            "--stages", "data,predictor,extract"]  # fmt: skip
+            "--stages", "data,predictor,extract", "--data", "synthetic"]  # fmt: skip
     assert foresight(argv) == 0
     printed = capsys.readouterr().out
     assert "$ foresight fit --config" in printed and "$ foresight extract --config" in printed  # the commands
@@ -52,7 +53,7 @@ def test_predictor_and_extract_stages_chain_through_disk(tmp_path, capsys):
 
 def test_evaluate_stage_from_prepared_features(tmp_path, capsys):
     out = tmp_path / "demo"
-    data = run_demo(out, episodes=36, seed=0, size=32, show_next=False)
+    data = run_demo(out, episodes=36, seed=0, size=32, show_next=False, data="synthetic")
     rng = np.random.default_rng(0)
     records = []
     for rec in data["index"].episodes:

@@ -13,7 +13,9 @@ from foresight_pl.data.sim.tasks import TASKS
 
 def add_sim_options(p: argparse.ArgumentParser) -> None:
     """The options of `foresight data sim` (no PyBullet import: --help works without the extra)."""
-    p.add_argument("--task", default="stack", help=f"task: {', '.join(TASKS)} (default stack)")
+    p.add_argument(
+        "--task", default="stack", help=f"task: {', '.join(TASKS)}, or several comma-separated (episodes cycle)"
+    )
     p.add_argument("--out", required=True, help="output shard directory")
     p.add_argument("--episodes", type=int, default=150, help="number of episodes")
     p.add_argument("--seed", type=int, default=0, help="data set seed (episode i depends only on seed and i)")
@@ -39,8 +41,25 @@ def run_sim(args: argparse.Namespace, writer_kwargs: dict[str, Any]) -> int:
     """Run `foresight data sim` with parsed options."""
     from foresight_pl.data.sim.generate import write_sim
 
-    cfg = SimConfig(
-        task=args.task,
+    tasks = [t.strip() for t in args.task.split(",") if t.strip()] or [args.task]
+    cfgs = [_config(args, task) for task in tasks]
+    start = time.perf_counter()
+    overwrite = writer_kwargs.pop("overwrite")
+    index = write_sim(
+        args.out, cfgs, args.episodes, args.seed, args.workers, overwrite=overwrite, progress=not args.quiet,
+        **writer_kwargs,
+    )  # fmt: skip
+    fails = sum(e.label for e in index.episodes)
+    print(
+        f"wrote {len(index.episodes)} {args.task} episodes ({fails} failures), {index.num_calls} calls in "
+        f"{len(index.shards)} shards to {args.out} ({time.perf_counter() - start:.1f} s)"
+    )
+    return 0
+
+
+def _config(args: argparse.Namespace, task: str) -> SimConfig:
+    return SimConfig(
+        task=task,
         n=args.objects,
         size=args.size,
         camera=args.camera,
@@ -52,15 +71,3 @@ def run_sim(args: argparse.Namespace, writer_kwargs: dict[str, Any]) -> int:
         levels=Levels(prob=args.perturb_prob),
         kinds=None if args.perturbations is None else tuple(k.strip() for k in args.perturbations.split(",")),
     ).check()
-    start = time.perf_counter()
-    overwrite = writer_kwargs.pop("overwrite")
-    index = write_sim(
-        args.out, cfg, args.episodes, args.seed, args.workers, overwrite=overwrite, progress=not args.quiet,
-        **writer_kwargs,
-    )  # fmt: skip
-    fails = sum(e.label for e in index.episodes)
-    print(
-        f"wrote {len(index.episodes)} {cfg.task} episodes ({fails} failures), {index.num_calls} calls in "
-        f"{len(index.shards)} shards to {args.out} ({time.perf_counter() - start:.1f} s)"
-    )
-    return 0

@@ -85,7 +85,8 @@ def _pb():
         from foresight_pl.errors import ConfigError
 
         raise ConfigError(
-            f"foresight data sim needs PyBullet: pip install 'foresight-pl[sim]' (import failed: {err})"
+            f"simulated rollouts need PyBullet: pip install 'foresight-pl[sim]' (or foresight demo --data "
+            f"synthetic); import failed: {err}"
         ) from None
     return pybullet, pybullet_data, bullet_client
 
@@ -109,6 +110,11 @@ def low_poly_panda(data_dir: str, cache_dir: str) -> str:
         Path(tmp).write_text(text)
         os.replace(tmp, out)  # atomic: parallel workers may write it at the same time
     return out
+
+
+def require_pybullet() -> None:
+    """Raise ConfigError (with the install command) if PyBullet cannot be imported."""
+    _pb()
 
 
 class World:

@@ -11,7 +11,7 @@ import io
 import json
 import os
 import shutil
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -25,15 +25,33 @@ PARTS = ".sim-parts"
 WRIST_DIR = "wrist"
 
 _WORLD: Any = None  # one physics client per worker process
-_CFG: SimConfig | None = None
+_CFGS: tuple[SimConfig, ...] = ()
 
 
-def _init_worker(cfg: SimConfig) -> None:
-    global _WORLD, _CFG
+def _as_tuple(cfgs: SimConfig | Sequence[SimConfig]) -> tuple[SimConfig, ...]:
+    """One config, or several that episodes cycle through (episode i uses cfgs[i % len(cfgs)])."""
+    out = (cfgs,) if isinstance(cfgs, SimConfig) else tuple(cfgs)
+    if not out:
+        raise DataError("sim: expected at least one task configuration, found none")
+    for c in out:
+        c.check()
+    for key in ("size", "camera", "action", "chunk_len", "exec_horizon", "wrist"):
+        if len({getattr(c, key) for c in out}) > 1:
+            raise DataError(f"sim: tasks of one data set must share {key}, found {[getattr(c, key) for c in out]}")
+    return out
+
+
+def config_of(cfgs: tuple[SimConfig, ...], index: int) -> SimConfig:
+    """The configuration of episode `index` (tasks cycle by index)."""
+    return cfgs[index % len(cfgs)]
+
+
+def _init_worker(cfgs: tuple[SimConfig, ...]) -> None:
+    global _WORLD, _CFGS
     from foresight_pl.data.sim.engine import World
 
-    _CFG = cfg
-    _WORLD = World(cfg.size, cfg.camera, orient=cfg.action == "pose")
+    _CFGS = cfgs
+    _WORLD = World(cfgs[0].size, cfgs[0].camera, orient=cfgs[0].action == "pose")
 
 
 def _part_path(parts: Path, index: int) -> Path:
@@ -71,7 +89,7 @@ def _save_part(parts: Path, index: int, result) -> None:
 
 def _work(args: tuple[Path, int, int]) -> tuple[int, int, int, float, str | None]:
     parts, seed, index = args
-    result = simulate_episode(_WORLD, _CFG, seed, index)
+    result = simulate_episode(_WORLD, config_of(_CFGS, index), seed, index)
     _save_part(parts, index, result)
     ep = result.episode
     return index, ep.label, ep.num_calls, result.seconds, ep.extra["failure_kind"]
@@ -97,11 +115,13 @@ def load_part(parts: Path, index: int, cfg: SimConfig, wrist: bool = False) -> t
     return ep, meta
 
 
-def _settings(cfg: SimConfig, seed: int) -> dict[str, Any]:
-    return {"generator": GENERATOR, "seed": int(seed), **cfg.describe()}
+def _settings(cfgs: tuple[SimConfig, ...], seed: int) -> dict[str, Any]:
+    if len(cfgs) == 1:
+        return {"generator": GENERATOR, "seed": int(seed), **cfgs[0].describe()}
+    return {"generator": GENERATOR, "seed": int(seed), "tasks": [c.describe() for c in cfgs]}
 
 
-def _open_parts(out: Path, cfg: SimConfig, seed: int, overwrite: bool) -> Path:
+def _open_parts(out: Path, cfg: tuple[SimConfig, ...], seed: int, overwrite: bool) -> Path:
     if (out / INDEX_FILE).exists() and not overwrite:
         raise DataError(f"{out}: already holds a data set (index.json); choose an empty directory or --overwrite")
     parts = out / PARTS
@@ -123,30 +143,36 @@ def _open_parts(out: Path, cfg: SimConfig, seed: int, overwrite: bool) -> Path:
 
 
 def simulate_parts(
-    out: Path, cfg: SimConfig, episodes: int, seed: int, workers: int = 1, overwrite: bool = False,
-    progress: bool = True,
+    out: Path, cfg: SimConfig | Sequence[SimConfig], episodes: int, seed: int, workers: int = 1,
+    overwrite: bool = False, progress: bool = True,
 ) -> tuple[Path, list[int]]:  # fmt: skip
     """Simulate the episodes missing from OUT/.sim-parts; returns the parts folder and the indices done now."""
-    parts = _open_parts(out, cfg, seed, overwrite)
+    from foresight_pl.data.sim.engine import require_pybullet
+
+    cfgs = _as_tuple(cfg)
+    require_pybullet()  # here, not in a worker process
+    parts = _open_parts(Path(out), cfgs, seed, overwrite)
     todo = [i for i in range(episodes) if not _part_path(parts, i).is_file()]
     from tqdm import tqdm
 
-    bar = tqdm(total=episodes, initial=episodes - len(todo), desc=f"sim {cfg.task}", unit="ep", disable=not progress)
-    fails = sum(
-        json.loads(np.load(_part_path(parts, i))["meta"].tobytes())["label"]
-        for i in range(episodes)
-        if i not in set(todo)
-    )
+    name = "+".join(c.task for c in cfgs)
+    bar = tqdm(total=episodes, initial=episodes - len(todo), desc=f"sim {name}", unit="ep", disable=not progress)
+    missing = set(todo)
+    fails = 0
+    for i in range(episodes):
+        if i not in missing:
+            with np.load(_part_path(parts, i)) as z:
+                fails += json.loads(z["meta"].tobytes())["label"]
     done = episodes - len(todo)
     jobs = [(parts, seed, i) for i in todo]
     if workers <= 1 or len(todo) <= 1:
-        _init_worker(cfg)
+        _init_worker(cfgs)
         results: Iterator = map(_work, jobs)
     else:
         import multiprocessing as mp
 
         # spawn: a forked child would share the parent's state (and any threads torch started)
-        pool = mp.get_context("spawn").Pool(min(workers, len(todo)), initializer=_init_worker, initargs=(cfg,))
+        pool = mp.get_context("spawn").Pool(min(workers, len(todo)), initializer=_init_worker, initargs=(cfgs,))
         results = pool.imap_unordered(_work, jobs)
     try:
         for _, label, _, _, _ in results:
@@ -164,7 +190,7 @@ def simulate_parts(
 
 def write_sim(
     out_dir: str | os.PathLike,
-    cfg: SimConfig,
+    cfg: SimConfig | Sequence[SimConfig],
     episodes: int,
     seed: int = 0,
     workers: int = 1,
@@ -174,33 +200,38 @@ def write_sim(
     keep_parts: bool = False,
     **writer_kwargs: Any,
 ) -> ShardIndex:
-    """Simulate `episodes` episodes of `cfg` and write them as rollout shards (+ OUT/wrist with cfg.wrist)."""
+    """Simulate `episodes` episodes of `cfg` (several configs: episode i uses cfg[i % len]) and write them as
+    rollout shards (+ OUT/wrist with cfg.wrist); returns the index."""
     from foresight_pl.data.shards import write_rollout_shards
 
-    cfg.check()
+    cfgs = _as_tuple(cfg)
     if episodes < 1:
         raise DataError(f"--episodes: expected at least 1, found {episodes}")
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise DataError(f"{out}: expected a directory for the shards, found a file")
-    parts, _ = simulate_parts(out, cfg, episodes, seed, workers, overwrite, progress)
-    name = f"sim-{cfg.task}"
+    parts, _ = simulate_parts(out, cfgs, episodes, seed, workers, overwrite, progress)
+    name = "sim-" + "+".join(c.task for c in cfgs)
     index = write_rollout_shards(
-        (load_part(parts, i, cfg)[0] for i in range(episodes)), out, dataset=name, overwrite=True, **writer_kwargs
+        (load_part(parts, i, config_of(cfgs, i))[0] for i in range(episodes)),
+        out,
+        dataset=name,
+        overwrite=True,
+        **writer_kwargs,
     )
-    if cfg.wrist:
+    if cfgs[0].wrist:
         write_rollout_shards(
-            (load_part(parts, i, cfg, wrist=True)[0] for i in range(episodes)),
+            (load_part(parts, i, config_of(cfgs, i), wrist=True)[0] for i in range(episodes)),
             out / WRIST_DIR,
             dataset=f"{name}-wrist",
             overwrite=True,
             **writer_kwargs,
         )
-    stats = [load_part(parts, i, cfg)[1] for i in range(episodes)]
+    stats = [load_part(parts, i, config_of(cfgs, i))[1] for i in range(episodes)]
     (out / "sim_settings.json").write_text(
         json.dumps(
             {
-                **_settings(cfg, seed),
+                **_settings(cfgs, seed),
                 "episodes": episodes,
                 "seconds_per_episode": [round(m["seconds"], 3) for m in stats],
             },
