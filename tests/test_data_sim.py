@@ -187,3 +187,15 @@ def test_console_script_reports_bad_settings_in_one_line(tmp_path, args, needle)
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("foresight: error: ") and needle in lines[0], result.stderr
     assert not (tmp_path / "o").exists()  # nothing written
+
+
+def test_pose_actions_and_wrist_camera(tmp_path):
+    cfg = SimConfig(task="upright", n=1, size=SIZE, action="pose", wrist=True, levels=Levels(prob=0.0)).check()
+    index = write_sim(tmp_path / "p", cfg, 1, seed=0, progress=False)
+    assert index.action_dim == 7 and validate_dataset(tmp_path / "p").ok and validate_dataset(tmp_path / "p/wrist").ok
+    scene, wrist = next(iter_episodes(tmp_path / "p")), next(iter_episodes(tmp_path / "p/wrist"))
+    assert scene.label == 0 and goal_holds("upright", scene.extra)
+    assert np.abs(scene.chunks[:, :, 5]).max() > 0.01  # the expert turns the gripper to the bar's yaw
+    assert np.abs(scene.chunks[:, :, 3:5]).max() == 0.0  # roll and pitch stay put: the gripper points down
+    assert wrist.num_calls == scene.num_calls and np.array_equal(wrist.chunks, scene.chunks)
+    assert not np.array_equal(wrist.frames, scene.frames)  # another camera

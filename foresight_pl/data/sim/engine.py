@@ -310,8 +310,9 @@ class World:
         if wrist:
             pos, orn = self.eef_pose()
             m = np.array(self.c.getMatrixFromQuaternion(orn)).reshape(3, 3)
-            eye = np.array(pos) - 0.12 * m[:, 2] + 0.05 * m[:, 0]  # behind and beside the fingers
-            view = self.c.computeViewMatrix(eye.tolist(), (np.array(pos) + 0.1 * m[:, 2]).tolist(), m[:, 0].tolist())
+            # a camera on the hand, beside the fingers, looking down past the fingertips
+            eye = np.array(pos) - 0.1 * m[:, 2] + 0.08 * m[:, 0]
+            view = self.c.computeViewMatrix(eye.tolist(), (np.array(pos) + 0.15 * m[:, 2]).tolist(), m[:, 0].tolist())
             proj = self.c.computeProjectionMatrixFOV(80.0, 1.0, 0.01, 2.0)
         img = self.c.getCameraImage(
             self.size, self.size, view, proj, renderer=self.pb.ER_TINY_RENDERER, flags=self.pb.ER_NO_SEGMENTATION_MASK
