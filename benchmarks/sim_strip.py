@@ -42,7 +42,8 @@ def row(ep) -> tuple[np.ndarray, str]:
     caption = f"{ep.task}: {'failure' if ep.label else 'success'}\n{ep.episode_id}, {T} calls"
     if ep.label:
         caption += f"\n{ep.extra['failure_kind']}, onset {ep.failure_onset}"
-    return np.concatenate(frames, axis=1), caption
+    gap = np.full((frames[0].shape[0], 2, 3), 255, np.uint8)  # white lines between frames
+    return np.concatenate([x for f in frames for x in (f, gap)][:-1], axis=1), caption
 
 
 def main() -> None:
