@@ -68,23 +68,27 @@ class Expert:
             k, st.check = st.check, None
             if not self.task.satisfied(world, self.scene, self.subgoals, k):
                 st = self._retry(st, k)
-        if st.phase in (HOME_P, IDLE, DONE) or st.knock:
+        for _ in range(len(self.subgoals) + 2):  # a retry or a skip re-runs the checks for the new subgoal
+            if st.phase in (HOME_P, IDLE, DONE) or st.knock:
+                return st
+            obj = self.subgoals[st.sub][0]
+            body = self.scene.bodies[obj]
+            if st.phase in (LIFT, CARRY, LOWER, WAIT_R) and world.held() != body:
+                st = self._retry(st, st.sub)  # missed or lost the object
+                continue
+            if st.phase in (ABOVE, DOWN):
+                if not self.task.pickable(world, self.scene, obj):
+                    st = self._skip(st)  # out of reach, tipped over, in a bin, on another object
+                    continue
+                g, yaw = self.task.grasp_point(world, self.scene, obj)
+                if st.sub in self.grasp_bias:
+                    g[:2] += self.grasp_bias[st.sub]
+                if st.phase == DOWN and math.dist(g[:2], st.grasp[:2]) > 0.01:
+                    st.phase = ABOVE  # the object is not where the descent aims: approach it again from above
+                st.grasp, st.yaw = tuple(float(v) for v in g), yaw
+            if st.phase in (CARRY, LOWER):
+                st.place = self._place(world, st.sub, body)
             return st
-        obj = self.subgoals[st.sub][0]
-        body = self.scene.bodies[obj]
-        if st.phase in (LIFT, CARRY, LOWER, WAIT_R) and world.held() != body:
-            return self._retry(st, st.sub)  # missed or lost the object
-        if st.phase in (ABOVE, DOWN):
-            if not self.task.pickable(world, self.scene, obj):
-                return self._give_up(st)
-            g, yaw = self.task.grasp_point(world, self.scene, obj)
-            if st.sub in self.grasp_bias:
-                g[:2] += self.grasp_bias[st.sub]
-            if st.phase == DOWN and math.dist(g[:2], st.grasp[:2]) > 0.01:
-                st.phase = ABOVE  # the object is not where the descent aims: approach it again from above
-            st.grasp, st.yaw = tuple(float(v) for v in g), yaw
-        if st.phase in (CARRY, LOWER):
-            st.place = self._place(world, st.sub, body)
         return st
 
     def _place(self, world: World, k: int, body: int | None) -> tuple[float, float, float]:
@@ -98,11 +102,16 @@ class Expert:
         return tuple(float(v) for v in goal + hand)
 
     def _retry(self, st: ExpertState, k: int) -> ExpertState:
+        """Redo subgoal k from the approach; with no retries left, leave it and go on."""
         if st.retries >= MAX_RETRIES:
-            return self._give_up(st)
+            return self._skip(st) if k == st.sub else st
         return replace(st, sub=k, phase=ABOVE, count=0, retries=st.retries + 1, knock=())
 
-    def _give_up(self, st: ExpertState) -> ExpertState:
+    def _skip(self, st: ExpertState) -> ExpertState:
+        """Leave the current subgoal undone and go on with the next (or home after the last), as a policy
+        that does not notice would: failed episodes are then about as long as successful ones."""
+        if st.sub + 1 < len(self.subgoals):
+            return replace(st, sub=st.sub + 1, phase=ABOVE, count=0, knock=())
         return replace(st, phase=HOME_P, count=0, knock=())
 
     # ------------------------------------------------------------------ planning

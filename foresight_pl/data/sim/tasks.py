@@ -136,13 +136,17 @@ class StackTask(Task):
         return self._level_ok(world, scene, below, subgoals[k][0], k)
 
     def place_point(self, world, scene, subgoals, k):
-        if k == 0:
-            x, y = scene.targets[0]
-            base = 0.0
-        else:
-            pos, _ = world.body_pose(scene.bodies[subgoals[k - 1][0]])
-            x, y, base = pos[0], pos[1], pos[2] + CUBE_H
-        return np.array((x, y, base + CUBE_H + 0.006))
+        # on top of whatever stands on the pad now (the tower as it is, right or wrong), else on the pad
+        pad = np.array(scene.targets[0])
+        held = world.held()
+        top = None
+        for b in scene.bodies:
+            pos, _ = world.body_pose(b)
+            if b != held and np.max(np.abs(pos[:2] - pad)) < PAD_HALF + CUBE_H and pos[2] > 0.5 * CUBE_H:
+                top = pos if top is None or pos[2] > top[2] else top
+        if top is None:
+            return np.array((pad[0], pad[1], CUBE_H + 0.006))
+        return np.array((top[0], top[1], top[2] + 2 * CUBE_H + 0.006))
 
 
 class BinsTask(Task):
