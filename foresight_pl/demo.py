@@ -276,7 +276,10 @@ def main(argv: Sequence[str] = ()) -> int:
         "--stages", default="all", help=f"comma-separated subset of {','.join(STAGES)}, or 'all' (default)"
     )
     parser.add_argument(
-        "--pretrain-episodes", type=int, default=100, help="rollouts generated for the AC predictor (seed + 1)"
+        "--pretrain-episodes",
+        type=int,
+        default=None,
+        help="rollouts generated for the AC predictor (seed + 1; default 60 with --data sim, 100 with synthetic)",
     )
     parser.add_argument("--configs", default=None, help="configs/ folder (default: the source checkout's)")
     parser.add_argument(
@@ -305,7 +308,8 @@ def main(argv: Sequence[str] = ()) -> int:
             args.episodes,
             args.seed,
             stages=stages,
-            pretrain_episodes=args.pretrain_episodes,
+            # sim episodes cost seconds each: 60 keeps the demo within minutes on 2 cores
+            pretrain_episodes=args.pretrain_episodes or (60 if args.data == "sim" else 100),
             configs=args.configs,
             predictor_epochs=args.predictor_epochs,
             detector_epochs=args.detector_epochs,

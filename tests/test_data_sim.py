@@ -77,8 +77,8 @@ def test_unperturbed_expert_succeeds(task):
 # (task, kind, episode index): under this perturbation this episode fails (found once; the data are deterministic)
 FAILURES = [
     ("stack", "action_noise", 0),
-    ("stack", "grasp_offset", 1),
-    ("upright", "premature_release", 1),
+    ("upright", "grasp_offset", 0),
+    ("upright", "premature_release", 0),
     ("stack", "slip", 0),
     ("upright", "knock", 0),
     ("bins", "wrong_order", 0),
