@@ -16,7 +16,6 @@ Stages (each reads what the previous one wrote under --out, so any of them can b
 
 from __future__ import annotations
 
-import argparse
 import shutil
 import time
 from collections.abc import Sequence
@@ -25,7 +24,7 @@ from typing import Any
 
 from foresight_pl.errors import ConfigError
 
-# Shown by the data-only run (`run_demo`), in pipeline order (DESIGN.md §1).
+# Shown by the data-only run (`run_demo`), in pipeline order (docs/architecture.md).
 LATER_STAGES = (
     "train the action-conditioned predictor (foresight fit --config configs/predictor/...)",
     "extract world-model features (foresight extract)",
@@ -131,7 +130,7 @@ def fit_predictor(
 ) -> Path:  # fmt: skip
     """Stage 5: generate the predictor's own rollouts, split them, fit the tiny AC predictor: -> best.ckpt."""
     from foresight_pl.data.splits import make_splits
-    from foresight_pl.lightning_cli import run_lightning_cli
+    from foresight_pl.trainer.cli import run_lightning_cli
 
     if pretrain_episodes < 6:
         raise ConfigError(
@@ -166,7 +165,7 @@ def fit_predictor(
 
 def extract_features(out: Path, cfg: Path, checkpoint: Path) -> Path:
     """Stage 6: z_h, z_p of every evaluation episode with the fitted predictor: -> the feature directory."""
-    from foresight_pl.extraction import extract_main
+    from foresight_pl.features.cli import extract_main
 
     features = out / "features"
     if features.exists():
@@ -260,9 +259,15 @@ def run_full_demo(
 
 def main(argv: Sequence[str] = ()) -> int:
     """Entry point of `foresight demo`."""
-    parser = argparse.ArgumentParser(
-        prog="foresight demo", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+    from jsonargparse import ArgumentParser, DefaultHelpFormatter
+
+    class KeepLayout(DefaultHelpFormatter):
+        """Print the module docstring as written: it is a numbered list of the stages."""
+
+        def _fill_text(self, text: str, width: int, indent: str) -> str:
+            return "".join(indent + line for line in text.splitlines(keepends=True))
+
+    parser = ArgumentParser(prog="foresight demo", description=__doc__, formatter_class=KeepLayout)
     parser.add_argument("--out", default="foresight-demo", help="output folder (default ./foresight-demo)")
     parser.add_argument(
         "--data", choices=DATA_KINDS, default="sim",
@@ -277,7 +282,7 @@ def main(argv: Sequence[str] = ()) -> int:
     )
     parser.add_argument(
         "--pretrain-episodes",
-        type=int,
+        type=int | None,
         default=None,
         help="rollouts generated for the AC predictor (seed + 1; default 60 with --data sim, 100 with synthetic)",
     )

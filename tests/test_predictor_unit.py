@@ -10,15 +10,11 @@ import torch
 
 from foresight_pl.backbones.vjepa2.backbone import VJEPA2Backbone
 from foresight_pl.errors import ConfigError
-from foresight_pl.predictor import (
-    ACPredictorModule,
-    copy_last_losses,
-    predictor_losses,
-    state_dict_digest,
-    warmup_cosine_factor,
-    weight_decay_groups,
-)
-from foresight_pl.rollout_datamodule import clip_starts, collate_clips, split_round_robin
+from foresight_pl.predictor.datamodule import clip_starts, collate_clips, split_round_robin
+from foresight_pl.predictor.losses import copy_last_losses, predictor_losses
+from foresight_pl.predictor.module import ACPredictorModule
+from foresight_pl.predictor.schedule import warmup_cosine_factor, weight_decay_groups
+from foresight_pl.predictor.tokens import state_dict_digest
 
 
 def test_schedule_hand_values():
@@ -49,7 +45,7 @@ def _tiny_backbone(**kw) -> VJEPA2Backbone:
 
 def test_weight_decay_groups_split_biases_and_norms_and_skip_frozen():
     module = ACPredictorModule(_tiny_backbone())
-    groups = weight_decay_groups(module.named_parameters(), 0.04)
+    groups = weight_decay_groups(module, 0.04)
     by_name = {g["name"]: g for g in groups}
     decay, no_decay = set(by_name["decay"]["names"]), set(by_name["no_decay"]["names"])
     assert by_name["decay"]["weight_decay"] == 0.04 and by_name["no_decay"]["weight_decay"] == 0.0
@@ -172,12 +168,14 @@ def test_init_from_copies_predictor_weights_and_checks_every_key(tmp_path):
     path = tmp_path / "pred.ckpt"
     torch.save({"state_dict": trained.state_dict()}, path)
     torch.manual_seed(1)
-    fresh = ACPredictorModule(VJEPA2Backbone(preset="tiny", predictor_preset="tiny", action_dim=4, chunk_len=8),
-                              init_from=str(path))
+    fresh = ACPredictorModule(
+        VJEPA2Backbone(preset="tiny", predictor_preset="tiny", action_dim=4, chunk_len=8), init_from=str(path)
+    )
     assert state_dict_digest(fresh.predictor) == state_dict_digest(trained.predictor)
     assert state_dict_digest(fresh.encoder) != state_dict_digest(trained.encoder)  # encoder weights not taken
-    wider = VJEPA2Backbone(preset="tiny", predictor_preset="tiny", action_dim=4, chunk_len=8, predictor_width=96,
-                           predictor_heads=3)
+    wider = VJEPA2Backbone(
+        preset="tiny", predictor_preset="tiny", action_dim=4, chunk_len=8, predictor_width=96, predictor_heads=3
+    )
     with pytest.raises(CheckpointError, match=r"shape mismatches \['predictor_embed.weight: checkpoint \(64, 96\)"):
         ACPredictorModule(wider, init_from=str(path))
 

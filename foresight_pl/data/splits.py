@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from foresight_pl.data.io import write_json_atomic
 from foresight_pl.data.schema import EpisodeRecord, ShardIndex
 from foresight_pl.errors import ConfigError, DataError
 
@@ -67,9 +68,7 @@ class Splits:
 
     def to_path(self, path: str | os.PathLike) -> Path:
         """Write splits.json (into a directory, or to a file path ending in .json); returns the file."""
-        file = _splits_file(path)
-        file.write_text(json.dumps(self.to_dict(), indent=1) + "\n")
-        return file
+        return write_json_atomic(_splits_file(path), self.to_dict())
 
     @classmethod
     def from_path(cls, path: str | os.PathLike) -> Splits:
@@ -78,7 +77,16 @@ class Splits:
         if not file.is_file():
             raise DataError(f"{file}: no splits file (make one with `foresight data split DIR`)")
         try:
-            raw = json.loads(file.read_text())
+            text = file.read_text()
+        except OSError as err:
+            raise DataError(f"{file}: not readable: {err}") from None
+        return cls.from_text(text, str(file))
+
+    @classmethod
+    def from_text(cls, text: str | bytes, file: str = SPLITS_FILE) -> Splits:
+        """Parse and check the JSON text of a splits file (`file` names it in errors); DataError if bad."""
+        try:
+            raw = json.loads(text)
             if raw.get("format") != SPLITS_FORMAT:
                 raise DataError(f"{file}: format: expected {SPLITS_FORMAT!r}, found {raw.get('format')!r}")
             splits = cls(

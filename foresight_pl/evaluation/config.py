@@ -6,8 +6,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from foresight_pl.conformal.alphas import PAPER_ALPHAS, check_alphas
 from foresight_pl.errors import ConfigError
-from foresight_pl.evaluation.alpha import PAPER_ALPHAS, check_alphas
 
 FEATURE_KINDS = ("predicted", "hidden", "policy")
 
@@ -76,7 +76,7 @@ class EvalConfig:
     """Everything `foresight evaluate` needs: data, methods, training, α grid and outputs."""
 
     features: str = ""
-    """Feature-shard directory (features_io format). In per_fold mode: where each round's features go."""
+    """Feature-shard directory (features.shards format). In per_fold mode: where each round's features go."""
     splits: str | None = None
     """Splits file (data.splits format); defaults to `<rollouts>/splits.json`, then `<features>/splits.json`."""
     output_dir: str = "runs/eval"

@@ -11,8 +11,8 @@ from foresight_pl.data.sim.rollout import ACTIONS, CAMERAS, SimConfig
 from foresight_pl.data.sim.tasks import TASKS
 
 
-def add_sim_options(p: argparse.ArgumentParser) -> None:
-    """The options of `foresight data sim` (no PyBullet import: --help works without the extra)."""
+def add_sim_options(p: Any) -> None:
+    """The options of `foresight data sim` on an (argparse-compatible) parser; no PyBullet import here."""
     p.add_argument(
         "--task", default="stack", help=f"task: {', '.join(TASKS)}, or several comma-separated (episodes cycle)"
     )
@@ -21,18 +21,23 @@ def add_sim_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="data set seed (episode i depends only on seed and i)")
     p.add_argument("--workers", type=int, default=1, help="simulator processes (one CPU core each)")
     p.add_argument("--size", type=int, default=64, help="image side in pixels (16..512)")
-    p.add_argument("--objects", type=int, default=None, help="N cubes (stack), K cubes (bins), K bars (upright)")
+    p.add_argument("--objects", type=int | None, default=None, help="N cubes (stack), K cubes (bins), K bars (upright)")
     p.add_argument("--camera", default="front", help=f"scene camera: {', '.join(CAMERAS)}")
     p.add_argument("--action", default="eef", help=f"action space: {' or '.join(ACTIONS)} (eef = dxyz + grip)")
     p.add_argument("--chunk-len", type=int, default=8, help="Hc: actions per chunk")
     p.add_argument("--exec-horizon", type=int, default=4, help="H': actions executed per call")
-    p.add_argument("--max-calls", type=int, default=None, help="time budget in calls (default 25 per object + 15)")
+    p.add_argument(
+        "--max-calls", type=int | None, default=None, help="time budget in calls (default 25 per object + 15)"
+    )
     p.add_argument("--wrist", action="store_true", help="also render a wrist camera into OUT/wrist (same episodes)")
     p.add_argument(
         "--perturb-prob", type=float, default=Levels().prob, help="share of episodes with a perturbation (0.6)"
     )
     p.add_argument(
-        "--perturbations", default=None, help="comma-separated kinds to draw from (default: all of the task's)"
+        "--perturbations",
+        type=str | None,
+        default=None,
+        help="comma-separated kinds to draw from (default: all of the task's)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 

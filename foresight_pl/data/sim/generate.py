@@ -115,6 +115,28 @@ def load_part(parts: Path, index: int, cfg: SimConfig, wrist: bool = False) -> t
     return ep, meta
 
 
+def data_schema(cfg: SimConfig) -> dict[str, Any]:
+    """What actions and states mean (stored in index.json; `schema.check_data_schema`)."""
+    pose = cfg.action == "pose"
+    names = ["dx", "dy", "dz", *(["droll", "dpitch", "dyaw"] if pose else []), "grip"]
+    units = ["m", "m", "m", *(["rad"] * 3 if pose else []), "command"]
+    joints = [f"joint{i}" for i in range(1, 8)]
+    return {
+        "action": {
+            "names": names,
+            "units": units,
+            "mode": "delta",  # moves the commanded end-effector target (docs/data.md §8)
+            "gripper": "+1 close, -1 open (grip > 0 closes)",
+        },
+        "state": {
+            "names": [*joints, "finger1", "finger2", "eef_x", "eef_y", "eef_z", "eef_qx", "eef_qy", "eef_qz", "eef_qw"],
+            "units": ["rad"] * 7 + ["m"] * 5 + ["quaternion"] * 4,
+        },
+        "camera": cfg.camera,
+        "source": {"generator": GENERATOR, "simulator": "pybullet", "robot": "franka_panda"},
+    }
+
+
 def _settings(cfgs: tuple[SimConfig, ...], seed: int) -> dict[str, Any]:
     if len(cfgs) == 1:
         return {"generator": GENERATOR, "seed": int(seed), **cfgs[0].describe()}
@@ -217,6 +239,7 @@ def write_sim(
         out,
         dataset=name,
         overwrite=True,
+        schema=data_schema(cfgs[0]),
         **writer_kwargs,
     )
     if cfgs[0].wrist:
@@ -225,6 +248,7 @@ def write_sim(
             out / WRIST_DIR,
             dataset=f"{name}-wrist",
             overwrite=True,
+            schema={**data_schema(cfgs[0]), "camera": "wrist"},
             **writer_kwargs,
         )
     stats = [load_part(parts, i, config_of(cfgs, i))[1] for i in range(episodes)]
