@@ -5,7 +5,7 @@ the fingers hold it, whether the last placement holds. Between calls it follows 
 of its motion (the commanded EEF target moves exactly by each delta), like a chunking policy. It retries a
 failed grasp or placement (at most MAX_RETRIES times per episode) but never repairs a subgoal it has
 completed, never takes a cube out of a bin and never stands a toppled bar up again: those states are
-where the goal becomes unreachable.
+where the goal becomes unreachable. A subgoal it cannot do is skipped and it goes on with the next one.
 """
 
 from __future__ import annotations
