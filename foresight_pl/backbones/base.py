@@ -71,8 +71,8 @@ class Backbone(nn.Module, ABC):
         return tokens.mean(dim=-2)
 
     def encode_frame(self, frame: torch.Tensor) -> torch.Tensor:
-        """Encode one new frame per batch item (for a ring buffer of tokens): (B, 3, H, W) -> (B, N, D)."""
-        return self.encode(frame[:, None])[:, 0]
+        """Encode one new frame per batch item (ring buffers): (B, 3, H, W) or uint8 (B, H, W, 3) -> (B, N, D)."""
+        return self.encode(self.model_input(frame[:, None]))[:, 0]
 
     def features_from_tokens(
         self, tokens: torch.Tensor, chunks: torch.Tensor, states: torch.Tensor | None = None
@@ -84,26 +84,92 @@ class Backbone(nn.Module, ABC):
     def features(
         self, frames: torch.Tensor, chunks: torch.Tensor, states: torch.Tensor | None = None
     ) -> dict[str, torch.Tensor]:
-        """Pooled latents of the last step: (B, K, 3, H, W), (B, K, H, A) -> {"hidden", "predicted"}: (B, D)."""
-        return self.features_from_tokens(self.encode(frames), chunks, states)
+        """Pooled latents of the last step: (B, K, 3, H, W) or uint8 (B, K, H, W, 3), (B, K, Hc, A) -> 2 x (B, D)."""
+        return self.features_from_tokens(self.encode(self.model_input(frames)), chunks, states)
 
-    # -- training and loading hooks (defaults work for any backbone; V-JEPA 2 overrides them) ---------------
+    # -- contract v2: the frame rule, what trains, the objective (docs/plugins.md) -------------------------
+
+    #: True for sampling predictors: ``predict(..., generator=None)`` then draws its noise from a fixed
+    #: seed without a generator (so online equals offline) and from the generator when one is given.
+    stochastic: bool = False
+
+    #: Entries `training_losses` returns besides "loss": scalars logged as train/<key> and val/<key>; a key
+    #: ending in `_steps` is a (rollout_steps,) vector logged as val/err_step1..R. The default objective's:
+    loss_keys: tuple[str, ...] = ("loss_tf", "loss_ar", "loss_ar_steps")
+
+    def model_input(self, frames: torch.Tensor) -> torch.Tensor:
+        """The one frame rule: raw uint8 (..., H, W, 3) goes through :meth:`preprocess`; others pass unchanged."""
+        return self.preprocess(frames) if frames.dtype == torch.uint8 else frames
+
+    def parameter_groups(self) -> list[dict[str, Any]]:
+        """What the predictor training optimises: [{"name", "params": [(name, param), ...]}] (optional keys
+        "lr_scale", "weight_decay"). Default: one group "predictor" of every parameter that requires grad
+        outside ``encoder``."""
+        encoder = {id(p) for p in self.encoder.parameters()}
+        params = [(n, p) for n, p in self.named_parameters() if p.requires_grad and id(p) not in encoder]
+        return [{"name": "predictor", "params": params}] if params else []
 
     def training_losses(
-        self, targets: torch.Tensor, chunks: torch.Tensor, states: torch.Tensor | None = None, *, rollout_steps: int = 2
+        self,
+        batch: dict[str, Any] | torch.Tensor,
+        chunks: torch.Tensor | None = None,
+        states: torch.Tensor | None = None,
+        *,
+        rollout_steps: int = 2,
     ) -> dict[str, torch.Tensor]:
-        """AC objective: targets (B, K, N, D), chunks (B, K, Hc, A), states (B, K, S) | None ->
-        {"loss", "loss_tf", "loss_ar", "loss_ar_steps" (R,), ...}, with ``predict`` as the step function."""
-        return default_training_losses(self, targets, chunks, states, rollout_steps=rollout_steps)
+        """The training objective: batch {"tokens" (B, K, N, D), "chunks" (B, K, Hc, A), "states" | None} ->
+        {"loss" (backpropagated), other 0-d entries (logged as train/<key>, val/<key>), ...}.
+
+        Default: the V-JEPA 2-AC objective (teacher-forcing + rollout L1) with ``predict`` as the step function:
+        {"loss", "loss_tf", "loss_ar", "loss_ar_steps" (R,)}. (tokens, chunks, states) positionally work too.
+        """
+        if isinstance(batch, dict):
+            tokens, chunks, states = batch["tokens"], batch["chunks"], batch.get("states")
+        else:
+            tokens = batch
+        return default_training_losses(self, tokens, chunks, states, rollout_steps=rollout_steps)
 
     def worker_preprocessor(self) -> Callable[[np.ndarray], torch.Tensor] | None:
         """A small picklable callable uint8 (K, H, W, 3) -> model input (K, 3, H', W') for loader workers (no
         weights travel), or None: then ``preprocess`` runs on the device inside the step."""
         return None
 
+    def frozen_state_prefixes(self) -> tuple[str, ...]:
+        """State-dict prefixes (relative to the backbone) of frozen weights outside ``encoder`` that the
+        backbone rebuilds from its own config (e.g. a 2B DiT under LoRA): with ``save_encoder: false`` they
+        stay out of checkpoints like the encoder (declared trainable parameters under them are kept)."""
+        return ()
+
+    def frozen_state(self) -> dict[str, torch.Tensor]:
+        """The frozen, rebuildable tensors of :meth:`frozen_state_prefixes` (trainable parameters excluded)."""
+        prefixes = self.frozen_state_prefixes()
+        if not prefixes:
+            return {}
+        trainable = {n for g in self.parameter_groups() for n, _ in g["params"]}
+        return {k: v for k, v in self.state_dict().items() if k.startswith(prefixes) and k not in trainable}
+
+    def restore_frozen_state(self, state: dict[str, torch.Tensor], saved_digest: str | None, where: str) -> None:
+        """Fill `state` (backbone-relative names) with this backbone's own frozen tensors that it lacks,
+        after checking their digest against the one recorded when the checkpoint was saved."""
+        from foresight_pl.errors import CheckpointError
+        from foresight_pl.predictor.tokens import tensors_digest
+
+        own = {k: v for k, v in self.frozen_state().items() if k not in state}
+        if not own:
+            return
+        digest = tensors_digest(own)
+        if saved_digest is not None and saved_digest != digest:
+            raise CheckpointError(
+                f"{where} was saved without the frozen weights under {list(self.frozen_state_prefixes())} (digest "
+                f"{saved_digest}), but the configured backbone's are different (digest {digest}): point the "
+                "backbone's checkpoint files at the weights used for training"
+            )
+        state.update(own)
+
     def load_trained_weights(self, path: str) -> None:
         """Load the weights a `foresight fit` checkpoint (ACPredictorModule) holds for this backbone, strictly:
-        its ``backbone.predictor.*`` tensors, and ``backbone.encoder.*`` when the encoder was saved too."""
+        every ``backbone.*`` tensor; the ``backbone.encoder.*`` ones are optional (save_encoder: false drops
+        them, the configured encoder is kept). No attribute name is assumed (contract v2)."""
         from foresight_pl.backbones.checkpoints import load_into, read_checkpoint
         from foresight_pl.errors import CheckpointError
 
@@ -111,11 +177,11 @@ class Backbone(nn.Module, ABC):
         state = ckpt.get("state_dict")
         if not isinstance(state, dict):
             raise CheckpointError(f"{path}: expected a Lightning checkpoint with a 'state_dict', found {sorted(ckpt)}")
-        for part in ("predictor", "encoder"):
-            prefix = f"backbone.{part}."
-            sub = {k[len(prefix) :]: v for k, v in state.items() if k.startswith(prefix)}
-            if sub or part == "predictor":  # the encoder is optional (save_encoder: false drops it)
-                load_into(getattr(self, part), sub, path, f"{part} (saved by `foresight fit`)")
+        sub = {k[len("backbone.") :]: v for k, v in state.items() if k.startswith("backbone.")}
+        if not any(k.startswith("encoder.") for k in sub):
+            sub.update({f"encoder.{k}": v for k, v in self.encoder.state_dict().items()})
+        self.restore_frozen_state(sub, ckpt.get("frozen_digest"), str(path))
+        load_into(self, sub, path, "backbone (saved by `foresight fit`)")
 
 
 def default_training_losses(

@@ -443,19 +443,24 @@ class VJEPA2Backbone(Backbone):
 
     def training_losses(
         self,
-        tokens: torch.Tensor,
-        chunks: torch.Tensor,
+        tokens: torch.Tensor | dict,
+        chunks: torch.Tensor | None = None,
         states: torch.Tensor | None = None,
         rollout_steps: int = 2,
         extrinsics: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
         """Teacher-forcing + rollout L1 (spec §5.3) on a clip of K encoded frames.
 
-        tokens (B, K, N, D) from :meth:`encode` (already layer-normed), chunks (B, K-1, Hc, A) or
+        tokens (B, K, N, D) from :meth:`encode` (already layer-normed), or the batch dict {"tokens", "chunks",
+        "states", "extrinsics"} of the Backbone contract; chunks (B, K-1, Hc, A) or
         (B, K, Hc, A) (the last chunk has no target and is ignored), states (B, K, S) ->
         {"loss", "loss_tf", "loss_ar", "loss_ar_steps" (rollout_steps,), "z_tf" (B, K-1, N, D),
          "z_ar" (B, rollout_steps, N, D)}.
         """
+        if isinstance(tokens, dict):  # contract v2: training_losses(batch)
+            batch = tokens
+            tokens, chunks, states = batch["tokens"], batch["chunks"], batch.get("states")
+            extrinsics = batch.get("extrinsics", extrinsics)
         self._check_tokens(tokens)
         tokens = self._cast(tokens)
         b, k = tokens.shape[:2]
