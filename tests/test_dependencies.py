@@ -10,13 +10,13 @@ from pathlib import Path
 import tomllib
 
 ROOT = Path(__file__).resolve().parents[1]
-# distribution name -> the module it installs, where the two differ
-MODULE_OF = {"pyyaml": "yaml", "pillow": "PIL"}
+# distribution name -> the modules it installs, where they differ from its name
+MODULE_OF = {"pyyaml": {"yaml"}, "pillow": {"PIL"}, "pybullet": {"pybullet", "pybullet_data", "pybullet_utils"}}
 
 
 def _modules(deps: list[str]) -> set[str]:
     names = {re.match(r"[A-Za-z0-9_.-]+", d).group(0).lower() for d in deps}
-    return {MODULE_OF.get(n, n.replace("-", "_")) for n in names}
+    return set().union(*(MODULE_OF.get(n, {n.replace("-", "_")}) for n in names))
 
 
 def _declared() -> set[str]:
