@@ -98,7 +98,7 @@ _DARK_LINKS = (6, 7, 9, 10)
 
 def low_poly_panda(data_dir: str, cache_dir: str) -> str:
     """A copy of pybullet_data's panda.urdf whose visuals are its collision meshes (3.5k instead of 100k
-    triangles: the CPU renderer draws a frame about 4x faster); returns the file path."""
+    triangles: the CPU renderer draws a 64 px frame about 10x faster); returns the file path."""
     src = os.path.join(data_dir, "franka_panda", "panda.urdf")
     meshes = os.path.join(data_dir, "franka_panda", "meshes")
     out = os.path.join(cache_dir, "panda_low_poly.urdf")
