@@ -93,3 +93,18 @@ def test_scores_file_is_replaced_atomically_and_kept_on_a_bad_record(tmp_path):
     with pytest.raises(DataError, match="ep2"):
         write_scores(path, [good, bad], [])  # fails after the first record was written
     assert path.read_bytes() == before and not list(tmp_path.glob("*.tmp"))
+
+
+def test_predictor_with_an_empty_validation_part_fails_when_the_data_module_is_built(tiny_rollouts, tmp_path):
+    import json
+
+    from foresight_pl.data.shards import read_index
+    from foresight_pl.data.splits import make_splits
+    from foresight_pl.predictor.datamodule import RolloutDataModule
+
+    raw = make_splits(read_index(tiny_rollouts)).to_dict()
+    r0 = raw["rounds"][0]
+    r0["train"], r0["val"] = r0["train"] + r0["val"], []  # every episode still in one part
+    (tmp_path / "splits.json").write_text(json.dumps(raw))
+    with pytest.raises(ConfigError, match=r"no episodes in the validation part\(s\) \['val'\]"):
+        RolloutDataModule(str(tiny_rollouts), split_file=str(tmp_path / "splits.json"), num_workers=0)

@@ -414,6 +414,13 @@ class RolloutDataModule(LightningDataModule):
 
         self.split_file: Any = Path(split_file) if split_file else join(self.shard_dir, "splits.json")
         train_ids, val_ids = self._split_episodes()
+        if self.val_parts and not val_ids:
+            # Known now; the validation loader is only built at the first validation, after a whole epoch.
+            raise ConfigError(
+                f"round {self.round} of {self.split_file} has no episodes in the validation part(s) "
+                f"{list(self.val_parts)}: the validation loss would fail after the first epoch; fix the splits file or "
+                "choose val_parts that hold episodes"
+            )
         self.skipped_episodes: dict[str, int] = {}
         train_ids = self._handle_short(train_ids, "train")
         val_ids = self._handle_short(val_ids, "val")
