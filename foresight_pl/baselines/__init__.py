@@ -1,0 +1,1 @@
+"""Baseline failure detectors and reference probes (probes: `foresight_pl.baselines.probes`)."""
