@@ -76,6 +76,14 @@ class FailureDetectorModule(pl.LightningModule):
             successes count equally whatever the success rate.
         early_weight, early_ramp_start, early_ramp_end, early_decay_gain, early_decay_rate: the
             early-detection weighting of failure rollouts, see :func:`early_detection_weights`.
+        standardize: standardise every feature with the mean and std of the training split's calls
+            (computed in ``setup("fit")``, stored in the head's buffers, so checkpoints and the monitor
+            apply them too). Off by default: the paper feeds raw latents.
+        call_feature: append the call index t / (median training length) as one more input (online:
+            it needs no episode length).
+        max_loss_weight: λ in (1 − λ)·per-call loss + λ·BCE(max_t logit_t, y), class-weighted. The
+            rollout score is the max over calls, so λ > 0 trains what is evaluated (a failure needs one
+            high call, a success none). 0 (default) is the paper's per-call loss.
     """
 
     def __init__(
@@ -91,6 +99,9 @@ class FailureDetectorModule(pl.LightningModule):
         early_ramp_end: float = 0.5,
         early_decay_gain: float = 5.0,
         early_decay_rate: float = 3.0,
+        standardize: bool = False,
+        call_feature: bool = False,
+        max_loss_weight: float = 0.0,
     ) -> None:
         super().__init__()
         self.save_hyperparameters()
@@ -101,6 +112,8 @@ class FailureDetectorModule(pl.LightningModule):
                 f"model.early_ramp_start must be in [0, 1] and early_ramp_end in (0, 1], "
                 f"found {early_ramp_start}, {early_ramp_end}"
             )
+        if not 0.0 <= max_loss_weight <= 1.0:
+            raise ConfigError(f"model.max_loss_weight: expected a value in [0, 1], found {max_loss_weight}")
         if lr <= 0 or weight_decay < 0:
             raise ConfigError(f"model.lr must be > 0 and weight_decay >= 0, found {lr}, {weight_decay}")
         DETECTORS.get(head)  # fail early, with "did you mean", on an unknown head name
@@ -120,7 +133,14 @@ class FailureDetectorModule(pl.LightningModule):
         kwargs = dict(self.hparams.head_kwargs or {})
         if "input_dim" in kwargs:
             raise ConfigError("model.head_kwargs must not contain input_dim; set model.input_dim instead")
-        self.head = DETECTORS.create(self.hparams.head, input_dim=int(input_dim), **kwargs)
+        hp = self.hparams
+        standardize, call_feature = bool(hp.get("standardize", False)), bool(hp.get("call_feature", False))
+        inner = DETECTORS.create(hp.head, input_dim=int(input_dim) + int(call_feature), **kwargs)
+        if standardize or call_feature:
+            from foresight_pl.detectors.input_transform import InputTransformHead
+
+            inner = InputTransformHead(inner, int(input_dim), standardize=standardize, call_feature=call_feature)
+        self.head = inner
         self.hparams["input_dim"] = int(input_dim)
 
     def setup(self, stage: str) -> None:
@@ -139,6 +159,12 @@ class FailureDetectorModule(pl.LightningModule):
                 f"model.input_dim is {self.head.input_dim} but the datamodule's {getattr(dm, 'kind', '')} "
                 f"features have width {dim}"
             )
+        if stage == "fit" and hasattr(self.head, "set_statistics") and hasattr(dm, "episodes"):
+            from foresight_pl.detectors.input_transform import feature_statistics
+
+            train = [it["x"] for it in dm.episodes("train")]
+            mean, std = feature_statistics(train)
+            self.head.set_statistics(mean, std, call_scale=float(np.median([len(x) for x in train])))
         if stage == "fit" and self.hparams.class_balance and hasattr(dm, "class_counts"):
             n_succ, n_fail = dm.class_counts("train")
             n = n_succ + n_fail
@@ -179,6 +205,12 @@ class FailureDetectorModule(pl.LightningModule):
         )
         bce = F.binary_cross_entropy_with_logits(logits, label[:, None].expand_as(logits), reduction="none")
         per_rollout = (bce * w).sum(1) / mask.sum(1).clamp(min=1)
+        lam = float(hp.get("max_loss_weight", 0.0))
+        if lam > 0:
+            top = masked_max(logits, mask)
+            per_rollout = (1.0 - lam) * per_rollout + lam * F.binary_cross_entropy_with_logits(
+                top, label, reduction="none"
+            )
         return (self.class_weights[label.long()] * per_rollout).mean()
 
     # -- loops -------------------------------------------------------------------------------------------

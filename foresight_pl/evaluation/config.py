@@ -9,7 +9,7 @@ from typing import Any, Literal
 from foresight_pl.errors import ConfigError
 from foresight_pl.evaluation.alpha import PAPER_ALPHAS, check_alphas
 
-FEATURE_KINDS = ("predicted", "hidden", "policy")
+FEATURE_KINDS = ("predicted", "hidden", "policy", "pixels")
 
 
 @dataclass
@@ -37,6 +37,8 @@ class DetectorTrainingConfig:
 
     max_epochs: int = 30
     """Training epochs per fold; the checkpoint with the best val/auroc is kept."""
+    patience: int | None = None
+    """Stop a fit after this many epochs without a better val/auroc (None: run all max_epochs)."""
     batch_size: int = 32
     """Episodes per batch (padded to the longest with a mask)."""
     lr: float = 1e-4
@@ -125,6 +127,9 @@ class EvalConfig:
             raise ConfigError(f"evaluate config: `folds` must be distinct non-negative rounds, found {self.folds}")
         if self.detector.num_threads is not None and self.detector.num_threads < 1:
             raise ConfigError(f"evaluate config: detector.num_threads must be >= 1, found {self.detector.num_threads}")
+        if self.detector.patience is not None and self.detector.patience < 1:
+            found = self.detector.patience
+            raise ConfigError(f"evaluate config: detector.patience must be >= 1 or null, found {found}")
         if self.detector.max_epochs < 1:
             raise ConfigError(f"evaluate config: detector.max_epochs must be >= 1, found {self.detector.max_epochs}")
         if self.predictor.mode == "per_fold":

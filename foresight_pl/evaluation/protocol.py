@@ -124,11 +124,17 @@ def run_fold(
         )
         ckpt = ModelCheckpoint(dirpath=run_dir, filename="best", monitor="val/auroc", mode="max", save_top_k=1)
         calib = ConformalCalibration(alphas=cfg.alphas, quantile=cfg.quantile, seed=det.seed)
+        callbacks: list[Any] = [ckpt, calib]
+        if det.patience is not None:
+            from lightning.pytorch.callbacks import EarlyStopping
+
+            # Before calib in the list is irrelevant: calibration runs at fit end, after stopping.
+            callbacks.insert(1, EarlyStopping(monitor="val/auroc", mode="max", patience=det.patience))
         trainer = pl.Trainer(
             max_epochs=det.max_epochs,
             accelerator=det.accelerator,
             devices=1,
-            callbacks=[ckpt, calib],
+            callbacks=callbacks,
             logger=CSVLogger(run_dir, name="", version=""),
             default_root_dir=run_dir,
             enable_progress_bar=False,

@@ -27,7 +27,7 @@ from foresight_pl.evaluation.alpha import mean_over_folds, select_alpha
 from foresight_pl.evaluation.records import Band, EpisodeScores, band_table, read_scores
 
 RESULTS_FORMAT = "foresight-results/1"
-FEATURE_KINDS = ("hidden", "predicted", "policy")
+FEATURE_KINDS = ("hidden", "predicted", "policy", "pixels")
 
 #: Threshold metrics summarised at the chosen α (keys of metrics.band_metrics).
 ALPHA_METRICS = (
@@ -194,7 +194,7 @@ def compute_results(episodes: Sequence[EpisodeScores], bands: Sequence[Band]) ->
 
 
 HEAD_ORDER = ("mlp", "lstm", "transformer")
-KIND_ORDER = ("predicted", "hidden", "policy")
+KIND_ORDER = ("predicted", "hidden", "policy", "pixels")
 
 
 def _method_order(method: str, grouped: dict) -> tuple:

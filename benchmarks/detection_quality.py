@@ -1,0 +1,235 @@
+"""Detection quality side by side: reference probes vs every detector head on every feature kind (issue 15).
+
+    .venv/bin/python benchmarks/detection_quality.py --features F --rollouts R [--splits S] --out OUT \
+        [--config configs/eval/tiny.yaml --config configs/demo/eval.yaml] [--kinds predicted,hidden,pixels] \
+        [--heads mlp,lstm,transformer] [-- any `foresight evaluate` override, e.g. --detector.max_epochs 50]
+
+For one feature directory (z_h "hidden", z_p "predicted") and, for the ``pixels`` kind, the rollout shards
+(16 x 16 average-pooled frames, written once as feature shards under OUT/pixels-16-rgb), on the same split
+file and folds:
+
+* the probes of foresight_pl.baselines.probes (early/mid/last-call logistic regression, per-call max,
+  per-call standardised max), trained on the train + val parts of each round (the data a head learns and
+  selects on), their bands fitted on the calib successes exactly as the heads' (ConformalCalibration's
+  fit_bands settings), tested on the test fold;
+* every head on every kind through the evaluation protocol itself (run_evaluation, so the numbers are
+  what `foresight evaluate` gives with the same configs);
+* one table: ROC-AUC (rollout max score) mean ± std over folds, BalAcc at the α selected over folds,
+  whether the method could run online, and per kind the ratio best head / mid-call probe.
+
+Writes OUT/quality.md and OUT/quality.json; each protocol run keeps its own report under OUT/heads-<group>.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_CONFIGS = [str(ROOT / "configs/eval/tiny.yaml"), str(ROOT / "configs/demo/eval.yaml")]
+MID = "mid-call probe (50 %)"
+
+
+def _stat(summary: dict[str, Any], key: str) -> tuple[float | None, float | None]:
+    s = summary.get(key) or {}
+    return s.get("mean"), s.get("std")
+
+
+def _fmt(mean: float | None, std: float | None) -> str:
+    return "–" if mean is None else f"{mean:.3f} ± {std:.3f}"
+
+
+def pixel_dir(out: Path, rollouts: str, size: int, gray: bool) -> Path:
+    """Pooled-pixel feature shards of the rollouts (written once, reused)."""
+    from foresight_pl.baselines.pixels import write_pixel_features
+
+    d = out / f"pixels-{size}-{'gray' if gray else 'rgb'}"
+    if not (d / "index.json").is_file():
+        t0 = time.perf_counter()
+        write_pixel_features(rollouts, d, size=size, gray=gray)
+        print(f"pooled pixels -> {d} ({time.perf_counter() - t0:.1f} s)", flush=True)
+    return d
+
+
+def run_probes(features: Path, kind: str, splits_file: Path, cfg, probe_parts: list[str], C: float):
+    """Every probe of PROBES on one kind, every fold: -> (EpisodeScores list, Band list)."""
+    import numpy as np
+
+    from foresight_pl.baselines.probes import PROBES, run_probe
+    from foresight_pl.conformal.functional import fit_bands
+    from foresight_pl.data.splits import Splits
+    from foresight_pl.evaluation.records import Band, EpisodeScores
+    from foresight_pl.features_io import iter_feature_episodes
+
+    eps = {e["episode_id"]: e for e in iter_feature_episodes(features, kinds=[kind])}
+    splits = Splits.from_path(splits_file)
+    out_eps, out_bands = [], []
+    for fold in cfg.folds:
+        part = {p: [eps[i] for i in splits.episodes(fold, p)] for p in ("train", "val", "calib", "test")}
+        train = [e for p in probe_parts for e in part[p]]
+        x_tr = [e["features"][kind] for e in train]
+        y_tr = np.array([e["label"] for e in train])
+        calib_succ = [e["features"][kind] for e in part["calib"] if e["label"] == 0]
+        x_te = [e["features"][kind] for e in part["test"]]
+        for name in PROBES:
+            label = f"{name}/{kind}"
+            curves = run_probe(name, x_tr, y_tr, x_te + calib_succ, calib_successes=calib_succ, C=C)
+            test_curves, calib_curves = curves[: len(x_te)], curves[len(x_te) :]
+            for e, s in zip(part["test"], test_curves):
+                out_eps.append(
+                    EpisodeScores(label, fold, e["episode_id"], int(e["label"]), np.asarray(s, dtype=np.float64),
+                                  task=e["task"], policy=e["policy"], exec_horizon=int(e["exec_horizon"] or 1),
+                                  failure_onset=e["failure_onset"])
+                )  # fmt: skip
+            # The same band settings as ConformalCalibration (finite-sample or linear quantile, tfunc, 0.3, seed).
+            for b in fit_bands(calib_curves, cfg.alphas, quantile=cfg.quantile, seed=cfg.detector.seed):
+                out_bands.append(Band(label, fold, b.alpha, b.delta, {"n_calib": b.n_calib}))
+    return out_eps, out_bands
+
+
+def head_args_from(cfg) -> dict[str, dict[str, Any]]:
+    """head name -> head_args of the config's first method with that head."""
+    found: dict[str, dict[str, Any]] = {}
+    for m in cfg.methods:
+        found.setdefault(m.head, dict(m.head_args))
+    return found
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run probes and heads, print and write the side-by-side table."""
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--features", required=True, help="feature-shard directory with hidden / predicted")
+    parser.add_argument("--rollouts", default=None, help="rollout shards (needed for the pixels kind)")
+    parser.add_argument("--splits", default=None, help="split file (default <rollouts>/splits.json)")
+    parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument("--config", action="append", default=None, help="eval config(s), in order (repeatable)")
+    parser.add_argument("--kinds", default="predicted,hidden,pixels")
+    parser.add_argument("--heads", default="mlp,lstm,transformer")
+    parser.add_argument("--pixel-size", type=int, default=16)
+    parser.add_argument("--gray", action="store_true", help="grayscale pooled pixels (default RGB)")
+    parser.add_argument("--probe-C", type=float, default=1.0, help="inverse L2 strength of the probes")
+    parser.add_argument("--probe-parts", default="train,val", help="parts the probes train on")
+    parser.add_argument("--no-heads", action="store_true", help="probes only")
+    parser.add_argument("--no-probes", action="store_true", help="heads only")
+    parser.add_argument("--name", default="", help="title of this run in the table")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (1 on a shared CPU)")
+    args, overrides = parser.parse_known_args(argv)
+    overrides = [o for o in overrides if o != "--"]
+
+    import torch
+
+    torch.set_num_threads(args.threads)
+    from foresight_pl.evaluation.config import parse_eval_config
+    from foresight_pl.evaluation.protocol import run_evaluation
+    from foresight_pl.evaluation.records import write_scores
+    from foresight_pl.evaluation.report import compute_results, write_results
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    kinds = [k for k in args.kinds.split(",") if k]
+    heads = [h for h in args.heads.split(",") if h]
+    splits = args.splits or str(Path(args.rollouts) / "splits.json")
+    base = ["--features", args.features, "--splits", splits, "--figures", "false", "--progress", "true"]
+    configs = args.config or DEFAULT_CONFIGS
+    cfg_args = [a for c in configs for a in ("--config", c)] + base + overrides
+    cfg = parse_eval_config(cfg_args)
+    dirs = {k: Path(args.features) for k in kinds if k != "pixels"}
+    if "pixels" in kinds:
+        if not args.rollouts:
+            parser.error("the pixels kind needs --rollouts")
+        dirs["pixels"] = pixel_dir(out, args.rollouts, args.pixel_size, args.gray)
+
+    rows: list[dict[str, Any]] = []
+    t_start = time.perf_counter()
+    if not args.no_probes:
+        t0 = time.perf_counter()
+        probe_eps, probe_bands = [], []
+        for kind in kinds:
+            e, b = run_probes(dirs[kind], kind, Path(splits), cfg, args.probe_parts.split(","), args.probe_C)
+            probe_eps += e
+            probe_bands += b
+        path = write_scores(out / "probes" / "scores.jsonl", probe_eps, probe_bands)
+        results = compute_results(probe_eps, probe_bands)
+        write_results(results, path.parent)
+        from foresight_pl.baselines.probes import PROBES
+
+        for m in results["methods"]:
+            name, _, kind = m["method"].rpartition("/")
+            rows.append({"method": m["method"], "kind": kind, "type": "probe", "online": not PROBES[name][2],
+                         "summary": m["summary"], "alpha": m["chosen_alpha"]})  # fmt: skip
+        print(f"probes: {time.perf_counter() - t0:.1f} s", flush=True)
+    if not args.no_heads:
+        hargs = head_args_from(cfg)
+        groups: dict[Path, list[str]] = {}
+        for kind in kinds:
+            groups.setdefault(dirs[kind], []).append(kind)
+        for d, group_kinds in groups.items():
+            from foresight_pl.evaluation.config import MethodConfig
+
+            gcfg = parse_eval_config([*cfg_args, "--output_dir", str(out / f"heads-{'-'.join(group_kinds)}")])
+            gcfg.features = str(d)
+            gcfg.methods = [MethodConfig(head=h, features=k, head_args=hargs.get(h, {})) for k in group_kinds
+                            for h in heads]  # fmt: skip
+            gcfg.figure_methods = None
+            res = run_evaluation(gcfg.validate())
+            for m in res.results["methods"]:
+                kind = m["method"].partition("/")[2]
+                rows.append({"method": m["method"], "kind": kind, "type": "head", "online": True,
+                             "summary": m["summary"], "alpha": m["chosen_alpha"]})  # fmt: skip
+    seconds = time.perf_counter() - t_start
+    report = {"name": args.name, "features": args.features, "rollouts": args.rollouts, "splits": splits,
+              "configs": configs, "overrides": overrides, "probe_C": args.probe_C, "probe_parts": args.probe_parts,
+              "pixel_size": args.pixel_size, "gray": args.gray, "seconds": round(seconds, 1), "rows": rows,
+              "ratios": ratios(rows)}  # fmt: skip
+    (out / "quality.json").write_text(json.dumps(report, indent=1) + "\n")
+    md = table_markdown(report)
+    (out / "quality.md").write_text(md)
+    print(md)
+    return 0
+
+
+def ratios(rows: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Per kind: best head ROC-AUC, mid-call probe ROC-AUC, their ratio, and the best head's BalAcc."""
+    out = {}
+    for kind in dict.fromkeys(r["kind"] for r in rows):
+        heads = [r for r in rows if r["kind"] == kind and r["type"] == "head" and r["summary"]["auroc"]["mean"]]
+        mid = [r for r in rows if r["kind"] == kind and r["method"] == f"{MID}/{kind}"]
+        if not heads:
+            continue
+        best = max(heads, key=lambda r: r["summary"]["auroc"]["mean"])
+        auc = best["summary"]["auroc"]["mean"]
+        mid_auc = mid[0]["summary"]["auroc"]["mean"] if mid else None
+        out[kind] = {"best_head": best["method"], "best_head_auroc": auc, "mid_probe_auroc": mid_auc,
+                     "ratio": None if not mid_auc else auc / mid_auc,
+                     "best_head_bal_acc": best["summary"]["bal_acc"]["mean"]}  # fmt: skip
+    return out
+
+
+def table_markdown(report: dict[str, Any]) -> str:
+    """The side-by-side table and the ratio lines."""
+    title = f"## Detection quality{': ' + report['name'] if report['name'] else ''}"
+    header = "| method | features | online | ROC-AUC (mean ± std, folds) | BalAcc at α | α |"
+    lines = [title, "", header, "|---|---|---|---|---|---|"]
+    for r in report["rows"]:
+        name = r["method"].rsplit("/", 1)[0] if r["type"] == "probe" else r["method"].split("/")[0]
+        lines.append(
+            f"| {name} | {r['kind']} | {'yes' if r['online'] else 'no (end)'} | "
+            f"{_fmt(*_stat(r['summary'], 'auroc'))} | {_fmt(*_stat(r['summary'], 'bal_acc'))} | {r['alpha']} |"
+        )
+    lines += ["", "| features | best head | its ROC-AUC | mid-call probe | ratio | its BalAcc |", "|" + "---|" * 6]
+    for kind, q in report["ratios"].items():
+        mid = "–" if q["mid_probe_auroc"] is None else f"{q['mid_probe_auroc']:.3f}"
+        ratio = "–" if q["ratio"] is None else f"{q['ratio']:.3f}"
+        bal = "–" if q["best_head_bal_acc"] is None else f"{q['best_head_bal_acc']:.3f}"
+        lines.append(f"| {kind} | {q['best_head']} | {q['best_head_auroc']:.3f} | {mid} | {ratio} | {bal} |")
+    lines += ["", f"{report['seconds']:.0f} s; overrides: {' '.join(report['overrides']) or 'none'}; "
+              f"probes: C={report['probe_C']} on {report['probe_parts']}."]  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,47 @@
+"""Pooled-pixel feature shards: every call's frame average-pooled to size × size, as feature kind ``pixels``.
+
+The reference features of issue 15: if a probe on 16 × 16 pooled pixels detects failures, so must a detector
+head on them. Written in the ordinary feature-shard format (features_io), so the FeatureDataModule, every
+head and `foresight evaluate` read them like z_h / z_p.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from foresight_pl.baselines.probes import pooled_pixels
+from foresight_pl.errors import DataError
+
+
+def pixel_records(rollouts: str | Path, size: int = 16, gray: bool = False) -> Iterator[dict[str, Any]]:
+    """Feature records of every episode of a rollout-shard set: features {"pixels": (T, size·size·C)}."""
+    from foresight_pl.data.shards import iter_episodes
+
+    for ep in iter_episodes(rollouts):
+        yield {
+            "episode_id": ep.episode_id,
+            "label": int(ep.label),
+            "task": ep.task,
+            "policy": ep.policy,
+            "num_calls": len(ep.frames),
+            "failure_onset": ep.failure_onset,
+            "exec_horizon": ep.exec_horizon,
+            "features": {"pixels": pooled_pixels(ep.frames, size=size, gray=gray)},
+        }
+
+
+def write_pixel_features(
+    rollouts: str | Path, out_dir: str | Path, size: int = 16, gray: bool = False, max_episodes_per_shard: int = 64
+):
+    """Write pooled-pixel feature shards + index.json for every episode of `rollouts`: -> FeatureIndex."""
+    from foresight_pl.features_io import write_feature_shards
+
+    out = Path(out_dir)
+    if (out / "index.json").exists():
+        raise DataError(f"pixel features: {out} already holds a feature index; remove it or choose another folder")
+    info = {"name": "pooled-pixels", "size": int(size), "channels": 1 if gray else 3, "source": str(rollouts)}
+    return write_feature_shards(
+        pixel_records(rollouts, size, gray), out, backbone_info=info, max_episodes_per_shard=max_episodes_per_shard
+    )
