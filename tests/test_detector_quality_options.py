@@ -168,3 +168,33 @@ def test_pixel_feature_shards_hold_pooled_frames(tmp_path, tiny_rollouts):
     assert json.loads((tmp_path / "px" / "index.json").read_text())["backbone"]["name"] == "pooled-pixels"
     with pytest.raises(DataError, match="already holds"):
         write_pixel_features(tiny_rollouts, tmp_path / "px")
+
+
+def test_calibrated_rollout_scores_keep_every_alarm_and_standardise_per_call():
+    from foresight_pl.conformal.functional import first_alarm
+    from foresight_pl.evaluation.calibrated_scores import calibrate_curves
+
+    rng = np.random.default_rng(0)
+    succ = [rng.uniform(0.2, 0.6, size=n) for n in (5, 7, 7, 6)]
+    test = [rng.uniform(0.0, 1.0, size=n) for n in (3, 7, 10)]
+    bands = [np.linspace(0.5, 0.7, 7), np.array([np.inf] * 7)]
+    z, zb = calibrate_curves(succ, test, bands)
+    stacked = np.full((4, 7), np.nan)
+    for i, s in enumerate(succ):
+        stacked[i, : len(s)] = s
+    mu, sd = np.nanmean(stacked, 0), np.nanstd(stacked, 0)
+    np.testing.assert_allclose(z[1], (test[1] - mu) / sd)
+    np.testing.assert_allclose(z[2][7:], (test[2][7:] - mu[-1]) / sd[-1])  # held beyond the horizon
+    assert np.all(np.isinf(zb[1]))
+    for raw, cal in zip(test, z):
+        assert first_alarm(raw, bands[0]) == first_alarm(cal, zb[0])
+
+
+def test_data_split_ratios_option(tmp_path, tiny_rollouts, capsys):
+    from foresight_pl.cli import main as foresight
+    from foresight_pl.data.splits import Splits
+
+    assert foresight(["data", "split", str(tiny_rollouts), "--ratios", "2:1:1", "--out", str(tmp_path / "s.json")]) == 0
+    assert Splits.from_path(tmp_path / "s.json").ratios == (2, 1, 1)
+    assert foresight(["data", "split", str(tiny_rollouts), "--ratios", "2:1", "--out", str(tmp_path / "t.json")]) == 2
+    assert "three positive integers" in capsys.readouterr().err

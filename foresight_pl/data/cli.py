@@ -7,7 +7,7 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 
-from foresight_pl.errors import DataError
+from foresight_pl.errors import ConfigError, DataError
 
 # Converters by source format: `foresight data convert <format> SRC OUT`. LeRobot / HDF5 add entries here.
 CONVERTERS: dict[str, str] = {"npz": "one .npz file per episode (see docs/data.md)"}
@@ -95,7 +95,9 @@ def _split(args: argparse.Namespace) -> int:
     from foresight_pl.data.shards import read_index
     from foresight_pl.data.splits import PARTS, make_splits
 
-    splits = make_splits(read_index(args.dir), n_folds=args.folds, seed=args.seed, by=args.by)
+    splits = make_splits(
+        read_index(args.dir), n_folds=args.folds, seed=args.seed, by=args.by, ratios=_ratios(args.ratios)
+    )
     file = splits.to_path(args.out or args.dir)
     for r in range(splits.num_rounds):
         sizes = ", ".join(f"{p} {len(splits.episodes(r, p))}" for p in PARTS)
@@ -103,6 +105,14 @@ def _split(args: argparse.Namespace) -> int:
         print(f"round {r} (test = {test}): {sizes}")
     print(f"wrote {file}")
     return 0
+
+
+def _ratios(text: str) -> tuple[int, int, int]:
+    """'6:1:1' -> (6, 1, 1): train:val:calib inside the non-test folds."""
+    parts = text.split(":")
+    if len(parts) != 3 or not all(p.strip().isdigit() and int(p) > 0 for p in parts):
+        raise ConfigError(f"foresight data split --ratios: expected three positive integers like 6:1:1, found {text!r}")
+    return int(parts[0]), int(parts[1]), int(parts[2])
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -145,6 +155,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--by", choices=("label_task", "policy"), default="label_task", help="fold assignment")
     p.add_argument("--folds", type=int, default=3, help="number of folds (label_task only)")
     p.add_argument("--out", default=None, help="output file (default DIR/splits.json)")
+    p.add_argument(
+        "--ratios", default="6:1:1", help="train:val:calib inside the non-test folds (default 6:1:1, the paper's)"
+    )
     p.set_defaults(func=_split)
     return parser
 

@@ -39,6 +39,10 @@ class DetectorTrainingConfig:
     """Training epochs per fold; the checkpoint with the best val/auroc is kept."""
     patience: int | None = None
     """Stop a fit after this many epochs without a better val/auroc (None: run all max_epochs)."""
+    rollout_score: Literal["raw", "calibrated"] = "raw"
+    """raw: scores s_t as the head gives them (paper); calibrated: z_t = (s_t − μ_t)/σ_t over the calibration
+    successes at call t, bands transformed alike (alarms unchanged, ROC-AUC of max_t z_t); see
+    evaluation/calibrated_scores.py."""
     batch_size: int = 32
     """Episodes per batch (padded to the longest with a mask)."""
     lr: float = 1e-4

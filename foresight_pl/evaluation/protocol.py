@@ -150,6 +150,12 @@ def run_fold(
         test = dm.episodes("test")
         scores = module.score_episodes(test)
         bandset = load_bands(calib.bands_path)
+        deltas = [b.delta for b in bandset.bands]
+        if det.rollout_score == "calibrated":
+            from foresight_pl.evaluation.calibrated_scores import calibrate_curves
+
+            calib_eps = [it for it in dm.episodes("calib") if int(it["label"]) == 0]
+            scores, deltas = calibrate_curves(module.score_episodes(calib_eps), scores, deltas)
     seconds = time.perf_counter() - start
 
     episodes = []
@@ -169,8 +175,8 @@ def run_fold(
             )
         )
     bands = [
-        Band(method.label, fold, b.alpha, b.delta, {"q_hat": _finite_or_str(b.q_hat), "n_calib": b.n_calib})
-        for b in bandset.bands
+        Band(method.label, fold, b.alpha, d, {"q_hat": _finite_or_str(b.q_hat), "n_calib": b.n_calib})
+        for b, d in zip(bandset.bands, deltas)
     ]
     best_score = ckpt.best_model_score
     info = {
