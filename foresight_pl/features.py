@@ -55,7 +55,6 @@ def predicted_latents(
             f"found chunks {tuple(chunks.shape)}" + ("" if states is None else f", states {tuple(states.shape)}")
         )
     k = min(backbone.context_len, t_total)
-    out = torch.empty(t_total, tokens.shape[-1], dtype=tokens.dtype, device=tokens.device)
 
     def run(starts: list[int]) -> torch.Tensor:
         idx = torch.tensor(starts, device=tokens.device)[:, None] + torch.arange(k, device=tokens.device)
@@ -63,6 +62,8 @@ def predicted_latents(
         return backbone.pool(backbone.predict(tokens[idx], chunks[idx], st))  # (W, k, D)
 
     first = run([0])[0]
+    # The pooled width may differ from the token width (grid pooling), so it is taken from the first window.
+    out = torch.empty(t_total, first.shape[-1], dtype=first.dtype, device=first.device)
     out[: k - 1] = first[: k - 1]
     starts = list(range(0, t_total - k + 1))
     for i in range(0, len(starts), windows_per_batch):

@@ -198,3 +198,19 @@ def test_data_split_ratios_option(tmp_path, tiny_rollouts, capsys):
     assert Splits.from_path(tmp_path / "s.json").ratios == (2, 1, 1)
     assert foresight(["data", "split", str(tiny_rollouts), "--ratios", "2:1", "--out", str(tmp_path / "t.json")]) == 2
     assert "three positive integers" in capsys.readouterr().err
+
+
+def test_grid_pooling_is_the_block_means_of_the_patch_grid():
+    from foresight_pl.backbones.vjepa2.backbone import VJEPA2Backbone
+
+    bb = VJEPA2Backbone(preset="tiny", pool_grid=2)  # 64 px / patch 16: a 4 x 4 grid of patches
+    tokens = torch.randn(3, 16, 96)
+    out = bb.pool(tokens)
+    assert out.shape == (3, 4 * 96)
+    grid = tokens.view(3, 4, 4, 96)
+    top_right = grid[:, 0:2, 2:4].mean(dim=(1, 2))  # cell (0, 1): patch rows 0-1, columns 2-3
+    torch.testing.assert_close(out[:, 96:192], top_right)
+    torch.testing.assert_close(out.view(3, 4, 96).mean(1), tokens.mean(1), atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(VJEPA2Backbone(preset="tiny").pool(tokens), tokens.mean(1))
+    with pytest.raises(ConfigError, match="pool_grid"):
+        VJEPA2Backbone(preset="tiny", pool_grid=3)

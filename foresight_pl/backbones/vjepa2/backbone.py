@@ -52,6 +52,9 @@ class VJEPA2Backbone(Backbone):
             width), for small predictors trained briefly (docs/predictor.md, "Starting from copy-last").
         activation_checkpointing: recompute predictor blocks in backward (saves memory when training).
         encode_batch_frames: encode at most this many frames at once (bounds memory for large models).
+        pool_grid: pooled features (z_h, z_p) are the mean over all patches (1, the paper's) or the means of a
+            pool_grid x pool_grid grid of patch cells, concatenated (width pool_grid² · D): a global mean
+            keeps what is in the image but not where, which small scenes need (docs/quality.md).
     """
 
     def __init__(
@@ -80,6 +83,7 @@ class VJEPA2Backbone(Backbone):
         predictor_init: Literal["random", "copy_last"] = "random",
         activation_checkpointing: bool = False,
         encode_batch_frames: int | None = None,
+        pool_grid: int = 1,
     ) -> None:
         super().__init__()
         enc_cfg = presets.encoder_preset(preset)
@@ -103,6 +107,12 @@ class VJEPA2Backbone(Backbone):
         size = enc_cfg.img_size if img_size is None else img_size
         if size % enc_cfg.patch_size:
             raise ConfigError(f"img_size {size} is not a multiple of the patch size {enc_cfg.patch_size}")
+        grid_side = size // enc_cfg.patch_size
+        if pool_grid < 1 or grid_side % pool_grid:
+            raise ConfigError(
+                f"pool_grid must be a positive divisor of the {grid_side}x{grid_side} patch grid "
+                f"(img_size {size} / patch {enc_cfg.patch_size}), found {pool_grid}"
+            )
         if not 0 < crop_ratio <= 1:
             raise ConfigError(f"crop_ratio must be in (0, 1], found {crop_ratio}")
 
@@ -115,7 +125,7 @@ class VJEPA2Backbone(Backbone):
             predictor_checkpoint=predictor_checkpoint, predictor_checkpoint_key=predictor_checkpoint_key,
             predictor_depth=predictor_depth, predictor_width=predictor_width, predictor_heads=predictor_heads,
             predictor_init=predictor_init, activation_checkpointing=activation_checkpointing,
-            encode_batch_frames=encode_batch_frames,
+            encode_batch_frames=encode_batch_frames, pool_grid=pool_grid,
         )
         self.preset = preset
         self.predictor_preset = predictor_preset
@@ -131,6 +141,7 @@ class VJEPA2Backbone(Backbone):
         self.image_size = (size, size)
         self.crop_ratio = crop_ratio
         self.encode_batch_frames = encode_batch_frames
+        self.pool_grid = pool_grid
         self.grid = (size // enc_cfg.patch_size, size // enc_cfg.patch_size)
         self.tokens_per_frame = self.grid[0] * self.grid[1]
         self.feature_dim = enc_cfg.embed_dim
@@ -346,8 +357,15 @@ class VJEPA2Backbone(Backbone):
         return {"hidden": self.pool(tokens[:, -1]), "predicted": self.pool(predicted[:, -1])}
 
     def pool(self, tokens: torch.Tensor) -> torch.Tensor:
-        """Mean over patches: (..., N, D) -> (..., D)."""
-        return tokens.mean(dim=-2)
+        """Mean over patches (..., N, D) -> (..., D), or over each cell of a g x g grid -> (..., g²·D)."""
+        g = self.pool_grid
+        if g == 1:
+            return tokens.mean(dim=-2)
+        gh, gw = self.grid
+        lead, d = tokens.shape[:-2], tokens.shape[-1]
+        # Tokens are row-major over the patch grid; cell (i, j) averages an (gh/g) x (gw/g) block of patches.
+        cells = tokens.reshape(*lead, g, gh // g, g, gw // g, d).mean(dim=(-4, -2))  # (..., g, g, D)
+        return cells.reshape(*lead, g * g * d)
 
     def features(
         self,
