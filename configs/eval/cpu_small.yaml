@@ -1,0 +1,42 @@
+# foresight evaluate --config configs/eval/cpu_small.yaml --features DIR --splits SPLITS --rollouts ROLLOUTS
+# Starting point for small data on a CPU (~100 rollouts, no GPU), on features from configs/extract/cpu_small.yaml.
+# The paper's protocol is unchanged (3 folds, α sweep, best-α selection); what differs from configs/eval/tiny.yaml
+# is how each detector is trained and scored, every change measured in docs/quality.md. The paper's own settings
+# stay in configs/eval/{libero_long,...}.yaml. Make the split with `foresight data split DIR --ratios 4:2:2`: with
+# ~100 rollouts the paper's 6:1:1 leaves ~13 validation episodes, too few to select an epoch on.
+features: demo_output/features      # feature shards (features_io format: index.json + features-*.tar)
+splits: demo_output/rollouts/splits.json  # split file of `foresight data split` (3 folds)
+rollouts: demo_output/rollouts      # rollout shards: frames of the qualitative score-curve figures (null: no frames)
+output_dir: demo_output/eval        # results.md/csv/json, sweep.csv, scores.jsonl, run.json, figures/, runs/
+folds: [0, 1, 2]                    # rounds to run; round r trains/calibrates on the other folds, tests on fold r
+alphas: [0.02, 0.05, 0.10, 0.15, 0.20, 0.25, 0.30, 0.35, 0.40, 0.45, 0.50, 0.60, 0.70, 0.80, 0.90]  # paper grid
+quantile: finite_sample             # band quantile: finite_sample (⌈(n+1)(1−α)⌉-th, guarantee) | linear (reference code)
+methods:                            # heads × feature kinds, all on identical splits; width 64 for ~100 rollouts
+  - {head: mlp, features: predicted, head_args: {hidden_dim: 64}}
+  - {head: lstm, features: predicted, head_args: {hidden_dim: 64}}
+  - {head: transformer, features: predicted, head_args: {hidden_dim: 64, ff_dim: 256}}
+  - {head: mlp, features: hidden, head_args: {hidden_dim: 64}}
+  - {head: lstm, features: hidden, head_args: {hidden_dim: 64}}
+  - {head: transformer, features: hidden, head_args: {hidden_dim: 64, ff_dim: 256}}
+detector:                           # training of every detector (FailureDetectorModule + FeatureDataModule)
+  max_epochs: 150                   # upper bound; patience below ends most fits far earlier
+  patience: 30                      # stop after 30 epochs without a better val/auroc (the best epoch is kept)
+  batch_size: 16                    # episodes per batch (padded with a mask)
+  lr: 1.0e-3                        # Adam learning rate
+  weight_decay: 1.0e-2              # L2 λ on weight matrices (paper: 1e-2)
+  module_args:                      # more FailureDetectorModule arguments
+    standardize: true               # features standardised with the training calls' mean/std (z_h norms are tiny)
+    max_loss_weight: 0.5            # half the loss on the rollout's max logit: trains the max score that is evaluated
+  rollout_score: raw                # raw s_t (paper) | calibrated: (s_t − μ_t)/σ_t by the calib successes (ROC only)
+  accelerator: cpu                  # cpu | gpu | auto (one device per detector run)
+  num_workers: 0                    # DataLoader workers; features are in memory, 0 is fastest
+  num_threads: 1                    # torch threads per fit: small heads on a shared CPU are fastest with 1
+  seed: 0                           # same seed in every fold and method
+predictor:                          # where the features come from
+  mode: checkpoint                  # checkpoint: `features` was extracted once | per_fold: refit + re-extract per round
+  fit_config: null                  # per_fold: predictor config (e.g. configs/predictor/cpu_small.yaml)
+  extract_config: null              # per_fold: extraction config (e.g. configs/extract/cpu_small.yaml)
+  max_epochs: null                  # per_fold: override the predictor's epochs (null: keep the fit config's)
+figures: true                       # ROC, BalAcc vs α, T-det vs BalAcc, score curves over frame strips
+figure_methods: null                # score-curve figures for these methods (null: the best balanced accuracy)
+progress: true                      # one line per (fold, method) while it runs

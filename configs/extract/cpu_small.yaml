@@ -1,0 +1,33 @@
+# foresight extract --config configs/extract/cpu_small.yaml --data.init_args.shards DIR \
+#     --model.init_args.predictor_checkpoint runs/predictor_cpu_small/checkpoints/best.ckpt \
+#     --trainer.callbacks.init_args.out_dir FEATURES_DIR
+# Features for small CPU data (docs/quality.md): the backbone is rebuilt from the predictor checkpoint of
+# configs/predictor/cpu_small.yaml (backbone: null), so its action width, chunk length, image size and pooling
+# never have to be repeated here and cannot disagree with what the predictor was trained with.
+seed_everything: 0              # extraction is deterministic; the seed only fixes any random init
+return_predictions: false       # records go to disk as they come, not into memory
+model:
+  class_path: foresight_pl.extraction.FeatureExtractor
+  init_args:
+    predictor_checkpoint: null  # REQUIRED: the `foresight fit` checkpoint of configs/predictor/cpu_small.yaml
+    backbone: null              # rebuilt from that checkpoint's hyper-parameters, with its trained weights
+data:
+  class_path: foresight_pl.extraction.RolloutEpisodesDataModule
+  init_args:
+    shards: demo_output/rollouts  # rollout-shard directory (index.json + shards)
+    splits_file: null             # optional splits.json to extract only some parts of one round
+    round: null                   # that round (with splits_file)
+    parts: null                   # those parts, e.g. [train, val, calib, test]; null = all
+    num_workers: 0                # episode-decoding workers (0 = main process: fastest on a small CPU)
+trainer:
+  accelerator: cpu              # cpu | gpu | auto
+  devices: 1                    # >1 with strategy ddp: ranks take disjoint episodes
+  logger: false                 # nothing to log; features are the output
+  enable_checkpointing: false   # predict writes no checkpoints
+  enable_progress_bar: false    # quiet logs
+  callbacks:
+    - class_path: foresight_pl.extraction.FeatureShardWriterCallback
+      init_args:
+        out_dir: demo_output/features  # feature directory (index.json + shards); re-runs skip finished episodes
+        max_episodes_per_shard: 16     # episodes per shard; each finished shard survives an interruption
+        skip_finished: true            # false: refuse a directory that already holds features
