@@ -7,12 +7,6 @@
 #   foresight fit --config configs/predictor/cpu_small.yaml --data.shards DIR \
 #       --model.init_args.backbone.init_args.action_dim 7 --model.init_args.backbone.init_args.chunk_len 8
 # Then extract with configs/extract/cpu_small.yaml (it rebuilds this backbone from the checkpoint).
-seed_everything, 16 tokens of 96 dims per 64x64 frame) and a 2-layer, 64-wide AC predictor trained from
-# scratch with the paper's objective (teacher-forcing L1 + 2-step rollout L1) and optimiser (AdamW, wd 0.04
-# off biases/norms, linear warm-up then cosine to 0). Sized for 2 CPU cores, not for accuracy.
-# Matches the synthetic data of `foresight data synth` (4-D actions, chunks of 8, 64x64 frames).
-#   foresight fit --config configs/predictor/tiny.yaml --data.shards DIR
-#   foresight fit --config configs/predictor/tiny.yaml --data.shards DIR --ckpt_path runs/predictor_tiny/checkpoints/last.ckpt
 seed_everything: 0                 # fixes the random tiny encoder and the predictor init (same on every rank)
 trainer:
   accelerator: cpu                 # the tiny model is meant for CPUs
