@@ -4,12 +4,12 @@ Stages (each reads what the previous one wrote under --out, so any of them can b
 ``--stages``):
 
 1-4. data      synthesise rollouts, validate, inspect, split into 3 folds (6:1:1 inside the non-test folds)
-5.   predictor fit the tiny AC predictor (configs/predictor/tiny.yaml + configs/demo/predictor.yaml) on
+5.   predictor fit the small AC predictor (configs/predictor/cpu_small.yaml + configs/demo/predictor.yaml) on
                separately generated rollouts (another seed), so it has never seen a frame of the
                evaluation episodes
-6.   extract   z_h and z_p of every evaluation episode (configs/extract/tiny.yaml + configs/demo/extract.yaml)
+6.   extract   z_h and z_p of every evaluation episode (configs/extract/cpu_small.yaml + configs/demo/extract.yaml)
 7.   evaluate  mlp / lstm / transformer on predicted and on hidden latents, 3-fold protocol, α sweep
-               (configs/eval/tiny.yaml + configs/demo/eval.yaml); prints the results table
+               (configs/eval/cpu_small.yaml + configs/demo/eval.yaml); prints the results table
 """
 
 from __future__ import annotations
@@ -83,7 +83,8 @@ def run_demo(
 def configs_root(explicit: str | Path | None = None) -> Path:
     """The `configs/` folder: --configs, else the source checkout's (beside the package)."""
     root = Path(explicit) if explicit else Path(__file__).resolve().parents[1] / "configs"
-    needed = ["predictor/tiny.yaml", "extract/tiny.yaml", "eval/tiny.yaml", "demo/predictor.yaml",
+    # The small-CPU configs (docs/quality.md); configs/*/tiny.yaml stay for the tests and the "before" numbers.
+    needed = ["predictor/cpu_small.yaml", "extract/cpu_small.yaml", "eval/cpu_small.yaml", "demo/predictor.yaml",
               "demo/extract.yaml", "demo/eval.yaml"]  # fmt: skip
     missing = [n for n in needed if not (root / n).is_file()]
     if missing:
@@ -118,7 +119,7 @@ def fit_predictor(out: Path, cfg: Path, pretrain_episodes: int, seed: int, size:
     if run_dir.exists():
         shutil.rmtree(run_dir)  # best.ckpt of an earlier demo must not survive a failed fit
     args = [
-        "fit", "--config", str(cfg / "predictor/tiny.yaml"), "--config", str(cfg / "demo/predictor.yaml"),
+        "fit", "--config", str(cfg / "predictor/cpu_small.yaml"), "--config", str(cfg / "demo/predictor.yaml"),
         "--data.init_args.shards", str(pretrain),
         "--trainer.default_root_dir", str(run_dir),
         "--trainer.logger.init_args.save_dir", str(run_dir),
@@ -143,7 +144,7 @@ def extract_features(out: Path, cfg: Path, checkpoint: Path) -> Path:
     if features.exists():
         shutil.rmtree(features)  # extraction skips finished episodes: features of an older predictor must go
     args = [
-        "--config", str(cfg / "extract/tiny.yaml"), "--config", str(cfg / "demo/extract.yaml"),
+        "--config", str(cfg / "extract/cpu_small.yaml"), "--config", str(cfg / "demo/extract.yaml"),
         "--data.init_args.shards", str(out / "rollouts"),
         "--model.init_args.predictor_checkpoint", str(checkpoint),
         "--trainer.callbacks.init_args.out_dir", str(features),
@@ -160,7 +161,7 @@ def evaluate(out: Path, cfg: Path, epochs: int | None, extra: Sequence[str] = ()
     from foresight_pl.evaluation.protocol import run_evaluation
 
     args = [
-        "--config", str(cfg / "eval/tiny.yaml"), "--config", str(cfg / "demo/eval.yaml"),
+        "--config", str(cfg / "eval/cpu_small.yaml"), "--config", str(cfg / "demo/eval.yaml"),
         "--features", str(out / "features"),
         "--splits", str(out / "rollouts" / "splits.json"),
         "--rollouts", str(out / "rollouts"),

@@ -1,8 +1,8 @@
-# `foresight demo` stage 7, on top of configs/eval/tiny.yaml (what differs for the demo):
-#   foresight evaluate --config configs/eval/tiny.yaml --config configs/demo/eval.yaml \
+# `foresight demo` stage 7, on top of configs/eval/cpu_small.yaml (what differs for the demo):
+#   foresight evaluate --config configs/eval/cpu_small.yaml --config configs/demo/eval.yaml \
 #       --features OUT/features --splits OUT/rollouts/splits.json --rollouts OUT/rollouts --output_dir OUT/eval
-# Six methods x 3 folds = 18 detector fits within about 4 minutes on 2 CPU cores: the heads keep the paper's
-# structure (2 layers, pre-norm causal Transformer with 4 heads, LSTM, MLP) at width 64 instead of 256.
+# Six methods x 3 folds = 18 detector fits on 2 CPU cores: cpu_small.yaml's width-64 heads and training
+# (standardised features, max-score loss, patience on val/auroc), with fewer epochs for the demo's time budget.
 methods:
   - {head: mlp, features: predicted, head_args: {hidden_dim: 64}}
   - {head: lstm, features: predicted, head_args: {hidden_dim: 64}}
@@ -11,7 +11,6 @@ methods:
   - {head: lstm, features: hidden, head_args: {hidden_dim: 64}}
   - {head: transformer, features: hidden, head_args: {hidden_dim: 64, ff_dim: 256}}
 detector:
-  max_epochs: 20                   # epochs per fit; the best val/auroc epoch is kept
-  batch_size: 16                   # episodes per batch (about 75 training episodes per fold)
-  lr: 1.0e-3                       # Adam; larger than the paper's 1e-4 because 20 epochs replace its 300
+  max_epochs: 40                   # epochs per fit at most (cpu_small: 150); the best val/auroc epoch is kept
+  patience: 15                     # stop after 15 epochs without a better val/auroc (cpu_small: 30)
 figure_methods: [transformer/predicted]  # the paper's qualitative figure: Transformer on predicted latents

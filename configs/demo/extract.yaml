@@ -1,5 +1,5 @@
-# `foresight demo` stage 6, on top of configs/extract/tiny.yaml (what differs for the demo):
-#   foresight extract --config configs/extract/tiny.yaml --config configs/demo/extract.yaml \
+# `foresight demo` stage 6, on top of configs/extract/cpu_small.yaml (what differs for the demo):
+#   foresight extract --config configs/extract/cpu_small.yaml --config configs/demo/extract.yaml \
 #       --data.init_args.shards OUT/rollouts --model.init_args.predictor_checkpoint OUT/predictor/checkpoints/best.ckpt \
 #       --trainer.callbacks.init_args.out_dir OUT/features
 trainer:
