@@ -141,13 +141,18 @@ class RolloutEpisodesDataModule(pl.LightningDataModule):
 class FeatureExtractor(pl.LightningModule):
     """Frozen backbone (+ trained AC-predictor weights) mapping one episode to per-call features."""
 
-    def __init__(self, backbone: Backbone | None = None, predictor_checkpoint: str | None = None) -> None:
+    def __init__(
+        self, backbone: Backbone | None = None, predictor_checkpoint: str | None = None, pool_grid: int | None = None
+    ) -> None:
         """Args:
         backbone: the world model, e.g. {class_path: foresight_pl.backbones.vjepa2.backbone.VJEPA2Backbone}.
             None rebuilds it from the hyper-parameters stored in `predictor_checkpoint`.
         predictor_checkpoint: AC-predictor weights: a `foresight fit` checkpoint of ACPredictorModule
             (predictor, and encoder when it was saved), or an official file with a "predictor" entry.
             None keeps the backbone's own weights.
+        pool_grid: override the backbone's pooling (VJEPA2Backbone ``pool_grid``: 1 = mean over patches,
+            g = means of a g x g grid of patch cells); None keeps the backbone's. Pooling does not change the
+            predictor, so one checkpoint can be extracted either way.
         """
         super().__init__()
         if backbone is None:
@@ -156,6 +161,14 @@ class FeatureExtractor(pl.LightningModule):
             backbone = backbone_from_predictor_checkpoint(predictor_checkpoint)
         elif predictor_checkpoint is not None:
             load_trained_weights(backbone, predictor_checkpoint)
+        if pool_grid is not None:
+            grid = getattr(backbone, "grid", None)
+            if grid is None or pool_grid < 1 or grid[0] % pool_grid or grid[1] % pool_grid:
+                raise ConfigError(
+                    f"FeatureExtractor pool_grid: expected a positive divisor of the backbone's patch grid {grid}, "
+                    f"found {pool_grid}"
+                )
+            backbone.pool_grid = int(pool_grid)
         self.backbone = backbone
         self.predictor_checkpoint = predictor_checkpoint
         self.backbone.requires_grad_(False)
@@ -168,12 +181,14 @@ class FeatureExtractor(pl.LightningModule):
             "feature_dim": int(b.feature_dim),
             "context_len": int(b.context_len),
         }
-        for attr in ("preset", "predictor_preset", "action_token"):
+        for attr in ("preset", "predictor_preset", "action_token", "pool_grid"):
             if hasattr(b, attr):
                 info[attr] = getattr(b, attr)
         for attr, key in (("checkpoint", "encoder_checkpoint"), ("predictor_checkpoint", "predictor_checkpoint")):
-            path = self.predictor_checkpoint if attr == "predictor_checkpoint" and self.predictor_checkpoint else (
-                getattr(b, attr, None)
+            path = (
+                self.predictor_checkpoint
+                if attr == "predictor_checkpoint" and self.predictor_checkpoint
+                else (getattr(b, attr, None))
             )
             info[key] = None if path is None else {"path": str(path), "sha256_16": checkpoint_hash(path)}
         return info
@@ -247,8 +262,11 @@ class FeatureShardWriterCallback(BasePredictionWriter):
         self.merge_timeout_s = 3600.0
 
     def _next_run(self) -> int:
-        runs = [int(m.group(1)) for p in self.out_dir.glob(f"*{PART_SUFFIX}")
-                if (m := _RUN_RE.match(p.name[: -len(PART_SUFFIX)]))]
+        runs = [
+            int(m.group(1))
+            for p in self.out_dir.glob(f"*{PART_SUFFIX}")
+            if (m := _RUN_RE.match(p.name[: -len(PART_SUFFIX)]))
+        ]
         return max(runs, default=-1) + 1
 
     def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
@@ -324,9 +342,7 @@ def extract_main(argv: Sequence[str]) -> int:
     from foresight_pl.lightning_cli import run_lightning_cli
 
     args = list(argv)
-    if not any(a in ("-h", "--help") for a in args) and not any(
-        a.startswith("--return_predictions") for a in args
-    ):
+    if not any(a in ("-h", "--help") for a in args) and not any(a.startswith("--return_predictions") for a in args):
         # Records go to disk as they come; keeping them in memory too would grow with the data set.
         args.append("--return_predictions=false")
     run_lightning_cli(["predict", *args])

@@ -11,6 +11,7 @@ model:
   init_args:
     predictor_checkpoint: null  # REQUIRED: the `foresight fit` checkpoint of configs/predictor/cpu_small.yaml
     backbone: null              # rebuilt from that checkpoint's hyper-parameters, with its trained weights
+    pool_grid: null             # null: the checkpoint backbone's pooling; 1 = mean over patches, 2 = 2 x 2 cell means
 data:
   class_path: foresight_pl.extraction.RolloutEpisodesDataModule
   init_args:
