@@ -11,6 +11,6 @@ methods:
   - {head: lstm, features: hidden, head_args: {hidden_dim: 64}}
   - {head: transformer, features: hidden, head_args: {hidden_dim: 64, ff_dim: 256}}
 detector:
-  max_epochs: 40                   # epochs per fit at most (cpu_small: 150); the best val/auroc epoch is kept
-  patience: 15                     # stop after 15 epochs without a better val/auroc (cpu_small: 30)
+  max_epochs: 40                   # epochs per fit at most (cpu_small: 60); the best val/auroc epoch is kept
+  patience: 10                     # stop after 10 epochs without a better val/auroc (cpu_small: 15)
 figure_methods: [transformer/predicted]  # the paper's qualitative figure: Transformer on predicted latents

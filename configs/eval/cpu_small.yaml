@@ -19,8 +19,8 @@ methods:                            # heads × feature kinds, all on identical s
   - {head: lstm, features: hidden, head_args: {hidden_dim: 64}}
   - {head: transformer, features: hidden, head_args: {hidden_dim: 64, ff_dim: 256}}
 detector:                           # training of every detector (FailureDetectorModule + FeatureDataModule)
-  max_epochs: 150                   # upper bound; patience below ends most fits far earlier
-  patience: 30                      # stop after 30 epochs without a better val/auroc (the best epoch is kept)
+  max_epochs: 60                    # upper bound; patience below ends most fits earlier
+  patience: 15                      # stop after 15 epochs without a better val/auroc (the best epoch is kept)
   batch_size: 16                    # episodes per batch (padded with a mask)
   lr: 1.0e-3                        # Adam learning rate
   weight_decay: 1.0e-2              # L2 λ on weight matrices (paper: 1e-2)
