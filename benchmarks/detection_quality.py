@@ -62,8 +62,8 @@ def run_probes(features: Path, kind: str, splits_file: Path, cfg, probe_parts: l
     from foresight_pl.baselines.probes import PROBES, run_probe
     from foresight_pl.conformal.functional import fit_bands
     from foresight_pl.data.splits import Splits
-    from foresight_pl.evaluation.records import Band, EpisodeScores
-    from foresight_pl.features_io import iter_feature_episodes
+    from foresight_pl.evaluation.records import EpisodeScores, FoldBand
+    from foresight_pl.features.shards import iter_feature_episodes
 
     eps = {e["episode_id"]: e for e in iter_feature_episodes(features, kinds=[kind])}
     splits = Splits.from_path(splits_file)
@@ -87,7 +87,7 @@ def run_probes(features: Path, kind: str, splits_file: Path, cfg, probe_parts: l
                 )  # fmt: skip
             # The same band settings as ConformalCalibration (finite-sample or linear quantile, tfunc, 0.3, seed).
             for b in fit_bands(calib_curves, cfg.alphas, quantile=cfg.quantile, seed=cfg.detector.seed):
-                out_bands.append(Band(label, fold, b.alpha, b.delta, {"n_calib": b.n_calib}))
+                out_bands.append(FoldBand(label, fold, b, {"n_calib": b.n_calib}))
     return out_eps, out_bands
 
 

@@ -16,7 +16,7 @@ from foresight_pl.detectors.input_transform import InputTransformHead, feature_s
 from foresight_pl.detectors.module import FailureDetectorModule, early_detection_weights
 from foresight_pl.detectors.synthetic import write_synthetic_features
 from foresight_pl.errors import ConfigError, DataError
-from foresight_pl.features_io import iter_feature_episodes
+from foresight_pl.features.shards import iter_feature_episodes
 from foresight_pl.registry import DETECTORS
 
 

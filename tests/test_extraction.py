@@ -14,18 +14,25 @@ import torch
 from foresight_pl.backbones.vjepa2.backbone import VJEPA2Backbone
 from foresight_pl.data.shards import iter_episodes, read_index
 from foresight_pl.errors import CheckpointError
-from foresight_pl.extraction import FeatureExtractor
-from foresight_pl.features import extract_episode_features
-from foresight_pl.features_io import iter_feature_episodes, read_feature_index
+from foresight_pl.features.extraction import FeatureExtractor
+from foresight_pl.features.latents import extract_episode_features
+from foresight_pl.features.shards import iter_feature_episodes, read_feature_index
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "extract" / "tiny.yaml"
 
 
 def _extract(shards: Path, out: Path, *extra: str, timeout: float = 300) -> subprocess.CompletedProcess:
     cmd = [
-        sys.executable, "-m", "foresight_pl", "extract", "--config", str(CONFIG),
-        f"--data.init_args.shards={shards}", f"--trainer.callbacks.init_args.out_dir={out}",
-        "--trainer.enable_progress_bar=false", *extra,
+        sys.executable,
+        "-m",
+        "foresight_pl",
+        "extract",
+        "--config",
+        str(CONFIG),
+        f"--data.init_args.shards={shards}",
+        f"--trainer.callbacks.init_args.out_dir={out}",
+        "--trainer.enable_progress_bar=false",
+        *extra,
     ]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
 
@@ -67,8 +74,9 @@ def test_ddp_extraction_writes_every_episode_once_and_resumes(tiny_rollouts, tmp
 
     # Stored features equal an in-process extraction with the same (seeded) backbone, to float16 precision.
     torch.manual_seed(0)
-    backbone = VJEPA2Backbone(preset="tiny", predictor_preset="tiny", action_dim=4, chunk_len=8,
-                              context_len=8, img_size=64).eval()
+    backbone = VJEPA2Backbone(
+        preset="tiny", predictor_preset="tiny", action_dim=4, chunk_len=8, context_len=8, img_size=64
+    ).eval()
     for episode_id in (expected[1], expected[5]):
         episode = next(iter_episodes(tiny_rollouts, [episode_id]))
         ref = extract_episode_features(backbone, episode.frames, episode.chunks, episode.states)
@@ -91,7 +99,7 @@ def test_mismatched_predictor_checkpoint_is_a_clear_error(tmp_path):
 
 
 def test_extraction_with_a_trained_predictor_checkpoint_uses_its_weights(tiny_rollouts, tiny_predictor_checkpoint):
-    from foresight_pl.predictor import ACPredictorModule
+    from foresight_pl.predictor.module import ACPredictorModule
 
     trained = ACPredictorModule.load_from_checkpoint(tiny_predictor_checkpoint, map_location="cpu").backbone.eval()
     # Rebuilt from the checkpoint alone, and loaded into an explicitly configured backbone: same weights.

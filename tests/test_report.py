@@ -6,27 +6,29 @@ from __future__ import annotations
 import csv
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 from sklearn.metrics import roc_auc_score
 
 from foresight_pl.errors import DataError
-from foresight_pl.evaluation.figures import draw_report_figures, roc_points
-from foresight_pl.evaluation.records import Band, EpisodeScores, read_scores, write_scores
+from foresight_pl.evaluation.figures import draw_report_figures
+from foresight_pl.evaluation.metrics import roc_curve
+from foresight_pl.evaluation.records import EpisodeScores, FoldBand, read_scores, write_scores
 from foresight_pl.evaluation.report import compute_results, recompute_results, write_results
 
 ALPHAS = (0.1, 0.2)
 
 
-def _hand_fold0(method: str) -> tuple[list[EpisodeScores], list[Band]]:
+def _hand_fold0(method: str) -> tuple[list[EpisodeScores], list[FoldBand]]:
     eps = [
         EpisodeScores(method, 0, "f0a", 1, np.array([0.2, 0.9, 0.4]), task="A", exec_horizon=8, failure_onset=0),
         EpisodeScores(method, 0, "f0b", 1, np.array([0.1, 0.3, 0.35, 0.2]), task="A", exec_horizon=8),
         EpisodeScores(method, 0, "s0a", 0, np.array([0.1, 0.2, 0.3]), task="A", exec_horizon=8),
         EpisodeScores(method, 0, "s0b", 0, np.array([0.5, 0.1]), task="B", exec_horizon=8),
     ]
-    bands = [Band(method, 0, 0.1, np.full(3, 0.6)), Band(method, 0, 0.2, np.array([0.25, 0.25, 0.3]))]
+    bands = [FoldBand.of(method, 0, 0.1, np.full(3, 0.6)), FoldBand.of(method, 0, 0.2, np.array([0.25, 0.25, 0.3]))]
     return eps, bands
 
 
@@ -41,7 +43,8 @@ def _random_folds(method: str, rng: np.random.Generator, folds=(1, 2)) -> tuple[
             eps.append(EpisodeScores(method, fold, f"e{fold}_{i}", label, scores, task="AB"[i % 3 == 0],
                                      exec_horizon=8, failure_onset=onset))  # fmt: skip
         for alpha in ALPHAS:
-            bands.append(Band(method, fold, alpha, rng.uniform(0.3, 0.7, int(rng.integers(2, 6))).astype(np.float32)))
+            delta = rng.uniform(0.3, 0.7, int(rng.integers(2, 6))).astype(np.float32)
+            bands.append(FoldBand.of(method, fold, alpha, delta))
     return eps, bands
 
 
@@ -69,7 +72,7 @@ def test_fold_values_equal_the_hand_computation(hand_made):
     a10, a20 = fold0["per_alpha"]
     # α=0.1, band 0.6: only f0a is flagged (at t=1).
     assert (a10["tpr"], a10["tnr"], a10["bal_acc"]) == pytest.approx((0.5, 1.0, 0.75))
-    # T-det: (1/4 + undetected 4/4) / 2 with L = 4, the longest test rollout of the fold.
+    # T-det: (1/4 + undetected 4/4) / 2 with L = 4 = max(band horizon 3, longest test rollout 4) (SAFE's padded T).
     assert a10["det_time"] == pytest.approx(0.625)
     assert a10["detect_time_steps"] == pytest.approx(8.0)  # call 1 × 8 executed steps
     assert a10["mean_delay"] == pytest.approx(1.0)  # f0a: onset 0, alarm 1
@@ -161,22 +164,61 @@ def test_files_are_written_and_results_json_recomputes_from_scores(tmp_path, han
     assert len(sweep) == 2 * 3 * len(ALPHAS)  # method × fold × α
 
 
-def test_figures_from_hand_made_scores(tmp_path, hand_made):
+def test_figures_from_hand_made_scores(tmp_path, hand_made, monkeypatch):
+    from PIL import Image
+    from sklearn.metrics import roc_curve as sk_roc_curve
+
+    from foresight_pl.evaluation import figures
+
     episodes, bands = hand_made
     results = compute_results(episodes, bands)
+    drawn: dict[str, object] = {}
+    save = figures._save
+
+    def keep(fig, path):  # record each figure's axes before it is saved and closed
+        drawn[Path(path).name] = fig
+        return save(fig, path)
+
+    monkeypatch.setattr(figures, "_save", keep)
     paths = draw_report_figures(results, episodes, bands, tmp_path / "figures")
     names = {p.name for p in paths.values()}
     assert {"roc.png", "balacc_vs_alpha.png", "dettime_vs_balacc.png"} <= names
-    assert any(n.endswith("true_positive.png") for n in names)
-    for path in paths.values():
-        assert path.is_file() and path.stat().st_size > 1000
+    tp_name = next(n for n in names if n.endswith("true_positive.png"))
+
+    # ROC: one line per method = sklearn's full curve of the pooled per-rollout max scores.
+    roc_lines = {line.get_label().split(" (")[0]: line for line in drawn["roc.png"].axes[0].lines}
+    for method in ("mlp/hidden", "transformer/predicted"):
+        eps = [e for e in episodes if e.method == method]
+        fpr, tpr, _ = sk_roc_curve([e.label for e in eps], [max(e.scores) for e in eps], drop_intermediate=False)
+        np.testing.assert_allclose(roc_lines[method].get_xdata(), fpr)
+        np.testing.assert_allclose(roc_lines[method].get_ydata(), tpr)
+    # Balanced accuracy vs α: the sweep means of results.json, at the α grid.
+    ax = drawn["balacc_vs_alpha.png"].axes[0]
+    for method in ("mlp/hidden", "transformer/predicted"):
+        line = next(ln for ln in ax.lines if ln.get_label() == method)
+        sweep = _method(results, method)["sweep"]
+        np.testing.assert_allclose(line.get_xdata(), [r["alpha"] for r in sweep])
+        np.testing.assert_allclose(line.get_ydata(), [r["bal_acc"]["mean"] for r in sweep])
+    # The true-positive curve: its episode's scores, the band δ_t, and the alarm line at the first crossing.
+    ax = drawn[tp_name].axes[0]
+    score_line, band_line = ax.lines[0], ax.lines[1]
+    episode = next(e for e in episodes if np.array_equal(e.scores, score_line.get_ydata()))
+    assert episode.label == 1
+    alarm = next(t for t, (s, d) in enumerate(zip(score_line.get_ydata(), band_line.get_ydata())) if s >= d)
+    vertical = [ln for ln in ax.lines[2:] if ln.get_color() == figures.ALARM_COLOR]  # not the onset line
+    assert len(vertical) == 1 and list(vertical[0].get_xdata()) == [alarm, alarm]
+    # ... and the PNG really shows it: the band and alarm colour is drawn, the background is not all there is.
+    pixels = np.asarray(Image.open(paths[tp_name.removesuffix(".png")]).convert("RGB")).reshape(-1, 3)
+    red = np.array([int(figures.ALARM_COLOR[i : i + 2], 16) for i in (1, 3, 5)])
+    assert (np.abs(pixels.astype(int) - red).sum(axis=1) < 30).sum() > 100
+    assert (pixels.min(axis=1) < 250).mean() > 0.01  # not a blank canvas
 
 
-def test_roc_points_give_sklearn_auc():
+def test_roc_curve_gives_sklearn_auc():
     rng = np.random.default_rng(3)
     y = rng.integers(0, 2, 40)
     s = np.round(rng.random(40), 1)  # many ties
-    fpr, tpr = roc_points(y, s)
+    fpr, tpr = roc_curve(y, s)
     assert np.trapezoid(tpr, fpr) == pytest.approx(roc_auc_score(y, s))
 
 
@@ -184,7 +226,7 @@ def test_undefined_folds_and_bad_input():
     # A fold without failures: its ROC-AUC and TPR are undefined (null) and left out of the mean.
     eps = [EpisodeScores("m", 0, "a", 1, np.array([0.9])), EpisodeScores("m", 0, "b", 0, np.array([0.1])),
            EpisodeScores("m", 1, "c", 0, np.array([0.2])), EpisodeScores("m", 1, "d", 0, np.array([0.3]))]  # fmt: skip
-    bands = [Band("m", f, 0.1, np.array([0.5])) for f in (0, 1)]
+    bands = [FoldBand.of("m", f, 0.1, np.array([0.5])) for f in (0, 1)]
     res = compute_results(eps, bands)
     m = res["methods"][0]
     assert m["summary"]["auroc"]["values"] == [1.0, None]

@@ -36,7 +36,7 @@ def write_pixel_features(
     rollouts: str | Path, out_dir: str | Path, size: int = 16, gray: bool = False, max_episodes_per_shard: int = 64
 ):
     """Write pooled-pixel feature shards + index.json for every episode of `rollouts`: -> FeatureIndex."""
-    from foresight_pl.features_io import write_feature_shards
+    from foresight_pl.features.shards import write_feature_shards
 
     out = Path(out_dir)
     if (out / "index.json").exists():

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from foresight_pl.data.images import decode_image, encode_image
+from foresight_pl.data.remote import is_url, join
 from foresight_pl.data.schema import (
     IMAGE_FORMATS,
     INDEX_FILE,
@@ -23,6 +24,7 @@ from foresight_pl.data.schema import (
     ShardIndex,
     ShardInfo,
     call_key,
+    check_data_schema,
     check_episode_id,
     parse_key,
 )
@@ -72,6 +74,8 @@ def encode_episode(episode: Episode, image_format: str = "png", jpg_quality: int
             sample["state.npy"] = npy_bytes(episode.states[t])
         if episode.policy_features is not None:
             sample["policy.npy"] = npy_bytes(episode.policy_features[t])
+        for name, frames in episode.views.items():  # extra cameras, same codec as frame.*
+            sample[f"view_{name}.{image_format}"] = encode_image(frames[t], image_format, jpg_quality)
         samples.append(sample)
     return samples
 
@@ -164,8 +168,11 @@ def write_rollout_shards(
     image_format: str = "png",
     jpg_quality: int = 95,
     overwrite: bool = False,
+    schema: dict[str, Any] | None = None,
 ) -> ShardIndex:
     """Stream episodes into WebDataset shards plus index.json; raise DataError on bad or inconsistent episodes.
+
+    `schema` declares what actions and states mean (`schema.check_data_schema`), stored in index.json.
 
     Episodes are validated, must agree on action dim, chunk length, image size, state and policy dims, and
     are never split across shards. Nothing is written to index.json until every episode is in; on error
@@ -219,7 +226,10 @@ def write_rollout_shards(
         policy_dim=spec["policy_dim"],
         shards=shards,
         episodes=records,
+        views=spec["views"],
     )
+    if schema is not None:
+        index.schema = check_data_schema(schema, index.action_dim, index.state_dim, f"{out / INDEX_FILE}: schema")
     index.check_consistent(str(out / INDEX_FILE))
     index.to_path(out)
     return index
@@ -233,6 +243,7 @@ def episode_spec(ep: Episode) -> dict[str, Any]:
         "image_size": (int(ep.frames.shape[1]), int(ep.frames.shape[2])),
         "state_dim": None if ep.states is None else int(ep.states.shape[1]),
         "policy_dim": None if ep.policy_features is None else int(ep.policy_features.shape[1]),
+        "views": {k: (int(v.shape[1]), int(v.shape[2])) for k, v in ep.views.items()},
     }
 
 
@@ -255,9 +266,9 @@ def read_index(path: str | os.PathLike) -> ShardIndex:
 
 
 def shard_paths(path: str | os.PathLike) -> list[str]:
-    """Absolute paths of the shards of a directory, in index order (for wds.WebDataset urls)."""
-    root = Path(path).resolve()
-    return [str(root / s.name) for s in read_index(root).shards]
+    """Absolute paths (or URLs) of the shards of a directory, in index order (for wds.WebDataset urls)."""
+    root = path if is_url(path) else Path(path).resolve()
+    return [str(join(root, s.name)) for s in read_index(root).shards]
 
 
 def split_member_name(name: str) -> tuple[str, str]:
@@ -356,10 +367,11 @@ def decode_meta(data: bytes, where: str) -> dict[str, Any]:
     return meta
 
 
-def decode_call(sample: dict[str, Any], index: ShardIndex | None = None) -> Call:
+def decode_call(sample: dict[str, Any], index: ShardIndex | None = None, decode_views: bool = True) -> Call:
     """Decode one raw WebDataset sample (bytes values) into a Call dict; usable as `wds.WebDataset(...).map`.
 
-    frame uint8 (H, W, 3), chunk float32 (Hc, A), state float32 (S,) or None, policy float32 (Dp,) or None.
+    frame uint8 (H, W, 3), chunk float32 (Hc, A), state float32 (S,) or None, policy float32 (Dp,) or None,
+    views {name: uint8 (H', W', 3)} (extra cameras; left undecoded, {}, with decode_views=False).
     With `index`, shapes are checked against the data set's action dim, chunk length, image size and dims.
     """
     where = _where(sample)
@@ -396,8 +408,16 @@ def decode_call(sample: dict[str, Any], index: ShardIndex | None = None) -> Call
         state = _float_array(load_npy(sample["state.npy"], where, "state.npy"), where, "state.npy", "(S,)", 1)
     if "policy.npy" in sample:
         policy = _float_array(load_npy(sample["policy.npy"], where, "policy.npy"), where, "policy.npy", "(Dp,)", 1)
+    views = {}
+    for member in sample if decode_views else ():
+        if member.startswith("view_"):
+            name = member[len("view_") :].split(".", 1)[0]
+            views[name] = decode_image(sample[member], f"{where}{member}: ")
     if index is not None:
         _check_against_index(where, index, frame, chunk, state, policy)
+        found = {k: v.shape[:2] for k, v in views.items()}
+        if decode_views and found != index.views:
+            raise DataError(f"{where}views: expected {index.views} (index.json), found {found}")
     return {
         "key": key,
         "episode_id": episode_id,
@@ -408,6 +428,7 @@ def decode_call(sample: dict[str, Any], index: ShardIndex | None = None) -> Call
         "chunk": chunk,
         "state": state,
         "policy": policy,
+        "views": views,
         "meta": meta,  # type: ignore[typeddict-item]
     }
 
@@ -441,13 +462,13 @@ def _check_against_index(
 
 def iter_calls(path: str | os.PathLike, episode_ids: Sequence[str] | None = None) -> Iterator[Call]:
     """Stream decoded calls of a shard directory in storage order, optionally only of some episodes."""
-    root = Path(path)
+    root = path if is_url(path) else Path(path)
     index = read_index(root)
     wanted = _wanted(index, episode_ids)
     for shard in index.shards:
         if wanted is not None and wanted.isdisjoint(shard.episodes):
             continue  # the index says this shard holds none of them: skip reading it
-        for raw in iter_raw_samples(root / shard.name):
+        for raw in iter_raw_samples(join(root, shard.name)):
             if wanted is not None:
                 try:
                     episode_id = parse_key(raw["__key__"])[0]
@@ -470,7 +491,7 @@ def _wanted(index: ShardIndex, episode_ids: Sequence[str] | None) -> set[str] | 
 
 def iter_episodes(path: str | os.PathLike, episode_ids: Sequence[str] | None = None) -> Iterator[Episode]:
     """Rebuild whole episodes in storage order; DataError on missing, repeated or out-of-order calls."""
-    root = Path(path)
+    root = path if is_url(path) else Path(path)
     index = read_index(root)
     records = {r.episode_id: r for r in index.episodes}
     wanted = _wanted(index, episode_ids)
@@ -540,6 +561,7 @@ def _assemble(calls: list[Call], rec: EpisodeRecord, index: ShardIndex) -> Episo
         policy_features=None if policies[0] is None else np.stack(policies),
         failure_onset=first.get("failure_onset"),
         extra=first.get("extra") or {},
+        views={name: np.stack([c["views"][name] for c in calls]) for name in calls[0]["views"]},
     )
     check_episode_id(ep.episode_id, where)
     return ep

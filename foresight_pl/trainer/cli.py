@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 import warnings
+from collections.abc import Sequence
 
 from lightning.pytorch import LightningDataModule, LightningModule
 from lightning.pytorch.cli import LightningCLI, SaveConfigCallback
@@ -13,6 +14,12 @@ from foresight_pl.errors import ForesightError
 
 class ForesightCLI(LightningCLI):
     """LightningCLI over any LightningModule / LightningDataModule named by class_path in the config."""
+
+    def before_instantiate_classes(self) -> None:
+        """Resolve `auto` dimensions (action_dim, chunk_len, state_dim, exec_horizon, img_size) from data.shards."""
+        from foresight_pl.data.auto_dims import resolve_config_auto
+
+        resolve_config_auto(self.config[self.subcommand] if self.subcommand else self.config)
 
     def instantiate_classes(self) -> None:
         """Instantiate model, data and trainer; a ForesightError raised inside surfaces as itself."""
@@ -64,3 +71,23 @@ def _build(args: list[str]) -> ForesightCLI:
         # LightningCLI warn. DDP re-launches the same sys.argv in every rank, so both paths agree.
         args=None if args == sys.argv[1:] else args,
     )
+
+
+def fit_main(argv: Sequence[str]) -> None:
+    """`foresight fit --config X.yaml [overrides]`: Trainer.fit of the model and data named by class_path."""
+    run_lightning_cli(["fit", *argv])
+
+
+def validate_main(argv: Sequence[str]) -> None:
+    """`foresight validate`: Trainer.validate."""
+    run_lightning_cli(["validate", *argv])
+
+
+def test_main(argv: Sequence[str]) -> None:
+    """`foresight test`: Trainer.test."""
+    run_lightning_cli(["test", *argv])
+
+
+def predict_main(argv: Sequence[str]) -> None:
+    """`foresight predict`: Trainer.predict."""
+    run_lightning_cli(["predict", *argv])

@@ -23,11 +23,11 @@ from lightning.pytorch.callbacks import BasePredictionWriter
 from torch.utils.data import DataLoader, IterableDataset
 
 from foresight_pl.backbones.base import Backbone
-from foresight_pl.backbones.vjepa2.checkpoint import load_into, load_predictor_checkpoint, read_checkpoint
+from foresight_pl.backbones.checkpoints import read_checkpoint
 from foresight_pl.data.shards import iter_episodes, read_index
 from foresight_pl.errors import CheckpointError, ConfigError, DataError
-from foresight_pl.features import extract_episode_features
-from foresight_pl.features_io import (
+from foresight_pl.features.latents import extract_episode_features
+from foresight_pl.features.shards import (
     PART_SUFFIX,
     FeatureIndex,
     FeatureShardWriter,
@@ -208,7 +208,7 @@ class FeatureExtractor(pl.LightningModule):
 
 def backbone_from_predictor_checkpoint(path: str) -> Backbone:
     """The backbone of an ACPredictorModule checkpoint written by `foresight fit`, with its trained weights."""
-    from foresight_pl.predictor import ACPredictorModule
+    from foresight_pl.predictor.module import ACPredictorModule
 
     ckpt = read_checkpoint(path)
     if "state_dict" not in ckpt or "backbone" not in ckpt.get("hyper_parameters", {}):
@@ -221,16 +221,8 @@ def backbone_from_predictor_checkpoint(path: str) -> Backbone:
 
 
 def load_trained_weights(backbone: Backbone, path: str) -> None:
-    """Load AC-predictor weights (and saved encoder weights, if any) from `path` into `backbone`, strictly."""
-    ckpt = read_checkpoint(path)
-    key = "state_dict" if "state_dict" in ckpt else "predictor"
-    load_predictor_checkpoint(backbone.predictor, path, key=key)
-    if key == "state_dict":
-        prefix = "backbone.encoder."
-        encoder_state = {k[len(prefix) :]: v for k, v in ckpt["state_dict"].items() if k.startswith(prefix)}
-        if encoder_state:
-            # A tiny random encoder is saved with the predictor: extraction must see the same weights.
-            load_into(backbone.encoder, encoder_state, path, "encoder (saved with the predictor)")
+    """Load trained AC-predictor (and saved encoder) weights from `path` into `backbone`, strictly (its hook)."""
+    backbone.load_trained_weights(path)
 
 
 _RUN_RE = re.compile(r"^features-run(\d+)-rank\d+$")
@@ -335,15 +327,3 @@ class FeatureShardWriterCallback(BasePredictionWriter):
         for m in markers:
             m.unlink()
         print(f"foresight extract: {len(index.episodes)} episodes in {self.out_dir / 'index.json'}", flush=True)
-
-
-def extract_main(argv: Sequence[str]) -> int:
-    """`foresight extract --config X.yaml [overrides]`: LightningCLI predict with the feature writer."""
-    from foresight_pl.lightning_cli import run_lightning_cli
-
-    args = list(argv)
-    if not any(a in ("-h", "--help") for a in args) and not any(a.startswith("--return_predictions") for a in args):
-        # Records go to disk as they come; keeping them in memory too would grow with the data set.
-        args.append("--return_predictions=false")
-    run_lightning_cli(["predict", *args])
-    return 0
