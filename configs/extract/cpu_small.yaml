@@ -7,13 +7,13 @@
 seed_everything: 0              # extraction is deterministic; the seed only fixes any random init
 return_predictions: false       # records go to disk as they come, not into memory
 model:
-  class_path: foresight_pl.extraction.FeatureExtractor
+  class_path: foresight_pl.features.extraction.FeatureExtractor
   init_args:
     predictor_checkpoint: null  # REQUIRED: the `foresight fit` checkpoint of configs/predictor/cpu_small.yaml
     backbone: null              # rebuilt from that checkpoint's hyper-parameters, with its trained weights
     pool_grid: null             # null: the checkpoint backbone's pooling; 1 = mean over patches, 2 = 2 x 2 cell means
 data:
-  class_path: foresight_pl.extraction.RolloutEpisodesDataModule
+  class_path: foresight_pl.features.extraction.RolloutEpisodesDataModule
   init_args:
     shards: demo_output/rollouts  # rollout-shard directory (index.json + shards)
     splits_file: null             # optional splits.json to extract only some parts of one round
@@ -27,7 +27,7 @@ trainer:
   enable_checkpointing: false   # predict writes no checkpoints
   enable_progress_bar: false    # quiet logs
   callbacks:
-    - class_path: foresight_pl.extraction.FeatureShardWriterCallback
+    - class_path: foresight_pl.features.extraction.FeatureShardWriterCallback
       init_args:
         out_dir: demo_output/features  # feature directory (index.json + shards); re-runs skip finished episodes
         max_episodes_per_shard: 16     # episodes per shard; each finished shard survives an interruption

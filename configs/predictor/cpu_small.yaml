@@ -36,7 +36,7 @@ trainer:
         filename: best             # best.ckpt
         enable_version_counter: false   # overwrite best.ckpt of an earlier run in the same dirpath
 model:
-  class_path: foresight_pl.predictor.ACPredictorModule
+  class_path: foresight_pl.predictor.module.ACPredictorModule
   init_args:
     backbone:
       class_path: foresight_pl.backbones.vjepa2.backbone.VJEPA2Backbone
@@ -64,7 +64,7 @@ model:
     eps: 1.0e-8                    # AdamW epsilon
     save_encoder: true             # keep the (random) encoder in checkpoints: there is no file to rebuild it from
 data:
-  class_path: foresight_pl.rollout_datamodule.RolloutDataModule
+  class_path: foresight_pl.predictor.datamodule.RolloutDataModule
   init_args:
     shards: data/demo/rollouts     # rollout shards (index.json + *.tar); override with --data.shards
     clip_len: 8                    # K consecutive policy calls per training clip
