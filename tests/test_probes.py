@@ -123,6 +123,7 @@ def test_probe_table_marks_which_probes_look_at_the_end():
         "last-call probe (100 %)": True,
         "per-call probe, max": False,
         "per-call probe, standardised, max": False,
+        "episode length only": True,
     }
 
 
@@ -149,3 +150,15 @@ def test_bad_inputs_raise_named_errors():
         probes.fit_logistic(np.full((3, 2), np.nan), [0, 1, 0])
     with pytest.raises(DataError, match="D=12"):
         probes.fit_logistic(x, y).decision_function(x[:, :3])
+
+
+def test_length_probe_reads_the_length_only():
+    from foresight_pl.evaluation.metrics import rollout_roc_auc
+
+    rng = np.random.default_rng(0)
+    lengths = [int(n) for n in rng.integers(5, 40, size=60)]
+    labels = np.array([int(n < 20) for n in lengths])  # short rollouts fail
+    eps = [rng.normal(size=(n, 3)) for n in lengths]
+    curves = probes.run_probe("episode length only", eps[:40], labels[:40], eps[40:])
+    assert rollout_roc_auc(curves, labels[40:]) == 1.0
+    assert all(np.ptp(c) == 0 for c in curves)

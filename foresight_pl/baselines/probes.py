@@ -11,6 +11,7 @@ Probes, and whether they could run online (alarm at call t from calls 0..t only)
 | ``fraction`` (25 / 50 / 100 %) | one call at round(f·(T−1)) | no: locating it needs T, known at the end |
 | ``per_call_max`` | every call, one shared model, max_t s_t | yes (causal: s_t reads call t only) |
 | ``per_call_std_max`` | as above, s_t standardised per call | yes (μ_t, σ_t from calibration successes) |
+| ``length`` | the number of calls T only | no: T is known at the end |
 
 The logistic regression is our own Newton solver of sklearn's objective (tested against
 ``sklearn.linear_model.LogisticRegression``): minimise Σ_i w_i·log(1 + exp(−ỹ_i(x_i·β + b))) + ‖β‖²/(2C),
@@ -29,7 +30,7 @@ import numpy as np
 
 from foresight_pl.errors import ConfigError, DataError
 
-ProbeKind = Literal["fraction", "per_call_max", "per_call_std_max"]
+ProbeKind = Literal["fraction", "per_call_max", "per_call_std_max", "length"]
 
 #: Named probes of the benchmark: name -> (kind, fraction or None, looks at the end of the episode).
 PROBES: dict[str, tuple[ProbeKind, float | None, bool]] = {
@@ -38,6 +39,8 @@ PROBES: dict[str, tuple[ProbeKind, float | None, bool]] = {
     "last-call probe (100 %)": ("fraction", 1.0, True),
     "per-call probe, max": ("per_call_max", None, False),
     "per-call probe, standardised, max": ("per_call_std_max", None, False),
+    # Not a feature probe: how much the episode length alone says (a fraction probe also "knows" T).
+    "episode length only": ("length", None, True),
 }
 
 
@@ -219,6 +222,19 @@ def fraction_probe(
     return [np.full(len(e), pi) for e, pi in zip(test_eps, p)]
 
 
+def length_probe(train: Sequence[Any], train_labels: Any, test: Sequence[Any], *, C: float = 1.0) -> list[np.ndarray]:
+    """Logistic regression on the episode length T alone; constant test curves: -> M × (T_j,).
+
+    The reference for what a probe that locates its call by T can learn from T itself.
+    """
+    x = np.array([[len(e)] for e in _episodes(train, "length_probe")], dtype=np.float64)
+    y = _labels(train_labels, len(x), "length_probe")
+    model = fit_logistic(x, y, C=C, sample_weight=class_balanced_weights(y))
+    test_eps = _episodes(test, "length_probe test")
+    p = model.predict_proba(np.array([[len(e)] for e in test_eps], dtype=np.float64))
+    return [np.full(len(e), pi) for e, pi in zip(test_eps, p)]
+
+
 def _per_call_model(train: Sequence[Any], train_labels: Any, C: float) -> LogisticModel:
     eps = _episodes(train, "per-call probe")
     y_ep = _labels(train_labels, len(eps), "per-call probe")
@@ -301,6 +317,8 @@ def run_probe(
         return fraction_probe(train, train_labels, test, float(fraction), C=C)
     if kind == "per_call_max":
         return per_call_probe(train, train_labels, test, C=C)
+    if kind == "length":
+        return length_probe(train, train_labels, test, C=C)
     if not calib_successes:
         raise DataError(f"probe {name!r} needs calibration successes, found none")
     return per_call_standardised_probe(train, train_labels, calib_successes, test, C=C)
