@@ -157,7 +157,7 @@ def test_length_probe_reads_the_length_only():
 
     rng = np.random.default_rng(0)
     lengths = [int(n) for n in rng.integers(5, 40, size=60)]
-    labels = np.array([int(n < 20) for n in lengths])  # short rollouts fail
+    labels = np.array([int(n < 12 or n > 30) for n in lengths])  # too short or too long: failures
     eps = [rng.normal(size=(n, 3)) for n in lengths]
     curves = probes.run_probe("episode length only", eps[:40], labels[:40], eps[40:])
     assert rollout_roc_auc(curves, labels[40:]) == 1.0

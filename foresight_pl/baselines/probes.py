@@ -223,15 +223,20 @@ def fraction_probe(
 
 
 def length_probe(train: Sequence[Any], train_labels: Any, test: Sequence[Any], *, C: float = 1.0) -> list[np.ndarray]:
-    """Logistic regression on the episode length T alone; constant test curves: -> M × (T_j,).
+    """Logistic regression on the episode length alone, features (T, T²); constant test curves: -> M × (T_j,).
 
-    The reference for what a probe that locates its call by T can learn from T itself.
+    The reference for what a probe that locates its call by T can learn from T itself. T² lets it say "too
+    short or too long" (failures that end early and time-outs), which T alone cannot.
     """
-    x = np.array([[len(e)] for e in _episodes(train, "length_probe")], dtype=np.float64)
+
+    def feats(eps: list[np.ndarray]) -> np.ndarray:
+        return np.array([[len(e), len(e) ** 2] for e in eps], dtype=np.float64)
+
+    x = feats(_episodes(train, "length_probe"))
     y = _labels(train_labels, len(x), "length_probe")
     model = fit_logistic(x, y, C=C, sample_weight=class_balanced_weights(y))
     test_eps = _episodes(test, "length_probe test")
-    p = model.predict_proba(np.array([[len(e)] for e in test_eps], dtype=np.float64))
+    p = model.predict_proba(feats(test_eps))
     return [np.full(len(e), pi) for e, pi in zip(test_eps, p)]
 
 
