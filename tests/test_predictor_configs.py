@@ -37,7 +37,15 @@ def _parse(path: Path, capsys) -> dict:
 
 
 def test_every_config_is_tested():
-    assert {p.stem for p in CONFIGS.glob("*.yaml")} == set(PAPER) | {"tiny", "auto"}
+    assert {p.stem for p in CONFIGS.glob("*.yaml")} == set(PAPER) | {"tiny", "auto", "cpu_small"}
+
+
+def test_cpu_small_config_starts_from_copy_last(capsys):
+    # docs/quality.md: the small-CPU starting point (not the paper's from-scratch init).
+    cfg = _parse(CONFIGS / "cpu_small.yaml", capsys)
+    backbone = cfg["model"]["init_args"]["backbone"]["init_args"]
+    assert backbone["predictor_init"] == "copy_last" and backbone["predictor_width"] == 96
+    assert cfg["model"]["init_args"]["lr"] == pytest.approx(3e-4) and cfg["trainer"]["max_epochs"] == 20
 
 
 @pytest.mark.parametrize("name", sorted(PAPER))
