@@ -25,7 +25,7 @@ detector:                           # training of every detector (FailureDetecto
   lr: 1.0e-3                        # Adam learning rate
   weight_decay: 1.0e-2              # L2 λ on weight matrices (paper: 1e-2)
   module_args:                      # more FailureDetectorModule arguments
-    standardize: true               # features standardised with the training calls' mean/std (z_h norms are tiny)
+    standardize: true               # features standardised with the training calls' mean/std (z_h: small spread, large offsets)
     max_loss_weight: 0.5            # half the loss on the rollout's max logit: trains the max score that is evaluated
   rollout_score: raw                # raw s_t (paper) | calibrated: (s_t − μ_t)/σ_t by the calib successes (ROC only)
   accelerator: cpu                  # cpu | gpu | auto (one device per detector run)

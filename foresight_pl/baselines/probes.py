@@ -16,7 +16,7 @@ Probes, and whether they could run online (alarm at call t from calls 0..t only)
 The logistic regression is our own Newton solver of sklearn's objective (tested against
 ``sklearn.linear_model.LogisticRegression``): minimise Σ_i w_i·log(1 + exp(−ỹ_i(x_i·β + b))) + ‖β‖²/(2C),
 intercept b not penalised. Features are standardised with the training rows' mean and std first, so C
-means the same for every feature kind (z_h norms are tiny, pixel values are in [0, 1]).
+means the same for every feature kind (z_h varies little around large offsets, pixels are in [0, 1]).
 """
 
 from __future__ import annotations
