@@ -2,7 +2,7 @@
 #   foresight evaluate --config configs/eval/cpu_small.yaml --config configs/demo/eval.yaml \
 #       --features OUT/features --splits OUT/rollouts/splits.json --rollouts OUT/rollouts --output_dir OUT/eval
 # Six methods x 3 folds = 18 detector fits on 2 CPU cores: cpu_small.yaml's width-64 heads and training
-# (standardised features, max-score loss, patience on val/auroc), with fewer epochs for the demo's time budget.
+# (standardised features, patience on val/auroc), with fewer epochs for the demo's time budget.
 methods:
   - {head: mlp, features: predicted, head_args: {hidden_dim: 64}}
   - {head: lstm, features: predicted, head_args: {hidden_dim: 64}}

@@ -26,7 +26,7 @@ detector:                           # training of every detector (FailureDetecto
   weight_decay: 1.0e-2              # L2 λ on weight matrices (paper: 1e-2)
   module_args:                      # more FailureDetectorModule arguments
     standardize: true               # features standardised with the training calls' mean/std (z_h: small spread, large offsets)
-    max_loss_weight: 0.5            # half the loss on the rollout's max logit: trains the max score that is evaluated
+    max_loss_weight: 0.0            # no max-score loss term: λ = 0.5 and 1.0 scored lower (docs/quality.md)
   rollout_score: raw                # raw s_t (paper) | calibrated: (s_t − μ_t)/σ_t by the calib successes (ROC only)
   accelerator: cpu                  # cpu | gpu | auto (one device per detector run)
   num_workers: 0                    # DataLoader workers; features are in memory, 0 is fastest
