@@ -8,7 +8,7 @@ from collections.abc import Callable, Sequence
 
 from jsonargparse import ArgumentParser, Namespace
 
-from foresight_pl.errors import DataError
+from foresight_pl.errors import ConfigError, DataError
 
 # Converters by source format: `foresight data convert <format> SRC OUT`.
 CONVERTERS: dict[str, str] = {
@@ -115,7 +115,9 @@ def _split(args: Namespace) -> int:
 
     if is_url(args.out or args.dir):  # shards may be read from a URL, but splits.json is written locally
         raise DataError(f"split: cannot write splits.json to {args.out or args.dir}; pass --out FILE (a local path)")
-    splits = make_splits(read_index(args.dir), n_folds=args.folds, seed=args.seed, by=args.by)
+    splits = make_splits(
+        read_index(args.dir), n_folds=args.folds, seed=args.seed, by=args.by, ratios=_ratios(args.ratios)
+    )
     file = splits.to_path(args.out or args.dir)
     for r in range(splits.num_rounds):
         sizes = ", ".join(f"{p} {len(splits.episodes(r, p))}" for p in PARTS)
@@ -123,6 +125,14 @@ def _split(args: Namespace) -> int:
         print(f"round {r} (test = {test}): {sizes}")
     print(f"wrote {file}")
     return 0
+
+
+def _ratios(text: str) -> tuple[int, int, int]:
+    """'6:1:1' -> (6, 1, 1): train:val:calib inside the non-test folds."""
+    parts = text.split(":")
+    if len(parts) != 3 or not all(p.strip().isdigit() and int(p) > 0 for p in parts):
+        raise ConfigError(f"foresight data split --ratios: expected three positive integers like 6:1:1, found {text!r}")
+    return int(parts[0]), int(parts[1]), int(parts[2])
 
 
 def _parser(description: str) -> ArgumentParser:
@@ -182,6 +192,9 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--by", choices=("label_task", "policy"), default="label_task", help="fold assignment")
     p.add_argument("--folds", type=int, default=3, help="number of folds (label_task only)")
     p.add_argument("--out", default=None, help="output file (default DIR/splits.json)")
+    p.add_argument(
+        "--ratios", default="6:1:1", help="train:val:calib inside the non-test folds (default 6:1:1, the paper's)"
+    )
     sub.add_subcommand("split", p, help="write deterministic train/val/calib/test splits (splits.json)")
     return parser
 

@@ -9,7 +9,7 @@ from typing import Any, Literal
 from foresight_pl.conformal.alphas import PAPER_ALPHAS, check_alphas
 from foresight_pl.errors import ConfigError
 
-FEATURE_KINDS = ("predicted", "hidden", "policy")
+FEATURE_KINDS = ("predicted", "hidden", "policy", "pixels")
 
 
 @dataclass
@@ -50,6 +50,12 @@ class DetectorTrainingConfig:
 
     max_epochs: int = 30
     """Training epochs per fold; the checkpoint with the best val/auroc is kept."""
+    patience: int | None = None
+    """Stop a fit after this many epochs without a better val/auroc (None: run all max_epochs)."""
+    rollout_score: Literal["raw", "calibrated"] = "raw"
+    """raw: scores s_t as the head gives them (paper); calibrated: z_t = (s_t − μ_t)/σ_t over the calibration
+    successes at call t, bands transformed alike (alarms unchanged, ROC-AUC of max_t z_t); see
+    evaluation/calibrated_scores.py."""
     batch_size: int = 32
     """Episodes per batch (padded to the longest with a mask)."""
     lr: float = 1e-4
@@ -138,6 +144,9 @@ class EvalConfig:
             raise ConfigError(f"evaluate config: `folds` must be distinct non-negative rounds, found {self.folds}")
         if self.detector.num_threads is not None and self.detector.num_threads < 1:
             raise ConfigError(f"evaluate config: detector.num_threads must be >= 1, found {self.detector.num_threads}")
+        if self.detector.patience is not None and self.detector.patience < 1:
+            found = self.detector.patience
+            raise ConfigError(f"evaluate config: detector.patience must be >= 1 or null, found {found}")
         if self.detector.max_epochs < 1:
             raise ConfigError(f"evaluate config: detector.max_epochs must be >= 1, found {self.detector.max_epochs}")
         if self.predictor.mode == "per_fold":

@@ -109,11 +109,21 @@ def run_fold(
         test = fit.dm.episodes("test")
         scores = fit.module.score_episodes(test)
         bandset = load_bands(fit.calib.bands_path)
+        deltas = None
+        if cfg.detector.rollout_score == "calibrated":
+            from foresight_pl.evaluation.calibrated_scores import calibrate_curves
+
+            calib_eps = [it for it in fit.dm.episodes("calib") if int(it["label"]) == 0]
+            scores, deltas = calibrate_curves(
+                fit.module.score_episodes(calib_eps), scores, [b.delta for b in bandset.bands]
+            )
     seconds = time.perf_counter() - start
     episodes = _episode_scores(method, fold, fit.dm, test, scores)
     bands = [
         FoldBand(method.label, fold, b, {"q_hat": _finite_or_str(b.q_hat), "n_calib": b.n_calib}) for b in bandset.bands
     ]
+    if deltas is not None:  # calibrated rollout scores: the bands in the same z units (alarms unchanged)
+        bands = [FoldBand.of(method.label, fold, fb.alpha, d, fb.extra) for fb, d in zip(bands, deltas)]
     best_score = fit.ckpt.best_model_score
     info = {
         "method": method.label,
@@ -177,11 +187,17 @@ def _fit_detector(
     )
     ckpt = ModelCheckpoint(dirpath=run_dir, filename="best", monitor="val/auroc", mode="max", save_top_k=1)
     calib = ConformalCalibration(alphas=cfg.alphas, quantile=cfg.quantile, seed=det.seed)
+    callbacks: list[Any] = [ckpt, calib]
+    if det.patience is not None:
+        from lightning.pytorch.callbacks import EarlyStopping
+
+        # Its place in the list does not matter: calibration runs at fit end, after stopping.
+        callbacks.insert(1, EarlyStopping(monitor="val/auroc", mode="max", patience=det.patience))
     trainer = pl.Trainer(
         max_epochs=det.max_epochs,
         accelerator=det.accelerator,
         devices=1,
-        callbacks=[ckpt, calib],
+        callbacks=callbacks,
         logger=CSVLogger(run_dir, name="", version=""),
         default_root_dir=run_dir,
         enable_progress_bar=False,

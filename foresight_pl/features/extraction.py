@@ -145,13 +145,18 @@ class RolloutEpisodesDataModule(pl.LightningDataModule):
 class FeatureExtractor(pl.LightningModule):
     """Frozen backbone (+ trained AC-predictor weights) mapping one episode to per-call features."""
 
-    def __init__(self, backbone: Backbone | None = None, predictor_checkpoint: str | None = None) -> None:
+    def __init__(
+        self, backbone: Backbone | None = None, predictor_checkpoint: str | None = None, pool_grid: int | None = None
+    ) -> None:
         """Args:
         backbone: the world model, e.g. {class_path: foresight_pl.backbones.vjepa2.backbone.VJEPA2Backbone}.
             None rebuilds it from the hyper-parameters stored in `predictor_checkpoint`.
         predictor_checkpoint: AC-predictor weights: a `foresight fit` checkpoint of ACPredictorModule
             (predictor, and encoder when it was saved), or an official file with a "predictor" entry.
             None keeps the backbone's own weights.
+        pool_grid: override the backbone's pooling (VJEPA2Backbone ``pool_grid``: 1 = mean over patches,
+            g = means of a g x g grid of patch cells); None keeps the backbone's. Pooling does not change the
+            predictor, so one checkpoint can be extracted either way.
         """
         super().__init__()
         if backbone is None:
@@ -160,6 +165,14 @@ class FeatureExtractor(pl.LightningModule):
             backbone = backbone_from_predictor_checkpoint(predictor_checkpoint)
         elif predictor_checkpoint is not None:
             load_trained_weights(backbone, predictor_checkpoint)
+        if pool_grid is not None:
+            grid = getattr(backbone, "grid", None)
+            if grid is None or pool_grid < 1 or grid[0] % pool_grid or grid[1] % pool_grid:
+                raise ConfigError(
+                    f"FeatureExtractor pool_grid: expected a positive divisor of the backbone's patch grid {grid}, "
+                    f"found {pool_grid}"
+                )
+            backbone.pool_grid = int(pool_grid)
         self.backbone = backbone
         self.predictor_checkpoint = predictor_checkpoint
         self.backbone.requires_grad_(False)
@@ -172,7 +185,7 @@ class FeatureExtractor(pl.LightningModule):
             "feature_dim": int(b.feature_dim),
             "context_len": int(b.context_len),
         }
-        for attr in ("preset", "predictor_preset", "action_token"):
+        for attr in ("preset", "predictor_preset", "action_token", "pool_grid"):
             if hasattr(b, attr):
                 info[attr] = getattr(b, attr)
         for attr, key in (("checkpoint", "encoder_checkpoint"), ("predictor_checkpoint", "predictor_checkpoint")):

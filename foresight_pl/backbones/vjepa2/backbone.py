@@ -52,6 +52,7 @@ class VJEPA2Config:
     predictor_init: str = "random"
     activation_checkpointing: bool = False
     encode_batch_frames: int | None = None
+    pool_grid: int = 1
 
     def resolved(self) -> VJEPA2Config:
         """A copy with exec_horizon and img_size filled in, after checking every option (ConfigError)."""
@@ -79,6 +80,12 @@ class VJEPA2Config:
         size = enc_cfg.img_size if self.img_size is None else self.img_size
         if size % enc_cfg.patch_size:
             raise ConfigError(f"img_size {size} is not a multiple of the patch size {enc_cfg.patch_size}")
+        grid_side = size // enc_cfg.patch_size
+        if self.pool_grid < 1 or grid_side % self.pool_grid:
+            raise ConfigError(
+                f"pool_grid must be a positive divisor of the {grid_side}x{grid_side} patch grid "
+                f"(img_size {size} / patch {enc_cfg.patch_size}), found {self.pool_grid}"
+            )
         if not 0 < self.crop_ratio <= 1:
             raise ConfigError(f"crop_ratio must be in (0, 1], found {self.crop_ratio}")
         return replace(self, exec_horizon=exec_horizon, img_size=size)
@@ -113,6 +120,9 @@ class VJEPA2Backbone(Backbone):
             width), for small predictors trained briefly (docs/predictor.md, "Starting from copy-last").
         activation_checkpointing: recompute predictor blocks in backward (saves memory when training).
         encode_batch_frames: encode at most this many frames at once (bounds memory for large models).
+        pool_grid: pooled features (z_h, z_p) are the mean over all patches (1, the paper's) or the means of a
+            pool_grid x pool_grid grid of patch cells, concatenated (width pool_grid² · D): a global mean
+            keeps what is in the image but not where, which small scenes need (docs/quality.md).
     """
 
     def __init__(
@@ -141,6 +151,7 @@ class VJEPA2Backbone(Backbone):
         predictor_init: Literal["random", "copy_last"] = "random",
         activation_checkpointing: bool = False,
         encode_batch_frames: int | None = None,
+        pool_grid: int = 1,
     ) -> None:
         super().__init__()
         dims = {
@@ -165,7 +176,7 @@ class VJEPA2Backbone(Backbone):
             predictor_checkpoint=predictor_checkpoint, predictor_checkpoint_key=predictor_checkpoint_key,
             predictor_depth=predictor_depth, predictor_width=predictor_width, predictor_heads=predictor_heads,
             predictor_init=predictor_init, activation_checkpointing=activation_checkpointing,
-            encode_batch_frames=encode_batch_frames,
+            encode_batch_frames=encode_batch_frames, pool_grid=pool_grid,
         ).resolved()  # fmt: skip
         enc_cfg = presets.encoder_preset(cfg.preset)
         # Plain constructor arguments, for feature-shard metadata and reproducible configs (see describe()).
@@ -179,7 +190,7 @@ class VJEPA2Backbone(Backbone):
     def _set_attributes(self, cfg: VJEPA2Config, enc_cfg: presets.EncoderConfig) -> None:
         for name in ("preset", "predictor_preset", "action_dim", "chunk_len", "action_token", "exec_horizon",
                      "use_state", "use_extrinsics", "context_len", "img_size", "crop_ratio", "encode_batch_frames",
-                     "checkpoint", "predictor_checkpoint"):  # fmt: skip
+                     "checkpoint", "predictor_checkpoint", "pool_grid"):  # fmt: skip
             setattr(self, name, getattr(cfg, name))
         size = cfg.img_size
         self.state_dim = cfg.state_dim if cfg.use_state else None
@@ -411,8 +422,15 @@ class VJEPA2Backbone(Backbone):
         return {"hidden": self.pool(tokens[:, -1]), "predicted": self.pool(predicted[:, -1])}
 
     def pool(self, tokens: torch.Tensor) -> torch.Tensor:
-        """Mean over patches: (..., N, D) -> (..., D)."""
-        return tokens.mean(dim=-2)
+        """Mean over patches (..., N, D) -> (..., D), or over each cell of a g x g grid -> (..., g²·D)."""
+        g = self.pool_grid
+        if g == 1:
+            return tokens.mean(dim=-2)
+        gh, gw = self.grid
+        lead, d = tokens.shape[:-2], tokens.shape[-1]
+        # Tokens are row-major over the patch grid; cell (i, j) averages an (gh/g) x (gw/g) block of patches.
+        cells = tokens.reshape(*lead, g, gh // g, g, gw // g, d).mean(dim=(-4, -2))  # (..., g, g, D)
+        return cells.reshape(*lead, g * g * d)
 
     def features(
         self,
