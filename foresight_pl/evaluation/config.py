@@ -32,6 +32,32 @@ class MethodConfig:
 
 
 @dataclass
+class BaselineConfig:
+    """One baseline detector (foresight_pl.baselines) to evaluate beside the heads, on the same splits."""
+
+    name: str = "safe_mlp"
+    """Registered baseline: safe_mlp, safe_lstm, logpzo, safe_logpzo, rnd_otat, rnd, safe_rnd, gauge (and probes)."""
+    features: str = "hidden"
+    """Feature kind it reads: policy (where shards carry it), hidden (z_h), predicted (z_p) or pixels (pooled
+    frames: the feature shards' `pixels` kind if any, else pooled from the rollout frames)."""
+    label: str | None = None
+    """Row label in the results table; defaults to `<display name> (<features>)`."""
+    args: dict[str, Any] = field(default_factory=dict)
+    """Keyword arguments of the baseline (its hyper-parameters; see docs/baselines.md)."""
+    calibration: str | None = None
+    """fcp (functional band, as the heads) or max (constant threshold on running-max scores); None: the method's."""
+
+    @property
+    def method_label(self) -> str:
+        """The name used in tables, figures and the scores file."""
+        if self.label:
+            return self.label
+        from foresight_pl.baselines.methods import display_name
+
+        return f"{display_name(self.name)} ({self.features})"
+
+
+@dataclass
 class DetectorTrainingConfig:
     """How each detector is trained in every fold (FailureDetectorModule + FeatureDataModule)."""
 
@@ -85,6 +111,8 @@ class EvalConfig:
     """Rollout-shard directory: frames for the qualitative figure and, in per_fold mode, predictor data."""
     methods: list[MethodConfig] = field(default_factory=lambda: [MethodConfig()])
     """Methods (head × feature kind) to run on identical splits."""
+    baselines: list[BaselineConfig] = field(default_factory=list)
+    """Baseline detectors (SAFE, FAIL-Detect, RND, Gauge-style, probes) run on the same splits and calibration."""
     folds: list[int] = field(default_factory=lambda: [0, 1, 2])
     """Cross-validation rounds to run (round r tests on fold r)."""
     alphas: list[float] = field(default_factory=lambda: list(PAPER_ALPHAS))
@@ -106,10 +134,14 @@ class EvalConfig:
         """Check values that the types alone do not; raises ConfigError."""
         if not self.features:
             raise ConfigError("evaluate config: `features` (feature-shard directory) is required, found nothing")
-        if not self.methods:
-            raise ConfigError("evaluate config: `methods` must list at least one method, found an empty list")
+        if not self.methods and not self.baselines:
+            raise ConfigError("evaluate config: `methods` or `baselines` must list at least one method, found none")
         self.alphas = list(check_alphas(self.alphas, "evaluate config `alphas`"))
-        labels = [m.label for m in self.methods]
+        from foresight_pl.baselines.runner import check_baseline_config
+
+        for b in self.baselines:
+            check_baseline_config(b)
+        labels = [m.label for m in self.methods] + [b.method_label for b in self.baselines]
         if len(set(labels)) != len(labels):
             raise ConfigError(f"evaluate config: method names must be unique, found {labels}")
         for m in self.methods:

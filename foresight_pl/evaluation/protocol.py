@@ -211,7 +211,7 @@ def run_evaluation(cfg: EvalConfig, say: Callable[[str], None] | None = None) ->
     _check_folds(cfg, splits_file)
     started = time.perf_counter()
     runs: list[FoldRun] = []
-    n_total = len(cfg.folds) * len(cfg.methods)
+    n_total = len(cfg.folds) * (len(cfg.methods) + len(cfg.baselines))
     for fold in cfg.folds:
         features_dir = fold_features(cfg, fold, splits_file, say)
         for method in cfg.methods:
@@ -220,12 +220,22 @@ def run_evaluation(cfg: EvalConfig, say: Callable[[str], None] | None = None) ->
             )
             runs.append(run)
             say(_progress_line(len(runs), n_total, run))
+        if cfg.baselines:
+            from foresight_pl.baselines.runner import run_baselines
+
+            for run in run_baselines(cfg, fold, features_dir, splits_file, out / "runs"):
+                runs.append(run)
+                say(_progress_line(len(runs), n_total, run))
     fits_done = time.perf_counter()
     scores_path = write_scores(
         out / SCORES_FILE, [e for r in runs for e in r.episodes], [b for r in runs for b in r.bands]
     )
     results = recompute_results(scores_path)
     files = write_results(results, out)
+    if cfg.baselines:
+        from foresight_pl.baselines.table import write_paper_table
+
+        files["paper"] = write_paper_table({"data": results}, {"data": [r.info for r in runs]}, out)
     files["scores"] = scores_path
     report_done = time.perf_counter()
     figures: dict[str, Path] = {}

@@ -1,0 +1,1 @@
+"""Baseline failure detectors (SAFE, FAIL-Detect, RND, Gauge-style, probes) for `foresight evaluate`."""
