@@ -1,1 +1,1 @@
-"""Baseline failure detectors (SAFE, FAIL-Detect, RND, Gauge-style, probes) for `foresight evaluate`."""
+"""Baseline failure detectors and reference probes (probes: `foresight_pl.baselines.probes`)."""
