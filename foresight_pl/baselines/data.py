@@ -76,27 +76,30 @@ def safe_pad_actions(actions: Sequence[torch.Tensor], reproduce_bug: bool = Fals
     return out
 
 
+def pad_episodes(xs: Sequence[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, list[int]]:
+    """Right-pad episodes with zeros: E × (T_i, D) -> x (E, T, D), mask (E, T) bool, lengths."""
+    lengths = [int(x.shape[0]) for x in xs]
+    out = xs[0].new_zeros(len(xs), max(lengths), xs[0].shape[-1])
+    mask = torch.zeros(len(xs), max(lengths), dtype=torch.bool)
+    for i, x in enumerate(xs):
+        out[i, : lengths[i]] = x
+        mask[i, : lengths[i]] = True
+    return out, mask, lengths
+
+
 def flatten_calls(episodes: Sequence[dict[str, Any]], key: str = "x") -> torch.Tensor:
     """Stack every call of every episode: E × (T_i, …) -> (Σ T_i, …)."""
     return torch.cat([torch.as_tensor(e[key]) for e in episodes], dim=0)
 
 
-def pool_frames(frames: np.ndarray, grid: int) -> np.ndarray:
-    """Average-pool uint8 frames to grid × grid × 3 in [0, 1], flattened: (T, H, W, 3) -> (T, grid²·3)."""
-    t, h, w, c = frames.shape
-    if h % grid or w % grid:
-        raise DataError(f"pooled pixels: frame size {h}x{w} is not divisible by the pooling grid {grid}")
-    x = frames.reshape(t, grid, h // grid, grid, w // grid, c).astype(np.float32).mean(axis=(2, 4)) / 255.0
-    return x.reshape(t, grid * grid * c)
-
-
 def load_rollout_inputs(
     rollouts: str | Path | None, episode_ids: Sequence[str], *, actions: bool, pixels_grid: int | None, who: str
 ) -> dict[str, dict[str, np.ndarray]]:
-    """Action chunks (T, Hc, A) and/or pooled pixels (T, grid²·3) of episodes, read from rollout shards."""
+    """Action chunks (T, Hc, A) and/or area-pooled pixels (T, grid²·3) of episodes, read from rollout shards."""
     if rollouts is None:
         need = "action chunks" if actions else "frames for pooled pixels"
         raise ConfigError(f"baseline {who!r} needs {need} from rollout shards; set `rollouts:` in the eval config")
+    from foresight_pl.baselines.probes import pooled_pixels
     from foresight_pl.data.shards import iter_episodes
 
     out: dict[str, dict[str, np.ndarray]] = {}
@@ -105,7 +108,7 @@ def load_rollout_inputs(
         if actions:
             item["actions"] = np.asarray(ep.chunks, dtype=np.float32)
         if pixels_grid:
-            item["pixels"] = pool_frames(ep.frames, pixels_grid)
+            item["pixels"] = pooled_pixels(ep.frames, pixels_grid)
         out[ep.episode_id] = item
     missing = sorted(set(episode_ids) - set(out))
     if missing:

@@ -23,6 +23,7 @@ from foresight_pl.baselines.data import (
     Standardizer,
     flatten_calls,
     pad_chunk_length,
+    pad_episodes,
     pseudo_sequence,
     safe_pad_actions,
 )
@@ -106,6 +107,9 @@ class Baseline:
         """Train on `train` (and select on `val` where the method does); returns run facts."""
         raise NotImplementedError
 
+    def set_calibration(self, successes: Sequence[Episode]) -> None:
+        """Hook before the calibration part is scored (most methods need nothing from it)."""
+
     def score(self, episodes: Sequence[Episode]) -> list[np.ndarray]:
         """Per-call failure scores: E episodes -> E arrays (T_i,)."""
         raise NotImplementedError
@@ -164,21 +168,16 @@ class _SafeSequence(Baseline):
         raise NotImplementedError
 
     def _score_with(self, model: nn.Module, episodes: Sequence[Episode]) -> list[np.ndarray]:
-        from foresight_pl.detectors.datamodule import pad_collate
-
         out: list[np.ndarray] = []
         model.eval()
         with torch.no_grad():
             for start in range(0, len(episodes), 64):
-                chunk = episodes[start : start + 64]
-                batch = pad_collate([{"x": self._x(e)} for e in chunk])
-                s = self._score_tensor(model(batch["x"]), batch["mask"])
-                out += [s[i, : int(n)].numpy().astype(np.float64) for i, n in enumerate(batch["length"])]
+                x, mask, lengths = pad_episodes([self._x(e) for e in episodes[start : start + 64]])
+                s = self._score_tensor(model(x), mask)
+                out += [s[i, :n].numpy().astype(np.float64) for i, n in enumerate(lengths)]
         return out
 
     def _train_one(self, train: Sequence[Episode], val: Sequence[Episode] | None, lr: float, reg: float):
-        from foresight_pl.detectors.datamodule import pad_collate
-
         torch.manual_seed(self.seed)
         gen = torch.Generator().manual_seed(self.seed)
         model = self._build()
@@ -192,10 +191,10 @@ class _SafeSequence(Baseline):
             model.train()
             for idx in _batches(len(train), self.batch_size, gen):
                 self._record([train[i] for i in idx])
-                batch = pad_collate([{"x": xs[i], "label": train[i]["label"]} for i in idx.tolist()])
-                p = model(batch["x"])
-                per_seq = self._sequence_loss(p, batch["mask"], batch["label"])
-                loss = S.weighted_monitor_loss(per_seq, batch["label"], w_succ, w_fail) + reg * S.l2_penalty(model)
+                x, mask, _ = pad_episodes([xs[i] for i in idx.tolist()])
+                y = labels[idx]
+                per_seq = self._sequence_loss(model(x), mask, y)
+                loss = S.weighted_monitor_loss(per_seq, y, w_succ, w_fail) + reg * S.l2_penalty(model)
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
@@ -549,8 +548,6 @@ class GaugeStyleBaseline(Baseline):
 
     def fit(self, train: Sequence[Episode], val: Sequence[Episode] | None = None) -> dict[str, Any]:
         """Fit the world model by Gaussian NLL on successful episodes (last epoch kept)."""
-        from foresight_pl.detectors.datamodule import pad_collate
-
         self._record(train)
         self._fit_std(train)
         torch.manual_seed(self.seed)
@@ -561,9 +558,8 @@ class GaugeStyleBaseline(Baseline):
         for _ in range(self.epochs):
             self.model.train()
             for idx in _batches(len(train), self.batch_size, gen):
-                batch = pad_collate([{"x": xs[i]} for i in idx.tolist()])
-                nll = S.gaussian_nll(batch["x"], *self.model(batch["x"]))
-                loss = S.masked_mean(nll, batch["mask"]).mean()
+                x, mask, _ = pad_episodes([xs[i] for i in idx.tolist()])
+                loss = S.masked_mean(S.gaussian_nll(x, *self.model(x)), mask).mean()
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
@@ -582,6 +578,52 @@ class GaugeStyleBaseline(Baseline):
                 nll = S.gaussian_nll(x, *self.model(x))[0]
                 out.append(S.running_max(nll).numpy().astype(np.float64))
         return out
+
+
+# -- probes (foresight_pl.baselines.probes, written on the quality branch) -------------------------------
+
+
+class ProbeBaseline(Baseline):
+    """A reference logistic probe of probes.PROBES, fitted on the train part (both classes).
+
+    Fraction probes (25 / 50 / 100 %) read one call located with the episode length: **not online**.
+    The standardised per-call probe takes μ_t, σ_t from the calibration successes (set_calibration).
+    """
+
+    key, display = "probe", "probe"
+    online = True
+
+    def __init__(self, input_dim: int, *, probe: str = "per-call probe, max", C: float = 1.0, **kwargs: Any) -> None:
+        from foresight_pl.baselines.probes import PROBES
+
+        super().__init__(input_dim, **kwargs)
+        if probe not in PROBES:
+            raise ConfigError(f"baseline probe: unknown probe {probe!r}; expected one of {list(PROBES)}")
+        self.probe, self.C = probe, float(C)
+        self.success_only = False
+        self.online = not PROBES[probe][2]  # instance fact: fraction probes look at the end of the episode
+        self._train: tuple[list[np.ndarray], np.ndarray] | None = None
+        self._calib: list[np.ndarray] | None = None
+
+    def fit(self, train: Sequence[Episode], val: Sequence[Episode] | None = None) -> dict[str, Any]:
+        """Keep the training episodes (the probe's Newton solve is deterministic; it runs when scoring)."""
+        self._record(train)
+        self._train = ([np.asarray(e["x"], dtype=np.float64) for e in train], _labels(train).numpy())
+        self.info = {"best_val_auroc": None, "epochs": None, "probe": self.probe, "C": self.C}
+        return self.info
+
+    def set_calibration(self, successes: Sequence[Episode]) -> None:
+        """Calibration successes for the standardised per-call probe (ignored by the others)."""
+        self._calib = [np.asarray(e["x"], dtype=np.float64) for e in successes]
+
+    def score(self, episodes: Sequence[Episode]) -> list[np.ndarray]:
+        """Probe score curves: E episodes -> E arrays (T_i,)."""
+        from foresight_pl.baselines.probes import run_probe
+
+        if self._train is None:
+            raise ConfigError("baseline probe: score() before fit()")
+        test = [np.asarray(e["x"], dtype=np.float64) for e in episodes]
+        return run_probe(self.probe, *self._train, test, calib_successes=self._calib, C=self.C)
 
 
 # -- registry ------------------------------------------------------------------------------------------
@@ -604,6 +646,11 @@ BASELINES: dict[str, tuple[type[Baseline], dict[str, Any], str]] = {
         "SAFE RND",
     ),
     "gauge": (GaugeStyleBaseline, {}, "Gauge-style"),
+    "probe_25": (ProbeBaseline, {"probe": "early-call probe (25 %)"}, "Probe @25 % (not online)"),
+    "probe_50": (ProbeBaseline, {"probe": "mid-call probe (50 %)"}, "Probe @50 % (not online)"),
+    "probe_100": (ProbeBaseline, {"probe": "last-call probe (100 %)"}, "Probe @100 % (not online)"),
+    "probe_max": (ProbeBaseline, {"probe": "per-call probe, max"}, "Per-call probe, max"),
+    "probe_std_max": (ProbeBaseline, {"probe": "per-call probe, standardised, max"}, "Per-call probe, std. max"),
 }
 
 

@@ -29,11 +29,25 @@ CALIBRATIONS = ("fcp", "max")
 PIXELS = "pixels"
 
 
-def check_baseline_config(b: Any) -> None:
-    """ConfigError for an unknown baseline name, calibration or feature kind spelling."""
+AUTO = "auto"
+
+
+def resolve_auto_features(features_dir: str | Path | None) -> str:
+    """`auto` -> policy where the feature shards carry it, else hidden (the paper's adaptation)."""
+    from foresight_pl.features_io import INDEX_FILE, read_feature_index
+
+    if features_dir and (Path(features_dir) / INDEX_FILE).is_file():
+        return "policy" if "policy" in read_feature_index(features_dir).feature_dims else "hidden"
+    return "hidden"
+
+
+def check_baseline_config(b: Any, features_dir: str | Path | None = None) -> None:
+    """ConfigError for an unknown baseline name or calibration; resolves features `auto` (in place)."""
     from foresight_pl.baselines.methods import check_baseline_name
 
     check_baseline_name(b.name)
+    if b.features == AUTO and features_dir is not None:
+        b.features = resolve_auto_features(features_dir)
     if b.calibration is not None and b.calibration not in CALIBRATIONS:
         raise ConfigError(
             f"baseline {b.name!r}: calibration must be one of {list(CALIBRATIONS)} or null, found {b.calibration!r}"
@@ -48,7 +62,8 @@ def _episodes(cfg: Any, b: Any, fold: int, features_dir: Path, splits_file: Path
     from foresight_pl.features_io import KINDS, read_feature_index
 
     index = read_feature_index(features_dir)
-    kind = b.features
+    kind = "policy" if b.features == AUTO and "policy" in index.feature_dims else b.features
+    kind = "hidden" if kind == AUTO else kind
     from_rollouts = kind == PIXELS and PIXELS not in index.feature_dims
     if not from_rollouts and kind not in index.feature_dims:
         raise DataError(
@@ -141,6 +156,7 @@ def run_baseline_fold(cfg: Any, b: Any, fold: int, features_dir: Path, splits_fi
         calib_labels = [int(e["label"]) for e in parts["calib"]]
         if 0 not in calib_labels:
             raise DataError(f"baseline {label!r}, round {fold}: the calib part has no successes to calibrate on")
+        method.set_calibration([e for e in parts["calib"] if int(e["label"]) == 0])
         calib_scores = method.score(parts["calib"])
         succ = [s for s, y in zip(calib_scores, calib_labels) if y == 0]
         calibration = b.calibration or method.calibration

@@ -38,8 +38,9 @@ class BaselineConfig:
     name: str = "safe_mlp"
     """Registered baseline: safe_mlp, safe_lstm, logpzo, safe_logpzo, rnd_otat, rnd, safe_rnd, gauge (and probes)."""
     features: str = "hidden"
-    """Feature kind it reads: policy (where shards carry it), hidden (z_h), predicted (z_p) or pixels (pooled
-    frames: the feature shards' `pixels` kind if any, else pooled from the rollout frames)."""
+    """Feature kind it reads: policy (policy embedding), hidden (z_h), predicted (z_p), pixels (the shards'
+    `pixels` kind if any, else frames pooled from the rollouts) or auto (policy where the shards carry it, else
+    hidden: the paper's adaptation when no policy embedding exists)."""
     label: str | None = None
     """Row label in the results table; defaults to `<display name> (<features>)`."""
     args: dict[str, Any] = field(default_factory=dict)
@@ -140,7 +141,7 @@ class EvalConfig:
         from foresight_pl.baselines.runner import check_baseline_config
 
         for b in self.baselines:
-            check_baseline_config(b)
+            check_baseline_config(b, self.features if self.predictor.mode == "checkpoint" else None)
         labels = [m.label for m in self.methods] + [b.method_label for b in self.baselines]
         if len(set(labels)) != len(labels):
             raise ConfigError(f"evaluate config: method names must be unique, found {labels}")
