@@ -184,7 +184,7 @@ SMALL = {
         "epochs": 1,
         "batch_size": 64,
         "reproduce_padding_bug": True,
-    },  # fmt: skip
+    },
     "rnd": {"hidden_dim": 16, "out_dim": 8, "epochs": 3, "lr": 1e-3},
     "gauge": {"hidden_dim": 8, "epochs": 3},
     "probe_25": {},
