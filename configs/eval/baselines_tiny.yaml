@@ -23,15 +23,23 @@ baselines:                          # name: registry key; features: auto = polic
   - {name: safe_mlp, features: auto, args: {hidden_dim: 64, epochs: 150, batch_size: 16, eval_every: 10}}
   # SAFE-LSTM: 1-layer LSTM, per-call BCE; official lr 3e-4; here width 64, 60 epochs.
   - {name: safe_lstm, features: auto, args: {hidden_dim: 64, epochs: 60, batch_size: 16, lr: 1.0e-3, eval_every: 10}}
-  # FAIL-Detect logpZO: flow net on O_t (pseudo-sequence of in_dim columns), success-only; official UNet
-  # [256, 512, 1024], 200 epochs, lr 1e-4, batch 128; here [32, 64], 30 epochs, lr 1e-3.
-  - {name: logpzo, features: auto, args: {in_dim: 4, down_dims: [32, 64], step_embed_dim: 32, epochs: 30, lr: 1.0e-3}}
-  # SAFE's logpZO adaptation: success and failure flow nets, score difference.
-  - {name: safe_logpzo, features: auto, args: {in_dim: 4, down_dims: [32, 64], step_embed_dim: 32, epochs: 30, lr: 1.0e-3}}
   # FAIL-Detect RND-OtAt: UNet pair over the action chunk A_t (from the rollouts) conditioned on O_t, success-only.
-  - {name: rnd_otat, features: auto, args: {down_dims: [32, 64], step_embed_dim: 32, epochs: 30, lr: 1.0e-3}}
+  # Official UNet [256, 512, 1024], 200 epochs, lr 1e-4, batch 128; here the small UNet below.
+  - name: rnd_otat                  # registry key
+    features: auto                  # policy embedding where the shards carry one, else z_h
+    args: &unet                     # the small UNet and training settings, reused by the UNet entries below
+      down_dims: [32, 64]           # UNet widths per level (official [256, 512, 1024])
+      step_embed_dim: 32            # diffusion-step embedding width (official 128)
+      epochs: 12                    # passes over the training calls (official 200)
+      batch_size: 256               # calls per step (official 128)
+      lr: 2.0e-3                    # Adam (official 1e-4, for 200 epochs)
+  # FAIL-Detect logpZO: flow net on O_t (pseudo-sequence of in_dim columns; official 10, the tiny policy
+  # embedding is 16-D), success-only.
+  - {name: logpzo, features: auto, args: {<<: *unet, in_dim: 4}}
+  # SAFE's logpZO adaptation: success and failure flow nets, score difference.
+  - {name: safe_logpzo, features: auto, args: {<<: *unet, in_dim: 4}}
   # SAFE's RND: success and failure predictors; reproduce_padding_bug: false = actions used correctly (default).
-  - {name: safe_rnd, features: auto, args: {down_dims: [32, 64], step_embed_dim: 32, epochs: 30, lr: 1.0e-3}}
+  - {name: safe_rnd, features: auto, args: *unet}
   # RND (ReDiffuser-style MLP pair, orthogonal init) on z_h, success-only; official 100 epochs, lr 1e-4, batch 512.
   - {name: rnd, features: hidden, args: {hidden_dim: 128, out_dim: 64, epochs: 100, lr: 1.0e-3}}
   # Gauge-style: success-only Gaussian world model on z_h, running-max surprise, constant CP threshold.
