@@ -299,3 +299,13 @@ def test_bad_baseline_configs_fail_with_clear_messages(data, capsys):
         path.write_text(yaml.safe_dump(_cfg(root, splits_file, baselines) | {"folds": [0]}))
         assert foresight(["evaluate", "--config", str(path)]) == 2
         assert message in capsys.readouterr().err
+
+
+def test_the_tiny_baselines_config_runs_every_baseline_and_head():
+    from foresight_pl.evaluation.config import parse_eval_config
+
+    cfg = parse_eval_config(["--config", str(Path(__file__).resolve().parents[1] / "configs/eval/baselines_tiny.yaml")])
+    assert {b.name for b in cfg.baselines} == set(BASELINES)
+    assert {(m.head, m.features) for m in cfg.methods} == {
+        (h, k) for h in ("mlp", "lstm", "transformer") for k in ("predicted", "hidden")
+    }
