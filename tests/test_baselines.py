@@ -309,3 +309,27 @@ def test_the_tiny_baselines_config_runs_every_baseline_and_head():
     assert {(m.head, m.features) for m in cfg.methods} == {
         (h, k) for h in ("mlp", "lstm", "transformer") for k in ("predicted", "hidden")
     }
+
+
+def test_safe_sweep_keeps_the_grid_point_with_the_best_val_auroc():
+    gen = torch.Generator().manual_seed(0)
+
+    def eps(n, prefix):
+        out = []
+        for i in range(n):
+            y = i % 2
+            x = torch.randn(6, 3, generator=gen) + 0.7 * y * torch.tensor([1.0, -1.0, 0.5])
+            out.append({"x": x, "label": y, "episode_id": f"{prefix}{i}"})
+        return out
+
+    train, val = eps(16, "t"), eps(10, "v")
+    small = {"hidden_dim": 8, "epochs": 4, "batch_size": 8, "eval_every": 2}
+    swept = create_baseline("safe_mlp", 3, sweep=True, lr_grid=[1e-5, 3e-2], reg_grid=[1e-3, 1.0], **small)
+    info = swept.fit(train, val)
+    singles = {
+        (lr, reg): create_baseline("safe_mlp", 3, lr=lr, lambda_reg=reg, **small).fit(train, val)["best_val_auroc"]
+        for lr in (1e-5, 3e-2)
+        for reg in (1e-3, 1.0)
+    }
+    assert info["n_sweep"] == 4 and info["best_val_auroc"] == pytest.approx(max(singles.values()))
+    assert singles[(info["lr"], info["lambda_reg"])] == pytest.approx(info["best_val_auroc"])
