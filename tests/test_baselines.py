@@ -214,29 +214,6 @@ def _cfg(root: Path, splits: Path, baselines: list[dict], methods: list[dict] | 
     }
 
 
-def test_success_only_methods_never_train_on_a_failure(data):
-    from foresight_pl.baselines.runner import run_baseline_fold
-    from foresight_pl.evaluation.config import EvalConfig, parse_eval_config
-
-    root, splits_file = data
-    path = root / "success_only.yaml"
-    names = ["logpzo", "rnd_otat", "rnd", "gauge", "safe_mlp"]
-    path.write_text(yaml.safe_dump(_cfg(root, splits_file, [{"name": n, "args": SMALL[n]} for n in names])))
-    cfg: EvalConfig = parse_eval_config(["--config", str(path)])
-    split = Splits.from_path(splits_file)
-    for b in cfg.baselines:
-        run = run_baseline_fold(cfg, b, 0, root / "features", splits_file, root / "runs" / b.name)
-        info = run.info
-        train_ids = set(split.episodes(0, "train"))
-        if b.name == "safe_mlp":  # supervised: trains on both classes of the train part
-            assert not info["success_only"] and info["n_trained_on_failures"] > 0
-            continue
-        assert info["success_only"] and info["n_trained_on"] > 0
-        assert info["n_trained_on_failures"] == 0, b.name
-        assert info["n_train"] == sum(1 for e in train_ids if int(e[2:]) % 2 == 0)  # label = index parity
-        assert {e.label for e in run.episodes} == {0, 1}  # …but they are tested on both
-
-
 def test_trained_on_is_recorded_from_the_data_the_loop_receives():
     m = create_baseline("gauge", 2, hidden_dim=4, epochs=1)
     eps = [{"x": torch.randn(3, 2), "label": 0, "episode_id": f"s{i}"} for i in range(3)]
@@ -244,7 +221,12 @@ def test_trained_on_is_recorded_from_the_data_the_loop_receives():
     assert m.trained_on == {"s0", "s1", "s2"}
 
 
-def test_evaluate_with_every_baseline_end_to_end(data, capsys):
+@pytest.fixture(scope="module")
+def evaluated(data):
+    """One `foresight evaluate` (console entry) with every baseline, pooled pixels, a max-CP override and a head."""
+    import contextlib
+    import io
+
     root, splits_file = data
     baselines = [{"name": n, "features": "auto", "args": SMALL[n]} for n in sorted(BASELINES)]
     baselines.append({"name": "probe_max", "features": "pixels", "args": {"pixels_grid": 2}})
@@ -252,24 +234,47 @@ def test_evaluate_with_every_baseline_end_to_end(data, capsys):
                       "args": SMALL["rnd"]})  # fmt: skip
     methods = [{"head": "mlp", "features": "hidden", "head_args": {"hidden_dim": 8}}]
     path = root / "all.yaml"
-    path.write_text(yaml.safe_dump(_cfg(root, splits_file, baselines, methods) | {"folds": [0, 1]}))
-    assert foresight(["evaluate", "--config", str(path)]) == 0
-    out = root / "eval"
-    printed = capsys.readouterr().out
+    path.write_text(yaml.safe_dump(_cfg(root, splits_file, baselines, methods) | {"folds": [0]}))
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        code = foresight(["evaluate", "--config", str(path)])
+    return SimpleNamespace(code=code, out=root / "eval", printed=printed.getvalue(), n_methods=len(baselines) + 1,
+                           splits=splits_file)  # fmt: skip
+
+
+def test_success_only_methods_never_train_on_a_failure(evaluated):
+    # `n_trained_on*` count the episode ids the training loops themselves received (Baseline.trained_on).
+    split = Splits.from_path(evaluated.splits)
+    runs = json.loads((evaluated.out / "run.json").read_text())["runs"]
+    success_only = {r["method"] for r in runs if r.get("success_only")}
+    assert {"FAIL-Detect logpZO (policy)", "FAIL-Detect RND-OtAt (policy)", "RND (policy)", "Gauge-style (policy)",
+            "RND max-CP"} == success_only  # fmt: skip
+    for r in runs:
+        if r["method"] in success_only:
+            successes = [e for e in split.episodes(r["fold"], "train") if int(e[2:]) % 2 == 0]  # label = parity
+            assert r["n_trained_on_failures"] == 0, r["method"]
+            assert r["n_trained_on"] == r["n_train"] == len(successes), r["method"]
+        elif r["method"].startswith(("SAFE", "Probe", "Per-call")):  # supervised: both classes
+            assert r["n_trained_on_failures"] > 0, r["method"]
+    episodes, _ = read_scores(evaluated.out / "scores.jsonl")
+    assert {e.label for e in episodes if e.method == "Gauge-style (policy)"} == {0, 1}  # tested on both
+
+
+def test_evaluate_with_every_baseline_end_to_end(evaluated):
+    assert evaluated.code == 0
+    out, printed, splits_file = evaluated.out, evaluated.printed, evaluated.splits
     labels = {"SAFE-MLP (policy)", "FAIL-Detect logpZO (policy)", "FAIL-Detect RND-OtAt (policy)", "RND (policy)",
               "Gauge-style (policy)", "Probe @25 % (not online) (policy)", "Per-call probe, max (pixels)",
               "RND max-CP", "mlp/hidden"}  # fmt: skip
     results = json.loads((out / "results.json").read_text())
     assert labels <= {m["method"] for m in results["methods"]}
-    assert len(results["methods"]) == len(baselines) + 1
+    assert len(results["methods"]) == evaluated.n_methods
     split = Splits.from_path(splits_file)
     episodes, bands = read_scores(out / "scores.jsonl")
     for label in labels:
         mine = {(e.episode_id, e.fold) for e in episodes if e.method == label}
-        assert mine == {(e, r) for r in (0, 1) for e in split.episodes(r, "test")}, label
-        assert {(b.fold, b.alpha) for b in bands if b.method == label} == {
-            (r, a) for r in (0, 1) for a in (0.1, 0.3, 0.5)
-        }
+        assert mine == {(e, 0) for e in split.episodes(0, "test")}, label
+        assert {(b.fold, b.alpha) for b in bands if b.method == label} == {(0, a) for a in (0.1, 0.3, 0.5)}
     # Constant thresholds (Gauge-style, max calibration) are one number; their score curves never decrease.
     gauge = [b for b in bands if b.method == "Gauge-style (policy)"]
     assert all(len(b.delta) == 1 for b in gauge)

@@ -32,22 +32,28 @@ PIXELS = "pixels"
 AUTO = "auto"
 
 
-def resolve_auto_features(features_dir: str | Path | None) -> str:
-    """`auto` -> policy where the feature shards carry it, else hidden (the paper's adaptation)."""
+def resolve_auto_features(features_dir: str | Path | None, rollouts: str | Path | None = None) -> str | None:
+    """`auto` -> policy where the feature shards carry it, else hidden (the paper's adaptation). Before the
+    features exist (per-fold retraining) the rollout index decides: extraction copies a policy embedding
+    when the rollouts have one. None when neither index exists yet."""
+    import json
+
     from foresight_pl.features_io import INDEX_FILE, read_feature_index
 
     if features_dir and (Path(features_dir) / INDEX_FILE).is_file():
         return "policy" if "policy" in read_feature_index(features_dir).feature_dims else "hidden"
-    return "hidden"
+    if rollouts and (Path(rollouts) / "index.json").is_file():
+        return "policy" if json.loads((Path(rollouts) / "index.json").read_text()).get("policy_dim") else "hidden"
+    return None
 
 
-def check_baseline_config(b: Any, features_dir: str | Path | None = None) -> None:
+def check_baseline_config(b: Any, features_dir: str | Path | None = None, rollouts: str | Path | None = None) -> None:
     """ConfigError for an unknown baseline name or calibration; resolves features `auto` (in place)."""
     from foresight_pl.baselines.methods import check_baseline_name
 
     check_baseline_name(b.name)
-    if b.features == AUTO and features_dir is not None:
-        b.features = resolve_auto_features(features_dir)
+    if b.features == AUTO:
+        b.features = resolve_auto_features(features_dir, rollouts) or AUTO
     if b.calibration is not None and b.calibration not in CALIBRATIONS:
         raise ConfigError(
             f"baseline {b.name!r}: calibration must be one of {list(CALIBRATIONS)} or null, found {b.calibration!r}"

@@ -141,7 +141,7 @@ class EvalConfig:
         from foresight_pl.baselines.runner import check_baseline_config
 
         for b in self.baselines:
-            check_baseline_config(b, self.features if self.predictor.mode == "checkpoint" else None)
+            check_baseline_config(b, self.features if self.predictor.mode == "checkpoint" else None, self.rollouts)
         labels = [m.label for m in self.methods] + [b.method_label for b in self.baselines]
         if len(set(labels)) != len(labels):
             raise ConfigError(f"evaluate config: method names must be unique, found {labels}")
