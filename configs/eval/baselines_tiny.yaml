@@ -40,6 +40,10 @@ baselines:                          # name: registry key; features: auto = polic
   - {name: safe_logpzo, features: auto, args: {<<: *unet, in_dim: 4}}
   # SAFE's RND: success and failure predictors; reproduce_padding_bug: false = actions used correctly (default).
   - {name: safe_rnd, features: auto, args: *unet}
+  # The paper's adaptation when no policy embedding exists: SAFE and logpZO on the world model's z_h.
+  - {name: safe_mlp, features: hidden, args: {hidden_dim: 64, epochs: 150, batch_size: 16, eval_every: 10}}
+  - {name: safe_lstm, features: hidden, args: {hidden_dim: 64, epochs: 60, batch_size: 16, lr: 1.0e-3, eval_every: 10}}
+  - {name: logpzo, features: hidden, args: {<<: *unet, in_dim: 8}}   # 96-D z_h -> 12 × 8 pseudo-sequence
   # RND (ReDiffuser-style MLP pair, orthogonal init) on z_h, success-only; official 100 epochs, lr 1e-4, batch 512.
   - {name: rnd, features: hidden, args: {hidden_dim: 128, out_dim: 64, epochs: 100, lr: 1.0e-3}}
   # Gauge-style: success-only Gaussian world model on z_h, running-max surprise, constant CP threshold.
