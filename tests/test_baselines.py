@@ -338,3 +338,20 @@ def test_safe_sweep_keeps_the_grid_point_with_the_best_val_auroc():
     }
     assert info["n_sweep"] == 4 and info["best_val_auroc"] == pytest.approx(max(singles.values()))
     assert singles[(info["lr"], info["lambda_reg"])] == pytest.approx(info["best_val_auroc"])
+
+
+def test_paper_table_cells_and_pooling_of_evaluation_folders(evaluated):
+    from foresight_pl.baselines.table import load_eval_dirs, paper_table
+
+    results, runs = load_eval_dirs([evaluated.out])
+    assert results == json.loads((evaluated.out / "results.json").read_text())  # pooling one folder = itself
+    with pytest.raises(DataError, match="is in both"):
+        load_eval_dirs([evaluated.out, evaluated.out])
+    table = paper_table({"toy": results, "again": results}, {"toy": runs})
+    m = next(m for m in results["methods"] if m["method"] == "SAFE-MLP (policy)")
+    auc, bal = m["summary"]["auroc"], m["summary"]["bal_acc"]
+    row = next(line for line in table.splitlines() if line.startswith("| SAFE-MLP (policy) |"))
+    cell = f"{100 * auc['mean']:.1f} ± {100 * auc['std']:.1f} | {100 * bal['mean']:.1f} ± {100 * bal['std']:.1f}"
+    assert row.count(cell) == 2  # one pair of cells per data set
+    seconds = [r["seconds"] for r in runs if r["method"] == "SAFE-MLP (policy)"]
+    assert f"| {np.mean(seconds):.1f} |" in row

@@ -4,6 +4,8 @@
 evaluation outputs (one per data set) are combined with::
 
     python -m foresight_pl.baselines.table --out table.md synthetic=runs/eval_synth sim_push=runs/eval_sim
+
+``NAME=DIR1,DIR2`` pools several evaluation folders of one data set (distinct methods on the same splits).
 """
 
 from __future__ import annotations
@@ -82,20 +84,34 @@ def write_paper_table(
     return path
 
 
-def load_eval_dir(path: str | Path) -> tuple[dict[str, Any], list[dict[str, Any]]]:
-    """results.json and the per-run facts of run.json of one `foresight evaluate` output folder."""
-    p = Path(path)
-    files = [p / "results.json", p / "run.json"]
-    missing = [str(f) for f in files if not f.is_file()]
-    if missing:
-        raise DataError(f"evaluation folder {p}: expected results.json and run.json, missing {missing}")
-    return json.loads(files[0].read_text()), json.loads(files[1].read_text())["runs"]
+def load_eval_dirs(paths: Sequence[str | Path]) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """Results and per-run facts of one data set from one or more `foresight evaluate` output folders (e.g. a
+    baseline run later on the same splits): their scores.jsonl are pooled and the results recomputed."""
+    from foresight_pl.evaluation.records import read_scores
+    from foresight_pl.evaluation.report import compute_results
+
+    episodes, bands, runs, owner = [], [], [], {}
+    for path in paths:
+        p = Path(path)
+        files = [p / "scores.jsonl", p / "run.json"]
+        missing = [str(f) for f in files if not f.is_file()]
+        if missing:
+            raise DataError(f"evaluation folder {p}: expected scores.jsonl and run.json, missing {missing}")
+        eps, bds = read_scores(files[0])
+        for method in {e.method for e in eps}:
+            if method in owner:
+                raise DataError(f"method {method!r} is in both {owner[method]} and {p}; pool distinct methods only")
+            owner[method] = p
+        episodes += eps
+        bands += bds
+        runs += json.loads(files[1].read_text())["runs"]
+    return compute_results(episodes, bands), runs
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Combine evaluation folders (NAME=DIR ...) into one paper-layout table."""
     parser = argparse.ArgumentParser(prog="python -m foresight_pl.baselines.table", description=__doc__)
-    parser.add_argument("datasets", nargs="+", help="NAME=DIR: a data-set column name and its evaluate output")
+    parser.add_argument("datasets", nargs="+", help="NAME=DIR[,DIR...]: a data-set column and its evaluate output(s)")
     parser.add_argument("--out", default=None, help="write the table here (default: print only)")
     args = parser.parse_args(argv)
     results, runs = {}, {}
@@ -103,7 +119,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         name, sep, folder = item.partition("=")
         if not sep or not name or not folder:
             raise DataError(f"expected NAME=DIR, found {item!r}")
-        results[name], runs[name] = load_eval_dir(folder)
+        results[name], runs[name] = load_eval_dirs(folder.split(","))
     text = paper_table(results, runs)
     if args.out:
         Path(args.out).write_text(text)
