@@ -5,7 +5,7 @@ evaluation outputs (one per data set) are combined with::
 
     python -m foresight_pl.baselines.table --out table.md synthetic=runs/eval_synth sim_push=runs/eval_sim
 
-``NAME=DIR1,DIR2`` pools several evaluation folders of one data set (distinct methods on the same splits).
+``NAME=DIR1,DIR2`` pools several evaluation folders of one data set (distinct (method, fold) pairs, same splits).
 """
 
 from __future__ import annotations
@@ -86,7 +86,7 @@ def write_paper_table(
 
 def load_eval_dirs(paths: Sequence[str | Path]) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """Results and per-run facts of one data set from one or more `foresight evaluate` output folders (e.g. a
-    baseline run later on the same splits): their scores.jsonl are pooled and the results recomputed."""
+    baseline run later, or one fold per folder): their scores.jsonl are pooled and the results recomputed."""
     from foresight_pl.evaluation.records import read_scores
     from foresight_pl.evaluation.report import compute_results
 
@@ -98,10 +98,13 @@ def load_eval_dirs(paths: Sequence[str | Path]) -> tuple[dict[str, Any], list[di
         if missing:
             raise DataError(f"evaluation folder {p}: expected scores.jsonl and run.json, missing {missing}")
         eps, bds = read_scores(files[0])
-        for method in {e.method for e in eps}:
-            if method in owner:
-                raise DataError(f"method {method!r} is in both {owner[method]} and {p}; pool distinct methods only")
-            owner[method] = p
+        for key in {(e.method, e.fold) for e in eps}:
+            if key in owner:
+                raise DataError(
+                    f"method {key[0]!r}, fold {key[1]} is in both {owner[key]} and {p}; pool distinct "
+                    "(method, fold) pairs only"
+                )
+            owner[key] = p
         episodes += eps
         bands += bds
         runs += json.loads(files[1].read_text())["runs"]
