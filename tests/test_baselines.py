@@ -31,7 +31,7 @@ from foresight_pl.data.shards import write_rollout_shards
 from foresight_pl.data.splits import Splits, make_splits
 from foresight_pl.errors import ConfigError, DataError
 from foresight_pl.evaluation.records import read_scores
-from foresight_pl.features_io import write_feature_shards
+from foresight_pl.features.shards import write_feature_shards
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

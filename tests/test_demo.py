@@ -1,7 +1,7 @@
 """`foresight demo`: the stages run from the shipped configs and chain through files on disk.
 
 The full default demo (150 episodes) takes minutes; here the data/predictor/extract stages run on a
-handful of episodes, and the evaluate stage on a small rollout set with features written by features_io.
+handful of episodes, and the evaluate stage on a small rollout set with features written by features.shards.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from foresight_pl.data.shards import read_index
 from foresight_pl.demo import run_demo
 from foresight_pl.errors import ConfigError
 from foresight_pl.evaluation.report import recompute_results
-from foresight_pl.features_io import read_feature_index, write_feature_shards
+from foresight_pl.features.shards import read_feature_index, write_feature_shards
 
 
 def test_data_stage_only(tmp_path, capsys):

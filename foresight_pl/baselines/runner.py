@@ -38,7 +38,7 @@ def resolve_auto_features(features_dir: str | Path | None, rollouts: str | Path 
     when the rollouts have one. None when neither index exists yet."""
     import json
 
-    from foresight_pl.features_io import INDEX_FILE, read_feature_index
+    from foresight_pl.features.shards import INDEX_FILE, read_feature_index
 
     if features_dir and (Path(features_dir) / INDEX_FILE).is_file():
         return "policy" if "policy" in read_feature_index(features_dir).feature_dims else "hidden"
@@ -65,7 +65,7 @@ def check_baseline_config(b: Any, features_dir: str | Path | None = None, rollou
 def _episodes(cfg: Any, b: Any, fold: int, features_dir: Path, splits_file: Path) -> tuple[dict, int]:
     """The round's parts as episode dicts (copies), with x of the requested kind; -> (parts, feature width)."""
     from foresight_pl.detectors.datamodule import PARTS, FeatureDataModule
-    from foresight_pl.features_io import KINDS, read_feature_index
+    from foresight_pl.features.shards import KINDS, read_feature_index
 
     index = read_feature_index(features_dir)
     kind = "policy" if b.features == AUTO and "policy" in index.feature_dims else b.features
@@ -111,18 +111,18 @@ def _attach_rollout_inputs(cfg: Any, b: Any, parts: dict, needs_actions: bool, p
 
 def _bands(cfg: Any, label: str, fold: int, calibration: str, succ: list[np.ndarray]) -> list:
     from foresight_pl.conformal.functional import conformal_quantile, fit_bands
-    from foresight_pl.evaluation.records import Band
+    from foresight_pl.evaluation.records import FoldBand
 
     if calibration == "fcp":
         fitted = fit_bands(succ, cfg.alphas, quantile=cfg.quantile, seed=cfg.detector.seed)
-        return [Band(label, fold, b.alpha, b.delta, {"q_hat": _enc(b.q_hat), "n_calib": b.n_calib}) for b in fitted]
+        return [FoldBand(label, fold, b, {"q_hat": _enc(b.q_hat), "n_calib": b.n_calib}) for b in fitted]
     maxima = np.array([float(np.max(s)) for s in succ])
     out = []
     for alpha in cfg.alphas:
         # Split CP on the max-so-far score: alarm once the running max reaches the (1-α) quantile of the
         # calibration successes' maxima (same quantile convention as the band: finite_sample or linear).
         q = conformal_quantile(maxima, alpha, cfg.quantile, "inf")
-        out.append(Band(label, fold, alpha, np.array([q]), {"q_hat": _enc(q), "n_calib": len(succ)}))
+        out.append(FoldBand.of(label, fold, alpha, np.array([q]), {"q_hat": _enc(q), "n_calib": len(succ)}))
     return out
 
 

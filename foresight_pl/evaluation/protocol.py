@@ -16,7 +16,6 @@ not results (timings, best val/auroc, checkpoint paths, the resolved config) go 
 from __future__ import annotations
 
 import contextlib
-import json
 import logging
 import math
 import shutil
@@ -27,9 +26,10 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from foresight_pl.data.io import write_json_atomic
 from foresight_pl.errors import ConfigError, DataError
 from foresight_pl.evaluation.config import EvalConfig, MethodConfig
-from foresight_pl.evaluation.records import SCORES_FILE, Band, EpisodeScores, read_scores, write_scores
+from foresight_pl.evaluation.records import SCORES_FILE, EpisodeScores, FoldBand, read_scores, write_scores
 from foresight_pl.evaluation.report import recompute_results, write_results
 
 RUN_FILE = "run.json"
@@ -40,7 +40,7 @@ class FoldRun:
     """What one (method, fold) produced: test scores, bands and run facts."""
 
     episodes: list[EpisodeScores]
-    bands: list[Band]
+    bands: list[FoldBand]
     info: dict[str, Any] = field(default_factory=dict)
 
 
@@ -91,61 +91,110 @@ def run_fold(
     cfg: EvalConfig, method: MethodConfig, fold: int, features_dir: Path, splits_file: Path, run_dir: Path
 ) -> FoldRun:
     """Train, select, calibrate and test one method in one round; returns its test scores and bands."""
-    import lightning.pytorch as pl
     import torch
-    from lightning.pytorch.callbacks import ModelCheckpoint
-    from lightning.pytorch.loggers import CSVLogger
 
-    from foresight_pl.conformal.callback import ConformalCalibration, load_bands
-    from foresight_pl.detectors.datamodule import FeatureDataModule
-    from foresight_pl.detectors.module import FailureDetectorModule
+    from foresight_pl.conformal.callback import load_bands
 
-    det = cfg.detector
     if run_dir.exists():
         shutil.rmtree(run_dir)  # a re-run must not pick up "best-v1.ckpt" beside an old best.ckpt
     run_dir.mkdir(parents=True)
     start = time.perf_counter()
-    with quiet_lightning(), torch_threads(det.num_threads):
-        pl.seed_everything(det.seed, workers=True, verbose=False)
-        dm = FeatureDataModule(
-            str(features_dir),
-            str(splits_file),
-            round=fold,
-            kind=method.features,
-            batch_size=det.batch_size,
-            num_workers=det.num_workers,
-        )
-        module = FailureDetectorModule(
-            head=method.head,
-            head_kwargs=dict(method.head_args),
-            lr=det.lr,
-            weight_decay=det.weight_decay,
-            **det.module_args,
-        )
-        ckpt = ModelCheckpoint(dirpath=run_dir, filename="best", monitor="val/auroc", mode="max", save_top_k=1)
-        calib = ConformalCalibration(alphas=cfg.alphas, quantile=cfg.quantile, seed=det.seed)
-        trainer = pl.Trainer(
-            max_epochs=det.max_epochs,
-            accelerator=det.accelerator,
-            devices=1,
-            callbacks=[ckpt, calib],
-            logger=CSVLogger(run_dir, name="", version=""),
-            default_root_dir=run_dir,
-            enable_progress_bar=False,
-            enable_model_summary=False,
-            num_sanity_val_steps=0,
-            log_every_n_steps=1,
-        )
-        trainer.fit(module, datamodule=dm)
-        best = Path(ckpt.best_model_path)
+    with quiet_lightning(), torch_threads(cfg.detector.num_threads):
+        fit = _fit_detector(cfg, method, fold, features_dir, splits_file, run_dir)
+        best = Path(fit.ckpt.best_model_path)
         if not best.is_file():
             raise DataError(f"method {method.label!r}, fold {fold}: training wrote no checkpoint in {run_dir}")
-        module.load_state_dict(torch.load(best, map_location="cpu", weights_only=False)["state_dict"])
-        test = dm.episodes("test")
-        scores = module.score_episodes(test)
-        bandset = load_bands(calib.bands_path)
+        # Test with the epoch that val/auroc selected, not the last one.
+        fit.module.load_state_dict(torch.load(best, map_location="cpu", weights_only=False)["state_dict"])
+        test = fit.dm.episodes("test")
+        scores = fit.module.score_episodes(test)
+        bandset = load_bands(fit.calib.bands_path)
     seconds = time.perf_counter() - start
+    episodes = _episode_scores(method, fold, fit.dm, test, scores)
+    bands = [
+        FoldBand(method.label, fold, b, {"q_hat": _finite_or_str(b.q_hat), "n_calib": b.n_calib}) for b in bandset.bands
+    ]
+    best_score = fit.ckpt.best_model_score
+    info = {
+        "method": method.label,
+        "head": method.head,
+        "features": method.features,
+        "fold": fold,
+        "seconds": round(seconds, 2),
+        "epochs": int(fit.trainer.current_epoch),
+        "best_val_auroc": None if best_score is None else float(best_score),
+        "checkpoint": str(best),
+        "bands": str(fit.calib.bands_path),
+        "n_train": len(fit.dm.episodes("train")),
+        "n_val": len(fit.dm.episodes("val")),
+        "n_calib": len(fit.dm.episodes("calib")),
+        "n_calib_successes": bandset.payload.get("n_calib_successes"),
+        "n_test": len(test),
+        "feature_dim": fit.dm.feature_dim,
+    }
+    return FoldRun(episodes, bands, info)
 
+
+@dataclass
+class _DetectorFit:
+    """What one detector fit leaves behind: the trainer, its checkpoint and calibration callbacks, data, model."""
+
+    trainer: Any
+    ckpt: Any
+    calib: Any
+    dm: Any
+    module: Any
+
+
+def _fit_detector(
+    cfg: EvalConfig, method: MethodConfig, fold: int, features_dir: Path, splits_file: Path, run_dir: Path
+) -> _DetectorFit:
+    """Seed, build the data, head and Trainer of one (method, fold), and fit (the bands are written at fit end)."""
+    import lightning.pytorch as pl
+    from lightning.pytorch.callbacks import ModelCheckpoint
+    from lightning.pytorch.loggers import CSVLogger
+
+    from foresight_pl.conformal.callback import ConformalCalibration
+    from foresight_pl.detectors.datamodule import FeatureDataModule
+    from foresight_pl.detectors.module import FailureDetectorModule
+
+    det = cfg.detector
+    pl.seed_everything(det.seed, workers=True, verbose=False)
+    dm = FeatureDataModule(
+        str(features_dir),
+        str(splits_file),
+        round=fold,
+        kind=method.features,
+        batch_size=det.batch_size,
+        num_workers=det.num_workers,
+    )
+    module = FailureDetectorModule(
+        head=method.head,
+        head_kwargs=dict(method.head_args),
+        lr=det.lr,
+        weight_decay=det.weight_decay,
+        **det.module_args,
+    )
+    ckpt = ModelCheckpoint(dirpath=run_dir, filename="best", monitor="val/auroc", mode="max", save_top_k=1)
+    calib = ConformalCalibration(alphas=cfg.alphas, quantile=cfg.quantile, seed=det.seed)
+    trainer = pl.Trainer(
+        max_epochs=det.max_epochs,
+        accelerator=det.accelerator,
+        devices=1,
+        callbacks=[ckpt, calib],
+        logger=CSVLogger(run_dir, name="", version=""),
+        default_root_dir=run_dir,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        num_sanity_val_steps=0,
+        log_every_n_steps=1,
+    )
+    trainer.fit(module, datamodule=dm)
+    return _DetectorFit(trainer, ckpt, calib, dm, module)
+
+
+def _episode_scores(method: MethodConfig, fold: int, dm: Any, test: list, scores: list) -> list[EpisodeScores]:
+    """The per-call test scores of one (method, fold) as scores-file records, with each episode's metadata."""
     episodes = []
     for item, s in zip(test, scores):
         row = dm.index.episode(item["episode_id"])
@@ -162,29 +211,7 @@ def run_fold(
                 failure_onset=item.get("failure_onset"),
             )
         )
-    bands = [
-        Band(method.label, fold, b.alpha, b.delta, {"q_hat": _finite_or_str(b.q_hat), "n_calib": b.n_calib})
-        for b in bandset.bands
-    ]
-    best_score = ckpt.best_model_score
-    info = {
-        "method": method.label,
-        "head": method.head,
-        "features": method.features,
-        "fold": fold,
-        "seconds": round(seconds, 2),
-        "epochs": int(trainer.current_epoch),
-        "best_val_auroc": None if best_score is None else float(best_score),
-        "checkpoint": str(best),
-        "bands": str(calib.bands_path),
-        "n_train": len(dm.episodes("train")),
-        "n_val": len(dm.episodes("val")),
-        "n_calib": len(dm.episodes("calib")),
-        "n_calib_successes": bandset.payload.get("n_calib_successes"),
-        "n_test": len(test),
-        "feature_dim": dm.feature_dim,
-    }
-    return FoldRun(episodes, bands, info)
+    return episodes
 
 
 def _finite_or_str(x: float) -> float | str:
@@ -204,7 +231,10 @@ def fold_features(cfg: EvalConfig, fold: int, splits_file: Path, say: Callable[[
 def run_evaluation(cfg: EvalConfig, say: Callable[[str], None] | None = None) -> EvalOutputs:
     """Run every (fold, method), write scores.jsonl, then the report and figures computed from it."""
     cfg.validate()
-    say = say or (print if cfg.progress else (lambda _msg: None))
+    from tqdm import tqdm
+
+    # tqdm.write keeps the per-fit lines above the bar instead of breaking it.
+    say = say or (tqdm.write if cfg.progress else (lambda _msg: None))
     out = Path(cfg.output_dir)
     out.mkdir(parents=True, exist_ok=True)
     splits_file = cfg.splits_path()
@@ -212,6 +242,7 @@ def run_evaluation(cfg: EvalConfig, say: Callable[[str], None] | None = None) ->
     started = time.perf_counter()
     runs: list[FoldRun] = []
     n_total = len(cfg.folds) * (len(cfg.methods) + len(cfg.baselines))
+    bar = tqdm(total=n_total, desc="evaluate", unit="fit", disable=not cfg.progress, leave=False)
     for fold in cfg.folds:
         features_dir = fold_features(cfg, fold, splits_file, say)
         for method in cfg.methods:
@@ -219,13 +250,16 @@ def run_evaluation(cfg: EvalConfig, say: Callable[[str], None] | None = None) ->
                 cfg, method, fold, features_dir, splits_file, out / "runs" / _safe(method.label) / f"fold{fold}"
             )
             runs.append(run)
+            bar.update(1)
             say(_progress_line(len(runs), n_total, run))
         if cfg.baselines:
             from foresight_pl.baselines.runner import run_baselines
 
             for run in run_baselines(cfg, fold, features_dir, splits_file, out / "runs"):
                 runs.append(run)
+                bar.update(1)
                 say(_progress_line(len(runs), n_total, run))
+    bar.close()
     fits_done = time.perf_counter()
     scores_path = write_scores(
         out / SCORES_FILE, [e for r in runs for e in r.episodes], [b for r in runs for b in r.bands]
@@ -256,7 +290,7 @@ def run_evaluation(cfg: EvalConfig, say: Callable[[str], None] | None = None) ->
         "runs": [r.info for r in runs],
     }
     files["run"] = out / RUN_FILE
-    files["run"].write_text(json.dumps(run_info, indent=1, allow_nan=False) + "\n")
+    write_json_atomic(files["run"], run_info)
     return EvalOutputs(out, results, files, figures, run_info)
 
 
