@@ -16,15 +16,11 @@ from torch import nn
 
 from foresight_pl.baselines import scores as S
 from foresight_pl.baselines.data import pseudo_sequence, safe_pad_actions
-from foresight_pl.baselines.methods import (
-    BASELINES,
-    LogpZOBaseline,
-    RNDBaseline,
-    SafeMLPBaseline,
-    _RNDPair,
-    create_baseline,
-)
+from foresight_pl.baselines.logpzo import LogpZOBaseline
+from foresight_pl.baselines.methods import BASELINES, create_baseline
 from foresight_pl.baselines.nets import UNet1D
+from foresight_pl.baselines.rnd import RNDBaseline, _RNDPair
+from foresight_pl.baselines.safe import SafeMLPBaseline
 from foresight_pl.cli import main as foresight
 from foresight_pl.data.schema import Episode
 from foresight_pl.data.shards import write_rollout_shards
