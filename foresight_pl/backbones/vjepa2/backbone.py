@@ -120,16 +120,16 @@ class VJEPA2Backbone(Backbone):
         *,
         preset: str = "tiny",
         predictor_preset: str = "tiny",
-        action_dim: int = 4,
-        chunk_len: int = 8,
+        action_dim: int | Literal["auto"] = 4,
+        chunk_len: int | Literal["auto"] = 8,
         action_token: Literal["flatten", "sum"] = "flatten",
-        exec_horizon: int | None = None,
+        exec_horizon: int | Literal["auto"] | None = None,
         use_state: bool = False,
-        state_dim: int | None = None,
+        state_dim: int | Literal["auto"] | None = None,
         use_extrinsics: bool = False,
         extrinsics_dim: int = 6,
         context_len: int = 8,
-        img_size: int | None = None,
+        img_size: int | Literal["auto"] | None = None,
         crop_ratio: float = 1.0,
         checkpoint: str | None = None,
         checkpoint_key: str = "encoder",
@@ -143,6 +143,20 @@ class VJEPA2Backbone(Backbone):
         encode_batch_frames: int | None = None,
     ) -> None:
         super().__init__()
+        dims = {
+            "action_dim": action_dim,
+            "chunk_len": chunk_len,
+            "exec_horizon": exec_horizon,
+            "state_dim": state_dim,
+            "img_size": img_size,
+        }
+        auto = [k for k, v in dims.items() if v == "auto"]
+        if auto:
+            raise ConfigError(
+                f"{', '.join(auto)}: 'auto' is read from the shards' index.json by `foresight fit|extract` "
+                "(data.init_args.shards) before the backbone is built; in Python pass numbers, or "
+                "foresight_pl.data.auto_dims.resolve_auto(init_args, ShardIndex.from_path(shards), where)"
+            )
         cfg = VJEPA2Config(
             preset=preset, predictor_preset=predictor_preset, action_dim=action_dim, chunk_len=chunk_len,
             action_token=action_token, exec_horizon=exec_horizon, use_state=use_state, state_dim=state_dim,
@@ -429,19 +443,24 @@ class VJEPA2Backbone(Backbone):
 
     def training_losses(
         self,
-        tokens: torch.Tensor,
-        chunks: torch.Tensor,
+        tokens: torch.Tensor | dict,
+        chunks: torch.Tensor | None = None,
         states: torch.Tensor | None = None,
         rollout_steps: int = 2,
         extrinsics: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
         """Teacher-forcing + rollout L1 (spec §5.3) on a clip of K encoded frames.
 
-        tokens (B, K, N, D) from :meth:`encode` (already layer-normed), chunks (B, K-1, Hc, A) or
+        tokens (B, K, N, D) from :meth:`encode` (already layer-normed), or the batch dict {"tokens", "chunks",
+        "states", "extrinsics"} of the Backbone contract; chunks (B, K-1, Hc, A) or
         (B, K, Hc, A) (the last chunk has no target and is ignored), states (B, K, S) ->
         {"loss", "loss_tf", "loss_ar", "loss_ar_steps" (rollout_steps,), "z_tf" (B, K-1, N, D),
          "z_ar" (B, rollout_steps, N, D)}.
         """
+        if isinstance(tokens, dict):  # contract v2: training_losses(batch)
+            batch = tokens
+            tokens, chunks, states = batch["tokens"], batch["chunks"], batch.get("states")
+            extrinsics = batch.get("extrinsics", extrinsics)
         self._check_tokens(tokens)
         tokens = self._cast(tokens)
         b, k = tokens.shape[:2]
