@@ -1,4 +1,4 @@
-"""`foresight data ...`: synth, convert, validate, inspect and split rollout shards."""
+"""`foresight data ...`: synth, sim, convert, validate, inspect and split rollout shards."""
 
 from __future__ import annotations
 
@@ -55,6 +55,12 @@ def _synth(args: Namespace) -> int:
         f"({took:.1f} s)"
     )
     return 0
+
+
+def _sim(args: Namespace) -> int:
+    from foresight_pl.data.sim.cli import run_sim
+
+    return run_sim(args, _writer_kwargs(args))
 
 
 def _convert(args: Namespace) -> int:
@@ -136,6 +142,13 @@ def build_parser() -> ArgumentParser:
     _add_writer_options(p)
     sub.add_subcommand("synth", p, help="generate synthetic long-horizon tabletop rollouts")
 
+    from foresight_pl.data.sim.cli import add_sim_options
+
+    p = _parser("Simulate PyBullet Franka Panda rollouts (needs foresight-pl[sim]).")
+    add_sim_options(p)
+    _add_writer_options(p)
+    sub.add_subcommand("sim", p, help="simulate PyBullet Franka Panda rollouts (needs foresight-pl[sim])")
+
     p = _parser("Import rollouts from another format.")
     sub.add_subcommand("convert", p, help="import rollouts from another format")
     conv = p.add_subcommands(dest="format", required=True)
@@ -175,6 +188,7 @@ def build_parser() -> ArgumentParser:
 
 ACTIONS: dict[str, Callable[[Namespace], int]] = {
     "synth": _synth,
+    "sim": _sim,
     "convert": _convert,
     "validate": _validate,
     "inspect": _inspect,
