@@ -257,7 +257,7 @@ def run_evaluation(cfg: EvalConfig, say: Callable[[str], None] | None = None) ->
     _check_folds(cfg, splits_file)
     started = time.perf_counter()
     runs: list[FoldRun] = []
-    n_total = len(cfg.folds) * len(cfg.methods)
+    n_total = len(cfg.folds) * (len(cfg.methods) + len(cfg.baselines))
     bar = tqdm(total=n_total, desc="evaluate", unit="fit", disable=not cfg.progress, leave=False)
     for fold in cfg.folds:
         features_dir = fold_features(cfg, fold, splits_file, say)
@@ -268,6 +268,13 @@ def run_evaluation(cfg: EvalConfig, say: Callable[[str], None] | None = None) ->
             runs.append(run)
             bar.update(1)
             say(_progress_line(len(runs), n_total, run))
+        if cfg.baselines:
+            from foresight_pl.baselines.runner import run_baselines
+
+            for run in run_baselines(cfg, fold, features_dir, splits_file, out / "runs"):
+                runs.append(run)
+                bar.update(1)
+                say(_progress_line(len(runs), n_total, run))
     bar.close()
     fits_done = time.perf_counter()
     scores_path = write_scores(
@@ -275,6 +282,10 @@ def run_evaluation(cfg: EvalConfig, say: Callable[[str], None] | None = None) ->
     )
     results = recompute_results(scores_path)
     files = write_results(results, out)
+    if cfg.baselines:
+        from foresight_pl.baselines.table import write_paper_table
+
+        files["paper"] = write_paper_table({"data": results}, {"data": [r.info for r in runs]}, out)
     files["scores"] = scores_path
     report_done = time.perf_counter()
     figures: dict[str, Path] = {}
