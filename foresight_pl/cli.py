@@ -7,7 +7,7 @@ import re
 import sys
 from collections.abc import Callable, Sequence
 
-from foresight_pl.errors import ForesightError
+from foresight_pl.errors import ForesightError, foresight_cause
 
 # The one verb table, in pipeline order (litgpt's style): verb -> (its stage's entry function, one line of
 # help). Every entry function takes the verb's remaining argv; modules are imported only when their verb runs,
@@ -71,26 +71,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 2
         return int(_resolve(VERBS[verb][0])(rest) or 0)
     except Exception as err:
-        cause = _foresight_cause(err)
+        cause = foresight_cause(err)
         if cause is None:
             raise
         print(f"foresight: error: {user_message(cause)}", file=sys.stderr)
         return 2
-
-
-def _foresight_cause(err: BaseException) -> ForesightError | None:
-    """`err` itself or the first ForesightError it was raised from (libraries wrap ours in their own)."""
-    seen: set[int] = set()
-    stack: list[BaseException | None] = [err]
-    while stack:
-        e = stack.pop()
-        if e is None or id(e) in seen:
-            continue
-        seen.add(id(e))
-        if isinstance(e, ForesightError):
-            return e
-        stack += [e.__cause__, e.__context__]
-    return None
 
 
 # torch's DataLoader re-raises a worker's exception as the same type with the message

@@ -29,3 +29,18 @@ class PluginError(ForesightError, KeyError):
 
 class TrainingError(ForesightError):
     """Training that cannot go on: a non-finite loss, or weights that became NaN / infinite."""
+
+
+def foresight_cause(err: BaseException) -> ForesightError | None:
+    """`err` itself or the first ForesightError it was raised from (libraries wrap ours in their own)."""
+    seen: set[int] = set()
+    stack: list[BaseException | None] = [err]
+    while stack:
+        e = stack.pop()
+        if e is None or id(e) in seen:
+            continue
+        seen.add(id(e))
+        if isinstance(e, ForesightError):
+            return e
+        stack += [e.__cause__, e.__context__]
+    return None

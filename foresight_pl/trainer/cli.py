@@ -10,7 +10,7 @@ from typing import Any
 from lightning.pytorch import LightningDataModule, LightningModule
 from lightning.pytorch.cli import LightningCLI, SaveConfigCallback
 
-from foresight_pl.errors import CheckpointError, ForesightError
+from foresight_pl.errors import CheckpointError, foresight_cause
 
 
 class ForesightCLI(LightningCLI):
@@ -28,7 +28,7 @@ class ForesightCLI(LightningCLI):
             super().instantiate_classes()
         except (Exception, SystemExit) as err:
             # jsonargparse folds errors raised in __init__ into a parser error; keep ours readable.
-            cause = _foresight_cause(err)
+            cause = foresight_cause(err)
             if cause is None:
                 raise
             raise cause from None
@@ -73,20 +73,6 @@ class ForesightCLI(LightningCLI):
 
 # Lightning's special --ckpt_path values (resolved by the Trainer, not files).
 _LIGHTNING_CKPT_ALIASES = {"last", "best", "hpc", "registry"}
-
-
-def _foresight_cause(err: BaseException) -> ForesightError | None:
-    seen: set[int] = set()
-    stack = [err]
-    while stack:
-        e = stack.pop()
-        if e is None or id(e) in seen:
-            continue
-        seen.add(id(e))
-        if isinstance(e, ForesightError):
-            return e
-        stack += [e.__cause__, e.__context__]
-    return None
 
 
 def run_lightning_cli(args: list[str]) -> ForesightCLI:
