@@ -240,7 +240,7 @@ def run_full_demo(
         result["seconds"]["data"] = time.perf_counter() - t0
     checkpoint = out / "predictor" / "checkpoints" / "best.ckpt"
     if "predictor" in stages:
-        t0 = _step(5, TOTAL, f"fitting the tiny AC predictor on {pretrain_episodes} separately generated rollouts")
+        t0 = _step(5, TOTAL, f"fitting the small AC predictor on {pretrain_episodes} separately generated rollouts")
         checkpoint = fit_predictor(out, cfg, pretrain_episodes, seed + 1, size, predictor_epochs, data, workers)
         result["seconds"]["predictor"] = time.perf_counter() - t0
         print(f"      predictor checkpoint {checkpoint} ({result['seconds']['predictor']:.1f} s)")
