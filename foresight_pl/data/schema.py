@@ -177,8 +177,8 @@ class Episode:
 
 
 @dataclass
-class EpisodeRecord:
-    """One row of index.json: the episode-level facts, stored once beside the shards."""
+class EpisodeFacts:
+    """The episode-level facts every index row holds (rollout and feature shards alike)."""
 
     episode_id: str
     label: int
@@ -188,6 +188,12 @@ class EpisodeRecord:
     shard: str
     failure_onset: int | None = None
     exec_horizon: int | None = None
+
+
+@dataclass
+class EpisodeRecord(EpisodeFacts):
+    """One row of a rollout index.json: the shared facts plus the source's extra metadata."""
+
     extra: dict[str, Any] = field(default_factory=dict)
 
 

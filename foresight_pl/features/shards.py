@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from foresight_pl.data.io import write_json_atomic
+from foresight_pl.data.schema import EpisodeFacts
 from foresight_pl.errors import DataError
 
 INDEX_FILE = "index.json"
@@ -53,17 +54,8 @@ EPISODE_FIELDS = ("episode_id", "label", "task", "policy", "num_calls", "failure
 
 
 @dataclass
-class FeatureEpisode:
-    """One row of index.json: an episode's fields and the shard that holds it."""
-
-    episode_id: str
-    label: int
-    task: str
-    policy: str
-    num_calls: int
-    shard: str
-    failure_onset: int | None = None
-    exec_horizon: int | None = None
+class FeatureEpisode(EpisodeFacts):
+    """One row of a feature index.json: the shared episode facts (no source metadata) and its shard."""
 
 
 @dataclass
