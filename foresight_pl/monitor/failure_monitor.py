@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from foresight_pl.backbones.base import Backbone
+from foresight_pl.backbones.checkpoints import check_state_dict
 from foresight_pl.conformal.functional import Band
 from foresight_pl.detectors.base import DetectorHead
 from foresight_pl.errors import CheckpointError, ConfigError, DataError, ForesightError
@@ -536,20 +537,8 @@ def load_backbone(
     module = ACPredictorModule(bb)
     checkpoint = {"state_dict": dict(state), "encoder_digest": ckpt.get("encoder_digest")}
     module.on_load_checkpoint(checkpoint)  # re-inserts a dropped encoder after checking its digest
-    own = module.state_dict()
     found = checkpoint["state_dict"]
-    missing = sorted(set(own) - set(found))
-    unexpected = sorted(set(found) - set(own))
-    shapes = [
-        f"{k}: checkpoint {tuple(found[k].shape)} vs model {tuple(own[k].shape)}"
-        for k in own
-        if k in found and tuple(found[k].shape) != tuple(own[k].shape)
-    ]
-    if missing or unexpected or shapes:
-        raise CheckpointError(
-            f"{path}: the checkpoint's weights do not match the backbone "
-            f"({type(bb).__name__}): missing {missing[:5]}, unexpected {unexpected[:5]}, shape mismatches {shapes[:5]}"
-        )
+    check_state_dict(module, found, path, f"predictor module of backbone {type(bb).__name__}")
     _refuse_nonfinite(found, path, "predictor checkpoint")
     module.load_state_dict(found, strict=True)
     return module.backbone.eval()

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import torch
 
+from foresight_pl.backbones.checkpoints import check_state_dict
 from foresight_pl.errors import CheckpointError
 
 # Top-level official prefix -> diffusers prefix (first match wins).
@@ -128,17 +129,5 @@ def read_official(path: str | Path) -> dict[str, torch.Tensor]:
 
 def load_into_dit(dit: torch.nn.Module, converted: dict[str, torch.Tensor], where: str, assign: bool = False) -> None:
     """Strict load with an error naming missing, unexpected and mis-shaped keys."""
-    own = dit.state_dict()
-    missing = sorted(set(own) - set(converted))
-    unexpected = sorted(set(converted) - set(own))
-    shapes = [
-        f"{k}: file {tuple(converted[k].shape)} vs model {tuple(own[k].shape)}"
-        for k in own
-        if k in converted and converted[k].shape != own[k].shape
-    ]
-    if missing or unexpected or shapes:
-        raise CheckpointError(
-            f"{where} does not match the configured Cosmos DiT: {len(missing)} missing, {len(unexpected)} unexpected, "
-            f"{len(shapes)} mis-shaped. Missing: {missing[:5]}; unexpected: {unexpected[:5]}; shapes: {shapes[:5]}"
-        )
+    check_state_dict(dit, converted, where, "configured Cosmos DiT")
     dit.load_state_dict(converted, strict=True, assign=assign)
