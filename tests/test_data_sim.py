@@ -199,3 +199,15 @@ def test_pose_actions_and_wrist_camera(tmp_path):
     assert np.abs(scene.chunks[:, :, 3:5]).max() == 0.0  # roll and pitch stay put: the gripper points down
     assert wrist.num_calls == scene.num_calls and np.array_equal(wrist.chunks, scene.chunks)
     assert not np.array_equal(wrist.frames, scene.frames)  # another camera
+
+
+@pytest.mark.parametrize("camera", ["front", "side", "top"])
+def test_every_camera_sees_the_table_and_the_robot(camera):
+    # A view matrix whose up vector is parallel to the view direction renders blank frames (the "top"
+    # camera once did): each camera must show the table's colour and the darker robot hand.
+    world = World(32, camera)
+    world.reset()
+    img = world.render().astype(int)
+    table = np.array([0.80, 0.70, 0.55]) * 255
+    near_table = (np.abs(img - table).max(-1) < 40).mean()
+    assert img.std() > 10 and near_table > 0.1, (camera, img.std(), near_table)

@@ -36,11 +36,13 @@ MAX_LAG = 0.03  # the commanded target never runs further than this ahead of the
 HOME = np.array((0.4, 0.0, 0.3))
 STATE_DIM = 16  # 7 joint angles, 2 finger positions, EEF xyz, EEF quaternion (xyzw)
 
-# name -> (eye, target, fov in degrees) of the scene camera
-CAMERAS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float], float]] = {
-    "front": ((0.9, 0.0, 0.7), (0.45, 0.0, 0.02), 44.0),  # facing the robot across the table
-    "side": ((0.5, -1.0, 0.7), (0.5, 0.0, 0.02), 50.0),  # from the robot's right
-    "top": ((0.5, 0.0, 1.3), (0.5, 0.0, 0.0), 50.0),  # straight down
+Vec3 = tuple[float, float, float]
+# name -> (eye, target, fov in degrees, up vector) of the scene camera. The up vector must not be parallel
+# to the view direction (eye -> target), or the view matrix is degenerate and every frame renders blank.
+CAMERAS: dict[str, tuple[Vec3, Vec3, float, Vec3]] = {
+    "front": ((0.9, 0.0, 0.7), (0.45, 0.0, 0.02), 44.0, (0, 0, 1)),  # facing the robot across the table
+    "side": ((0.5, -1.0, 0.7), (0.5, 0.0, 0.02), 50.0, (0, 0, 1)),  # from the robot's right
+    "top": ((0.5, 0.0, 1.3), (0.5, 0.0, 0.0), 50.0, (-1, 0, 0)),  # straight down, the robot's base at the top
 }
 
 TABLE_RGBA = (0.80, 0.70, 0.55, 1.0)
@@ -133,8 +135,8 @@ class World:
         self.urdf = low_poly_panda(data.getDataPath(), cache)
         self.size = size
         self.orient = orient  # 7-D delta pose actions (else orientation stays pointing down, yaw fixed)
-        eye, target, fov = CAMERAS[camera]
-        self.view = self.c.computeViewMatrix(eye, target, (0, 0, 1))
+        eye, target, fov, up = CAMERAS[camera]
+        self.view = self.c.computeViewMatrix(eye, target, up)
         self.proj = self.c.computeProjectionMatrixFOV(fov, 1.0, 0.05, 4.0)
         self.bodies: list[int] = []
 
