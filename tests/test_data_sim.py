@@ -211,3 +211,18 @@ def test_every_camera_sees_the_table_and_the_robot(camera):
     table = np.array([0.80, 0.70, 0.55]) * 255
     near_table = (np.abs(img - table).max(-1) < 40).mean()
     assert img.std() > 10 and near_table > 0.1, (camera, img.std(), near_table)
+
+
+def test_run_to_budget_gives_fixed_length_episodes_with_the_same_outcome(tmp_path):
+    world = World(SIZE)
+    free = simulate_episode(world, _cfg("upright"), 0, 0).episode
+    budget = free.num_calls + 6
+    fixed_cfg = SimConfig(task="upright", n=2, size=SIZE, levels=Levels(prob=0.0), max_calls=budget, run_to_budget=True)
+    fixed = simulate_episode(world, fixed_cfg.check(), 0, 0).episode
+    assert free.num_calls < budget and fixed.num_calls == budget
+    assert fixed.label == free.label == 0 and goal_holds("upright", fixed.extra)
+    # identical up to the end of the free episode, then the finished expert holds still with the gripper open
+    assert np.array_equal(fixed.chunks[: free.num_calls], free.chunks)
+    assert np.array_equal(fixed.frames[: free.num_calls], free.frames)
+    tail = fixed.chunks[free.num_calls :]
+    assert np.all(tail[..., :3] == 0.0) and np.all(tail[..., -1] == -1.0)

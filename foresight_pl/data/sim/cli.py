@@ -29,6 +29,11 @@ def add_sim_options(p: Any) -> None:
     p.add_argument(
         "--max-calls", type=int | None, default=None, help="time budget in calls (default 25 per object + 15)"
     )
+    p.add_argument(
+        "--run-to-budget",
+        action="store_true",
+        help="every episode lasts exactly --max-calls calls: a finished expert holds still (fixed-length rollouts)",
+    )
     p.add_argument("--wrist", action="store_true", help="also render a wrist camera into OUT/wrist (same episodes)")
     p.add_argument(
         "--perturb-prob", type=float, default=Levels().prob, help="share of episodes with a perturbation (0.6)"
@@ -73,6 +78,7 @@ def _config(args: argparse.Namespace, task: str) -> SimConfig:
         exec_horizon=args.exec_horizon,
         max_calls=args.max_calls,
         wrist=args.wrist,
+        run_to_budget=args.run_to_budget,
         levels=Levels(prob=args.perturb_prob),
         kinds=None if args.perturbations is None else tuple(k.strip() for k in args.perturbations.split(",")),
     ).check()

@@ -54,6 +54,9 @@ class SimConfig:
     wrist: bool = False
     levels: Levels = field(default_factory=Levels)
     kinds: tuple[str, ...] | None = None  # perturbation kinds to draw from (None = all of the task's)
+    # Fixed-length rollouts, as robot evaluations that run every episode for the whole budget: a finished
+    # expert holds still (gripper open) until call budget - 1 instead of ending the episode.
+    run_to_budget: bool = False
 
     @property
     def num_objects(self) -> int:
@@ -95,7 +98,8 @@ class SimConfig:
 
     def describe(self) -> dict[str, Any]:
         """JSON description (stored with the data set to make a resumed run check its settings)."""
-        d = {k: getattr(self, k) for k in ("task", "size", "camera", "action", "chunk_len", "exec_horizon", "wrist")}
+        keys = ("task", "size", "camera", "action", "chunk_len", "exec_horizon", "wrist", "run_to_budget")
+        d = {k: getattr(self, k) for k in keys}
         d["n"] = self.num_objects
         d["max_calls"] = self.budget
         d["levels"] = {k: list(v) if isinstance(v, tuple) else v for k, v in self.levels.__dict__.items()}
@@ -139,8 +143,10 @@ def _run_calls(
     p: Perturbation | None = None,
     rng: np.random.Generator | None = None,
     record: dict[str, list] | None = None,
+    to_budget: bool = False,
 ) -> ExpertState:
-    """Run calls start..budget-1 (or until the expert is done); with `record`, keep frames, chunks, snapshots."""
+    """Run calls start..budget-1 (or until the expert is done, unless `to_budget`); with `record`, keep frames,
+    chunks, snapshots."""
     for t in range(start, budget):
         if record is not None:
             record["frames"].append(world.render())
@@ -164,7 +170,7 @@ def _run_calls(
         if record is not None:
             record["chunks"].append(chunk.astype(np.float32))
             record["snaps"].append((world.save(), replace(st)))
-        if st.done:
+        if st.done and not to_budget:
             break
     return st
 
@@ -193,7 +199,8 @@ def simulate_episode(world: World, cfg: SimConfig, seed: int, index: int) -> Sim
     if p.kind == "grasp_offset":
         expert.grasp_bias[p.sub] = np.array(p.offset)
     rec: dict[str, list] = {k: [] for k in ("frames", "wrist", "states", "features", "chunks", "snaps")}
-    _run_calls(world, cfg, scene, expert, ExpertState(), 0, budget, p, rng_p, rec)
+    # Counterfactuals stop when their expert is done: holding still afterwards cannot change the outcome.
+    _run_calls(world, cfg, scene, expert, ExpertState(), 0, budget, p, rng_p, rec, to_budget=cfg.run_to_budget)
     world.settle(SETTLE_STEPS)
     success = task.success(world, scene)
     label = 0 if success else 1
