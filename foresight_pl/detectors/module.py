@@ -166,6 +166,10 @@ class FailureDetectorModule(pl.LightningModule):
             train = [it["x"] for it in dm.episodes("train")]
             mean, std = feature_statistics(train)
             self.head.set_statistics(mean, std, call_scale=float(np.median([len(x) for x in train])))
+        inner = getattr(self.head, "inner", self.head)  # InputTransformHead wraps the registered head
+        if stage == "fit" and hasattr(inner, "set_horizon") and hasattr(dm, "episodes"):
+            # Heads that read the call index (binned_linear) size their stages by a typical training rollout.
+            inner.set_horizon(float(np.median([len(it["x"]) for it in dm.episodes("train")])))
         if stage == "fit" and self.hparams.class_balance and hasattr(dm, "class_counts"):
             n_succ, n_fail = dm.class_counts("train")
             n = n_succ + n_fail

@@ -1,0 +1,110 @@
+"""binned_linear: one linear read-out per stage of calls (issue 15) — formula, horizon, checkpoints, why."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import lightning.pytorch as pl
+import numpy as np
+import pytest
+import torch
+from sklearn.metrics import roc_auc_score
+
+from foresight_pl.detectors.binned_linear import BinnedLinearHead
+from foresight_pl.detectors.datamodule import FeatureDataModule
+from foresight_pl.detectors.module import FailureDetectorModule
+from foresight_pl.detectors.synthetic import write_synthetic_features
+from foresight_pl.errors import ConfigError
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+def test_logit_is_the_linear_read_out_of_the_calls_bin():
+    torch.manual_seed(0)
+    head = BinnedLinearHead(5, num_bins=4, bin_calls=3).eval()
+    x = torch.randn(2, 15, 5)
+    logits = head(x)
+    w, c = head.weight.detach().numpy(), head.bias.detach().numpy()
+    for t in range(15):
+        b = min(t // 3, 3)  # calls 9..14 all read with the last bin
+        np.testing.assert_allclose(logits[:, t].detach().numpy(), x[:, t].numpy() @ w[b] + c[b], rtol=1e-5, atol=1e-6)
+    state = head.init_state(2)
+    for t in range(15):
+        logit, state = head.step(x[:, t], state)
+        torch.testing.assert_close(logit, logits[:, t], rtol=1e-5, atol=1e-6)
+
+
+def test_horizon_spreads_the_bins_over_a_median_rollout():
+    head = BinnedLinearHead(3, num_bins=8)
+    head.set_horizon(50.0)
+    assert int(head.bin_calls) == 7  # ⌈50 / 8⌉
+    assert head.bins(torch.arange(60)).tolist() == [min(t // 7, 7) for t in range(60)]
+    head.set_horizon(3.0)
+    assert int(head.bin_calls) == 1
+    for bad in (0.0, float("nan")):
+        with pytest.raises(ConfigError, match="median training length"):
+            head.set_horizon(bad)
+    with pytest.raises(ConfigError, match="num_bins"):
+        BinnedLinearHead(3, num_bins=0)
+
+
+def test_module_sets_the_horizon_from_training_rollouts_and_checkpoints_keep_it(tmp_path: Path):
+    from types import SimpleNamespace
+
+    from foresight_pl.data.splits import make_splits
+
+    index = write_synthetic_features(tmp_path / "f", num_episodes=30, dim=4, seed=1)
+    splits = make_splits(SimpleNamespace(episodes=index.episodes, dataset="toy"), n_folds=3, seed=0, ratios=(4, 2, 2))
+    splits_path = splits.to_path(tmp_path / "splits.json")
+    dm = FeatureDataModule(str(tmp_path / "f"), str(splits_path), round=0, kind="hidden", batch_size=8)
+    module = FailureDetectorModule(head="binned_linear", head_kwargs={"num_bins": 4}, lr=1e-2, standardize=True)
+    trainer = pl.Trainer(
+        max_epochs=1, accelerator="cpu", logger=False, enable_progress_bar=False, enable_model_summary=False,
+        num_sanity_val_steps=0, default_root_dir=tmp_path, enable_checkpointing=False,
+    )  # fmt: skip
+    trainer.fit(module, datamodule=dm)
+    median = float(np.median([len(it["x"]) for it in dm.episodes("train")]))
+    inner = module.head.inner
+    assert int(inner.bin_calls) == int(np.ceil(median / 4)) > 1
+    trainer.save_checkpoint(tmp_path / "m.ckpt")
+    again = FailureDetectorModule.load_from_checkpoint(tmp_path / "m.ckpt")
+    assert int(again.head.inner.bin_calls) == int(inner.bin_calls)
+    test = dm.episodes("test")
+    for a, b in zip(module.score_episodes(test), again.score_episodes(test)):
+        np.testing.assert_allclose(a, b, atol=1e-6)
+
+
+def _fit(head: str, x: torch.Tensor, y: torch.Tensor, **kwargs) -> FailureDetectorModule:
+    """A few hundred full-batch Adam steps of FailureDetectorModule's own loss."""
+    torch.manual_seed(0)
+    module = FailureDetectorModule(head=head, input_dim=x.shape[-1], lr=3e-2, weight_decay=0.0, **kwargs)
+    inner = getattr(module.head, "inner", module.head)
+    if hasattr(inner, "set_horizon"):
+        inner.set_horizon(float(x.shape[1]))
+    batch = {"x": x, "mask": torch.ones(x.shape[:2], dtype=torch.bool), "label": y}
+    opt = torch.optim.Adam(module.parameters(), lr=3e-2)
+    for _ in range(300):
+        opt.zero_grad()
+        module.loss(module(x, batch["mask"]), batch).backward()
+        opt.step()
+    return module.eval()
+
+
+def test_stage_dependent_signal_is_read_by_bins_and_missed_by_one_shared_read_out():
+    # A failure shows as feature 0 going up in the first half of the rollout and down in the second (the same
+    # pixel means "object still on the table" early and "object dropped" late). One read-out shared by every
+    # call cannot use it; a read-out per stage can.
+    rng = np.random.default_rng(0)
+    n, T = 200, 20
+    y = rng.integers(0, 2, n)
+    x = rng.normal(size=(n, T, 3))
+    sign = np.where(np.arange(T) < T // 2, 1.0, -1.0)
+    x[:, :, 0] += 1.5 * (2 * y[:, None] - 1) * sign[None, :] * 0.5
+    xt, yt = torch.tensor(x, dtype=torch.float32), torch.tensor(y, dtype=torch.float32)
+    aucs = {}
+    for name, kw in (("binned", {"num_bins": 2}), ("shared", {"num_bins": 1})):
+        module = _fit("binned_linear", xt[:100], yt[:100], head_kwargs=kw)
+        with torch.no_grad():
+            logits = module(xt[100:]).numpy()
+        aucs[name] = roc_auc_score(y[100:], logits.max(1))  # the rollout score: max over calls, test half
+    assert aucs["binned"] > 0.9 and aucs["shared"] < 0.7, aucs
