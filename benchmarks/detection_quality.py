@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/detection_quality.py --features F --rollouts R [--splits S] --out OUT \
         [--config configs/eval/tiny.yaml --config configs/demo/eval.yaml] [--kinds predicted,hidden,pixels] \
-        [--heads mlp,lstm,transformer] [-- any `foresight evaluate` override, e.g. --detector.max_epochs 50]
+        [--heads mlp,lstm,transformer,binned_linear] [-- any `foresight evaluate` override, e.g. --detector.max_epochs 50]
 
 For one feature directory (z_h "hidden", z_p "predicted") and, for the ``pixels`` kind, the rollout shards
 (16 x 16 average-pooled frames, written once as feature shards under OUT/pixels-16-rgb), on the same split
@@ -108,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument("--config", action="append", default=None, help="eval config(s), in order (repeatable)")
     parser.add_argument("--kinds", default="predicted,hidden,pixels")
-    parser.add_argument("--heads", default="mlp,lstm,transformer")
+    parser.add_argument("--heads", default=None, help="comma-separated heads (default: the config's methods' heads)")
     parser.add_argument("--pixel-size", type=int, default=16)
     parser.add_argument("--gray", action="store_true", help="grayscale pooled pixels (default RGB)")
     parser.add_argument("--probe-C", type=float, default=1.0, help="inverse L2 strength of the probes")
@@ -131,12 +131,13 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     kinds = [k for k in args.kinds.split(",") if k]
-    heads = [h for h in args.heads.split(",") if h]
+    heads = [h for h in args.heads.split(",") if h] if args.heads else None
     splits = args.splits or str(Path(args.rollouts) / "splits.json")
     base = ["--features", args.features, "--splits", splits, "--figures", "false", "--progress", "true"]
     configs = args.config or DEFAULT_CONFIGS
     cfg_args = [a for c in configs for a in ("--config", c)] + base + overrides
     cfg = parse_eval_config(cfg_args)
+    heads = heads or list(head_args_from(cfg))
     dirs = {k: Path(args.features) for k in kinds if k != "pixels"}
     if "pixels" in kinds:
         if not args.rollouts:

@@ -18,6 +18,8 @@ methods:                            # heads × feature kinds, all on identical s
   - {head: mlp, features: hidden, head_args: {hidden_dim: 64}}
   - {head: lstm, features: hidden, head_args: {hidden_dim: 64}}
   - {head: transformer, features: hidden, head_args: {hidden_dim: 64, ff_dim: 256}}
+  - {head: binned_linear, features: predicted, head_args: {num_bins: 8}}  # a linear read-out per 1/8 of a rollout
+  - {head: binned_linear, features: hidden, head_args: {num_bins: 8}}     # (docs/quality.md: best on the sim data)
 detector:                           # training of every detector (FailureDetectorModule + FeatureDataModule)
   max_epochs: 60                    # upper bound; patience below ends most fits earlier
   patience: 15                      # stop after 15 epochs without a better val/auroc (the best epoch is kept)
@@ -27,7 +29,7 @@ detector:                           # training of every detector (FailureDetecto
   module_args:                      # more FailureDetectorModule arguments
     standardize: true               # features standardised with the training calls' mean/std (z_h: small spread, large offsets)
     max_loss_weight: 0.0            # no max-score loss term: λ = 0.5 and 1.0 scored lower (docs/quality.md)
-  rollout_score: raw                # raw s_t (paper) | calibrated: (s_t − μ_t)/σ_t by the calib successes (ROC only)
+  rollout_score: calibrated         # (s_t − μ_t)/σ_t by the calib successes before the max (ROC only; alarms unchanged) | raw: s_t (paper)
   accelerator: cpu                  # cpu | gpu | auto (one device per detector run)
   num_workers: 0                    # DataLoader workers; features are in memory, 0 is fastest
   num_threads: 1                    # torch threads per fit: small heads on a shared CPU are fastest with 1

@@ -53,7 +53,7 @@ model:
         use_state: false           # no proprioception token
         context_len: 8             # window of 8 policy calls, as at extraction time
         img_size: 64               # frames are resized to 64x64 (16 patches); 128 costs 4x per frame
-        pool_grid: 1               # z_h, z_p = mean over patches (1) or means of a g x g grid of cells (g² x 96 dims)
+        pool_grid: 2               # z_h, z_p = means of the 2 x 2 quadrants (4 x 96 = 384 dims; 1 = the paper's global mean): docs/quality.md
     rollout_steps: 2               # n of the autoregressive rollout loss
     lr: 3.0e-4                     # peak learning rate: lower than tiny.yaml's 1e-3, which first pushes a copy_last start away from copy
     start_lr: 3.0e-5               # learning rate at step 0 (linear warm-up to lr)
