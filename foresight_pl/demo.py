@@ -3,14 +3,14 @@
 Stages (each reads what the previous one wrote under --out, so any of them can be re-run alone with
 ``--stages``):
 
-1-4. data      simulate rollouts (PyBullet Franka Panda: stack, bins, upright; `--data synthetic` draws the
-               fast 2-D generator instead), validate, inspect, split into 3 folds (6:1:1 inside the
-               non-test folds)
+1-4. data      simulate rollouts (PyBullet Franka Panda: stack, bins, upright, top camera, 70 calls each;
+               `--data synthetic` draws the fast 2-D generator instead), validate, inspect, split into 3
+               folds (4:2:2 inside the non-test folds)
 5.   predictor fit the small AC predictor (configs/predictor/cpu_small.yaml + configs/demo/predictor.yaml) on
                separately generated rollouts (another seed), so it has never seen a frame of the
                evaluation episodes
 6.   extract   z_h and z_p of every evaluation episode (configs/extract/cpu_small.yaml + configs/demo/extract.yaml)
-7.   evaluate  mlp / lstm / transformer on predicted and on hidden latents, 3-fold protocol, α sweep
+7.   evaluate  mlp / lstm / transformer / binned_linear on predicted and on hidden latents, 3-fold protocol, α sweep
                (configs/eval/cpu_small.yaml + configs/demo/eval.yaml); prints the results table
 """
 
@@ -34,6 +34,9 @@ LATER_STAGES = (
 STAGES = ("data", "predictor", "extract", "evaluate")
 DATA_KINDS = ("sim", "synthetic")
 SIM_TASKS = ("stack", "bins", "upright")  # the sim demo cycles through the three tasks, episode by episode
+# Sim demo rollouts are fixed-length (every episode runs the whole budget, as robot evaluations do) and seen
+# from above, where a dropped or toppled object stays in view: docs/quality.md measured both choices.
+SIM_CAMERA, SIM_CALLS = "top", 70
 TOTAL = 7  # numbered steps of the full demo
 MIN_EPISODES = 30
 
@@ -54,7 +57,7 @@ def write_data(out: Path, data: str, episodes: int, seed: int, size: int, worker
     from foresight_pl.data.sim.generate import write_sim
     from foresight_pl.data.sim.rollout import SimConfig
 
-    cfgs = [SimConfig(task=t, size=size) for t in SIM_TASKS]
+    cfgs = [SimConfig(task=t, size=size, camera=SIM_CAMERA, max_calls=SIM_CALLS, run_to_budget=True) for t in SIM_TASKS]
     return write_sim(out, cfgs, episodes, seed, workers, overwrite=True)
 
 
@@ -91,8 +94,10 @@ def run_demo(
     info = inspect_dataset(rollouts)
     print("      " + format_inspection(info).replace("\n", "\n      "))
 
-    _step(4, total, "splitting: 3 folds stratified by label and task, train:val:calib = 6:1:1")
-    splits = make_splits(index, n_folds=3, seed=seed)
+    # 4:2:2, not the paper's 6:1:1: with ~100 non-test rollouts 6:1:1 leaves ~13 to select an epoch on and
+    # ~13 to calibrate the band on (configs/eval/cpu_small.yaml).
+    _step(4, total, "splitting: 3 folds stratified by label and task, train:val:calib = 4:2:2")
+    splits = make_splits(index, n_folds=3, seed=seed, ratios=(4, 2, 2))
     splits_file = splits.to_path(rollouts)
     for r in range(splits.num_rounds):
         sizes = ", ".join(f"{p} {len(splits.episodes(r, p))}" for p in ("train", "val", "calib", "test"))
@@ -252,7 +257,7 @@ def run_full_demo(
         result["seconds"]["extract"] = time.perf_counter() - t0
         print(f"      features -> {result['features']} ({result['seconds']['extract']:.1f} s)")
     if "evaluate" in stages:
-        t0 = _step(7, TOTAL, "evaluating mlp / lstm / transformer on z_p and z_h: 3 folds, α sweep")
+        t0 = _step(7, TOTAL, "evaluating mlp / lstm / transformer / binned_linear on z_p and z_h: 3 folds, α sweep")
         result["eval"] = evaluate(out, cfg, detector_epochs, eval_args)
         result["seconds"]["evaluate"] = time.perf_counter() - t0
     return result

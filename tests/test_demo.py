@@ -67,17 +67,19 @@ def test_evaluate_stage_from_prepared_features(tmp_path, capsys):
 
     assert foresight(["demo", "--out", str(out), "--stages", "evaluate", "--detector-epochs", "1"]) == 0
     printed = capsys.readouterr().out
-    assert "[7/7] evaluating" in printed and "[18/18] fold 2" in printed
+    assert "[7/7] evaluating" in printed and "[24/24] fold 2" in printed
     rows = [line for line in printed.splitlines() if line.startswith("| ") and "/" in line.split("|")[1]]
-    assert [r.split("|")[1].strip() for r in rows[:6]] == [
-        "mlp/predicted", "lstm/predicted", "transformer/predicted", "mlp/hidden", "lstm/hidden", "transformer/hidden",
+    assert [r.split("|")[1].strip() for r in rows[:8]] == [
+        "mlp/predicted", "lstm/predicted", "transformer/predicted", "binned_linear/predicted",
+        "mlp/hidden", "lstm/hidden", "transformer/hidden", "binned_linear/hidden",
     ]  # fmt: skip
     results = json.loads((out / "eval" / "results.json").read_text())
     assert results == recompute_results(out / "eval" / "scores.jsonl")
     run = json.loads((out / "eval" / "run.json").read_text())
-    # configs/demo/eval.yaml: width-64 heads, 1 epoch from --detector-epochs.
+    # configs/demo/eval.yaml: width-64 heads, 8-bin linear heads, 1 epoch from --detector-epochs.
     assert run["config"]["detector"]["max_epochs"] == 1
-    assert all(m["head_args"]["hidden_dim"] == 64 for m in run["config"]["methods"])
+    for m in run["config"]["methods"]:
+        assert m["head_args"] == {"num_bins": 8} if m["head"] == "binned_linear" else m["head_args"]["hidden_dim"] == 64
     assert list((out / "eval" / "figures").glob("curve_*.png"))
 
 
