@@ -106,3 +106,27 @@ def test_fit_console_script_writes_checkpoint_with_bands(features: Path, tmp_pat
     bal = {a: band_metrics(scores, labels, load_bands(best).for_alpha(a).delta)["bal_acc"] for a in (0.1, 0.5)}
     print(f"n_calib_successes {len(succ)}; test ROC-AUC {auc:.3f}; bal_acc {bal}")
     assert auc > 0.6
+
+
+def test_binned_linear_config_fits_through_the_console_script(features: Path, tmp_path: Path) -> None:
+    # configs/detector/binned_linear.yaml: the small-data head, standardised, early stopping on val/auroc.
+    run = tmp_path / "run"
+    cmd = [
+        sys.executable, "-m", "foresight_pl", "fit", "--config", str(CONFIGS / "binned_linear.yaml"),
+        f"--data.features_dir={features}", "--trainer.max_epochs=3", "--trainer.enable_progress_bar=false",
+        f"--trainer.default_root_dir={run}", f"--trainer.logger.init_args.save_dir={run}",
+    ]  # fmt: skip
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    ckpt = next(run.rglob("best.ckpt"))
+    module = FailureDetectorModule.load_from_checkpoint(ckpt)
+    assert module.hparams.head == "binned_linear" and module.hparams.standardize and module.bands
+    inner = module.head.inner
+    assert inner.num_bins == 8 and int(inner.bin_calls) >= 2  # ⌈median length (10..24 calls) / 8⌉
+    x = torch.randn(1, 30, 16)
+    with torch.no_grad():
+        full = module(x)
+        state = module.head.init_state(1)
+        for t in range(30):  # the monitor's streaming path gives the same logits
+            logit, state = module.head.step(x[:, t], state)
+            torch.testing.assert_close(logit, full[:, t], rtol=1e-5, atol=1e-5)
