@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/detection_quality.py --features F --rollouts R [--splits S] --out OUT \
         [--config configs/eval/tiny.yaml --config configs/demo/eval.yaml] [--kinds predicted,hidden,pixels] \
-        [--heads mlp,lstm,transformer,binned_linear] [-- any `foresight evaluate` override, e.g. --detector.max_epochs 50]
+        [--heads mlp,binned_linear] [-- any `foresight evaluate` override, e.g. --detector.max_epochs 50]
 
 For one feature directory (z_h "hidden", z_p "predicted") and, for the ``pixels`` kind, the rollout shards
 (16 x 16 average-pooled frames, written once as feature shards under OUT/pixels-16-rgb), on the same split

@@ -54,3 +54,10 @@ def test_frame_strip_borders_carry_the_alarm_colours():
     assert strip[0, 30].tolist() == red and strip[11, 41].tolist() == red  # frame t=4 >= alarm
     assert strip[5, 5].tolist() == [7, 7, 7]  # the frame itself is untouched
     assert strip[5, 13].tolist() == [255, 255, 255]  # white gap between tiles
+
+
+def test_score_axis_keeps_negative_calibrated_scores_in_view():
+    probs = figures.score_axis_limits(np.array([0.1, 0.4]), np.array([0.5, np.inf]))
+    assert probs == (0.0, 1.0)  # probabilities: 0 .. 1
+    z = figures.score_axis_limits(np.array([-2.0, 3.0]), np.array([-1.0, 4.0]))
+    assert z == (-2.1, 4.2)  # z-scores below 0 stay visible

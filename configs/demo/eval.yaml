@@ -15,4 +15,4 @@ methods:
 detector:
   max_epochs: 40                   # epochs per fit at most (cpu_small: 60); the best val/auroc epoch is kept
   patience: 10                     # stop after 10 epochs without a better val/auroc (cpu_small: 15)
-figure_methods: [transformer/predicted]  # the paper's qualitative figure: Transformer on predicted latents
+figure_methods: [binned_linear/predicted]  # the qualitative figure (score, band, frames) of the best head on z_p

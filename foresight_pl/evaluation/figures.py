@@ -51,6 +51,17 @@ def frame_strip(
     return np.concatenate(tiles, axis=1)
 
 
+def score_axis_limits(scores: np.ndarray, band: np.ndarray) -> tuple[float, float]:
+    """y-range of a score-curve plot: scores (T,), band (T,) -> (bottom, top), 5 % margins, +inf band ignored.
+
+    Probabilities start at 0; calibrated rollout scores (z_t, evaluation.md) also go below 0 and must stay in view.
+    """
+    finite_band = band[np.isfinite(band)]
+    top = max(1.0, float(np.max(finite_band, initial=0.0)) * 1.05, float(np.max(scores)) * 1.05)
+    low = min(0.0, float(np.min(finite_band, initial=0.0)), float(np.min(scores)))
+    return (low * 1.05 if low < 0 else 0.0), top
+
+
 def plot_score_curve(
     path: str | Path,
     scores: np.ndarray,
@@ -83,9 +94,7 @@ def plot_score_curve(
         ax.annotate(f"alarm t*={alarm}", (alarm, 1.0), xytext=(4, -12), textcoords="offset points",
                     color=ALARM_COLOR, fontsize=9)  # fmt: skip
     ax.set_xlim(0, max(len(scores) - 1, 1))
-    finite_band = band[np.isfinite(band)]
-    top = max(1.0, float(np.max(finite_band, initial=0.0)) * 1.05, float(np.max(scores)) * 1.05)
-    ax.set_ylim(0, top)
+    ax.set_ylim(*score_axis_limits(scores, band))
     ax.set_xlabel("policy call t")
     ax.set_ylabel("score")
     ax.set_title(title, fontsize=10)
