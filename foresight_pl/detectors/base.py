@@ -87,3 +87,13 @@ class DetectorHead(nn.Module, ABC):
                 f"detector head {self.name!r} step expects features of shape (B, {self.input_dim}), "
                 f"found shape {tuple(x_t.shape)}"
             )
+
+
+class CallCountHead(DetectorHead):
+    """A head whose streaming state is only the number of calls seen (it reads call t alone, and maybe t)."""
+
+    def init_state(
+        self, batch_size: int, device: torch.device | str | None = None, dtype: torch.dtype | None = None
+    ) -> int:
+        """No history is kept: the state is the number of calls seen, 0."""
+        return 0

@@ -16,11 +16,11 @@ import torch
 from torch import nn
 
 from foresight_pl.detectors._checks import positive_int, probability
-from foresight_pl.detectors.base import DetectorHead
+from foresight_pl.detectors.base import CallCountHead
 from foresight_pl.errors import ConfigError
 
 
-class BinnedLinearHead(DetectorHead):
+class BinnedLinearHead(CallCountHead):
     """logit_t = Dropout(x_t)·W[b(t)] + c[b(t)], b(t) = min(t // bin_calls, num_bins − 1): (B, T, D) -> (B, T).
 
     ``bin_calls`` None (default) is set at fit time to ⌈median training length / num_bins⌉ through
@@ -57,12 +57,6 @@ class BinnedLinearHead(DetectorHead):
         self.check_input(x, mask)
         b = self.bins(torch.arange(x.shape[1], device=x.device))
         return (self.dropout(x) * self.weight[b][None]).sum(-1) + self.bias[b][None]
-
-    def init_state(
-        self, batch_size: int, device: torch.device | str | None = None, dtype: torch.dtype | None = None
-    ) -> int:
-        """The state is the number of calls seen (it picks the bin)."""
-        return 0
 
     def step(self, x_t: torch.Tensor, state: int) -> tuple[torch.Tensor, int]:
         """One call: (B, D), calls seen -> logits (B,), calls seen + 1."""

@@ -6,10 +6,10 @@ import torch
 from torch import nn
 
 from foresight_pl.detectors._checks import positive_int, probability
-from foresight_pl.detectors.base import DetectorHead
+from foresight_pl.detectors.base import CallCountHead
 
 
-class MLPHead(DetectorHead):
+class MLPHead(CallCountHead):
     """Linear → ReLU → Dropout → … → Linear(1), applied to each step independently: (B, T, D) -> (B, T).
 
     ``num_layers`` counts the Linear layers (the paper's 2: Linear(D, 256), ReLU, Linear(256, 1)).
@@ -35,12 +35,6 @@ class MLPHead(DetectorHead):
         """Per-step failure logits: (B, T, D), mask (B, T) bool -> (B, T)."""
         self.check_input(x, mask)
         return self.net(x).squeeze(-1)
-
-    def init_state(
-        self, batch_size: int, device: torch.device | str | None = None, dtype: torch.dtype | None = None
-    ) -> int:
-        """The MLP keeps no history; its state is just the number of calls seen."""
-        return 0
 
     def step(self, x_t: torch.Tensor, state: int) -> tuple[torch.Tensor, int]:
         """One call: (B, D), calls seen -> logits (B,), calls seen + 1."""
