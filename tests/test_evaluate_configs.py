@@ -24,9 +24,11 @@ def test_there_is_an_eval_config_per_benchmark():
 def test_shipped_eval_configs_parse(path):
     cfg = parse_eval_config(["--config", str(path)])
     assert tuple(cfg.alphas) == PAPER_ALPHAS
-    assert {(m.head, m.features) for m in cfg.methods} == {
-        (h, k) for h in ("mlp", "lstm", "transformer") for k in ("predicted", "hidden")
-    }
+    # The paper's three heads on both latents everywhere; cpu_small adds the small-data binned_linear head.
+    heads = ("mlp", "lstm", "transformer") + (("binned_linear",) if path.stem == "cpu_small" else ())
+    assert {(m.head, m.features) for m in cfg.methods} == {(h, k) for h in heads for k in ("predicted", "hidden")}
+    if path.stem == "cpu_small":
+        assert cfg.detector.rollout_score == "calibrated" and cfg.detector.module_args["standardize"]
     if cfg.predictor.mode == "per_fold":
         assert (ROOT / cfg.predictor.fit_config).is_file() and (ROOT / cfg.predictor.extract_config).is_file()
         assert cfg.detector.max_epochs == 300 and cfg.detector.batch_size == 512 and cfg.detector.lr == 1e-4
