@@ -1,8 +1,10 @@
 # `foresight demo` stage 7, on top of configs/eval/cpu_small.yaml (what differs for the demo):
 #   foresight evaluate --config configs/eval/cpu_small.yaml --config configs/demo/eval.yaml \
 #       --features OUT/features --splits OUT/rollouts/splits.json --rollouts OUT/rollouts --output_dir OUT/eval
-# Six methods x 3 folds = 18 detector fits on 2 CPU cores: cpu_small.yaml's width-64 heads and training
-# (standardised features, patience on val/auroc), with fewer epochs for the demo's time budget.
+# Eight methods x 3 folds = 24 detector fits on 2 CPU cores: cpu_small.yaml's heads and training (standardised
+# features, patience on val/auroc, calibrated rollout score), with fewer epochs for the demo's time budget.
+# The detector keys below repeat cpu_small's small-data choices, so this overlay gives them on top of
+# configs/eval/tiny.yaml too.
 methods:
   - {head: mlp, features: predicted, head_kwargs: {hidden_dim: 64}}
   - {head: lstm, features: predicted, head_kwargs: {hidden_dim: 64}}
@@ -15,4 +17,6 @@ methods:
 detector:
   max_epochs: 40                   # epochs per fit at most (cpu_small: 60); the best val/auroc epoch is kept
   patience: 10                     # stop after 10 epochs without a better val/auroc (cpu_small: 15)
+  module_args: {standardize: true, max_loss_weight: 0.0}   # standardised inputs, per-call loss (as cpu_small)
+  rollout_score: calibrated        # ROC-AUC of the per-call standardised score (as cpu_small; alarms unchanged)
 figure_methods: [binned_linear/predicted]  # the qualitative figure (score, band, frames) of the best head on z_p
