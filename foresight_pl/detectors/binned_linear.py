@@ -61,5 +61,5 @@ class BinnedLinearHead(CallCountHead):
     def step(self, x_t: torch.Tensor, state: int) -> tuple[torch.Tensor, int]:
         """One call: (B, D), calls seen -> logits (B,), calls seen + 1."""
         self.check_step_input(x_t)
-        b = int(self.bins(torch.tensor(state)))
+        b = min(state // int(self.bin_calls), self.num_bins - 1)  # bins() for one call, without a tensor
         return self.dropout(x_t) @ self.weight[b] + self.bias[b], state + 1

@@ -160,20 +160,27 @@ class FailureDetectorModule(pl.LightningModule):
                 f"model.input_dim is {self.head.input_dim} but the datamodule's {getattr(dm, 'kind', '')} "
                 f"features have width {dim}"
             )
-        if stage == "fit" and hasattr(self.head, "set_statistics") and hasattr(dm, "episodes"):
-            from foresight_pl.detectors.input_transform import feature_statistics
-
-            train = [it["x"] for it in dm.episodes("train")]
-            mean, std = feature_statistics(train)
-            self.head.set_statistics(mean, std, call_scale=float(np.median([len(x) for x in train])))
         inner = getattr(self.head, "inner", self.head)  # InputTransformHead wraps the registered head
-        if stage == "fit" and hasattr(inner, "set_horizon") and hasattr(dm, "episodes"):
-            # Heads that read the call index (binned_linear) size their stages by a typical training rollout.
-            inner.set_horizon(float(np.median([len(it["x"]) for it in dm.episodes("train")])))
+        wants = hasattr(self.head, "set_statistics") or hasattr(inner, "set_horizon")
+        if stage == "fit" and wants and hasattr(dm, "episodes"):
+            self._fit_training_statistics([it["x"] for it in dm.episodes("train")])
         if stage == "fit" and self.hparams.class_balance and hasattr(dm, "class_counts"):
             n_succ, n_fail = dm.class_counts("train")
             n = n_succ + n_fail
             self.class_weights.copy_(torch.tensor([n / (2.0 * n_succ), n / (2.0 * n_fail)]))
+
+    def _fit_training_statistics(self, train: list[torch.Tensor]) -> None:
+        """Give the head what it takes from the training calls: N × (T_i, D) features (setup("fit") only)."""
+        median_length = float(np.median([len(x) for x in train]))
+        if hasattr(self.head, "set_statistics"):
+            from foresight_pl.detectors.input_transform import feature_statistics
+
+            mean, std = feature_statistics(train)
+            self.head.set_statistics(mean, std, call_scale=median_length)
+        inner = getattr(self.head, "inner", self.head)
+        if hasattr(inner, "set_horizon"):
+            # Heads that read the call index (binned_linear) size their stages by a typical training rollout.
+            inner.set_horizon(median_length)
 
     def configure_optimizers(self) -> torch.optim.Optimizer:
         """Adam with L2 (weight_decay) on weight matrices only."""
