@@ -214,3 +214,41 @@ def test_grid_pooling_is_the_block_means_of_the_patch_grid():
     torch.testing.assert_close(VJEPA2Backbone(preset="tiny").pool(tokens), tokens.mean(1))
     with pytest.raises(ConfigError, match="pool_grid"):
         VJEPA2Backbone(preset="tiny", pool_grid=3)
+
+
+def test_refit_on_val_trains_on_train_and_val_for_the_selected_epochs(tmp_path, feats, one_thread):
+    import csv
+
+    from foresight_pl.data.splits import Splits
+    from foresight_pl.evaluation.config import DetectorTrainingConfig, EvalConfig, MethodConfig
+    from foresight_pl.evaluation.protocol import run_evaluation
+    from foresight_pl.io.checkpoints import safe_load
+
+    features, splits = feats
+    parts = {p: Splits.from_path(splits).episodes(0, p) for p in ("train", "val")}
+
+    def run(refit: bool, out: str) -> dict:
+        cfg = EvalConfig(
+            features=str(features), splits=str(splits), output_dir=str(tmp_path / out), folds=[0], alphas=[0.2, 0.5],
+            methods=[MethodConfig(head="mlp", features="predicted", head_args={"hidden_dim": 8})],
+            detector=DetectorTrainingConfig(max_epochs=8, batch_size=8, lr=1e-2, num_threads=1, refit_on_val=refit),
+            figures=False, progress=False,
+        )  # fmt: skip
+        return run_evaluation(cfg).run["runs"][0]
+
+    plain, refit = run(False, "plain"), run(True, "refit")
+    fold_dir = tmp_path / "refit" / "runs" / "mlp_predicted" / "fold0"
+    rows = list(csv.DictReader((fold_dir / "metrics.csv").read_text().splitlines()))
+    aurocs = [float(r["val/auroc"]) for r in rows if r.get("val/auroc")]
+    # the epoch count comes from the first fit's val/auroc curve (first best epoch, as ModelCheckpoint keeps it)
+    assert refit["selected_epochs"] == plain["selected_epochs"] == int(np.argmax(aurocs)) + 1
+    assert plain["refit_on_val"] is False and refit["refit_on_val"] is True
+    # the refit: a fresh head on train + val, exactly that many epochs, no validation, its last epoch is kept
+    assert refit["n_train"] == len(parts["train"]) + len(parts["val"]) and plain["n_train"] == len(parts["train"])
+    refit_rows = list(csv.DictReader((fold_dir / "refit" / "metrics.csv").read_text().splitlines()))
+    assert not any(r.get("val/auroc") for r in refit_rows)
+    assert max(int(r["epoch"]) for r in refit_rows) + 1 == refit["selected_epochs"] == refit["epochs"]
+    ckpt = safe_load(Path(refit["checkpoint"]), "refit checkpoint")
+    assert Path(refit["checkpoint"]).parent == fold_dir / "refit" and ckpt["epoch"] + 1 == refit["selected_epochs"]
+    assert json.loads((fold_dir / "refit" / "bands.json").read_text())["n_calib_successes"] > 0
+    assert not (tmp_path / "plain" / "runs" / "mlp_predicted" / "fold0" / "refit").exists()

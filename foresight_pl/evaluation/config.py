@@ -79,6 +79,9 @@ class DetectorTrainingConfig:
     """Training epochs per fold; the checkpoint with the best val/auroc is kept."""
     patience: int | None = None
     """Stop a fit after this many epochs without a better val/auroc (None: run all max_epochs)."""
+    refit_on_val: bool = False
+    """After val/auroc has picked the epoch count E, train a fresh head on train + val for E epochs and use it
+    (small data: the val rollouts teach too). False: the selected checkpoint itself (paper)."""
     rollout_score: Literal["raw", "calibrated"] = "raw"
     """raw: scores s_t as the head gives them (paper); calibrated: z_t = (s_t − μ_t)/σ_t over the calibration
     successes at call t, bands transformed alike (alarms unchanged, ROC-AUC of max_t z_t); see

@@ -104,8 +104,16 @@ def run_fold(
         best = Path(fit.ckpt.best_model_path)
         if not best.is_file():
             raise DataError(f"method {method.label!r}, fold {fold}: training wrote no checkpoint in {run_dir}")
-        # Test with the epoch that val/auroc selected, not the last one.
-        fit.module.load_state_dict(safe_load(best, "best checkpoint")["state_dict"])
+        best_state = safe_load(best, "best checkpoint")
+        selection = {"best_val_auroc": fit.ckpt.best_model_score, "selected_epochs": int(best_state["epoch"]) + 1}
+        if cfg.detector.refit_on_val:
+            # The selected epoch count, now on train + val; its last epoch is the head (bands fitted on it).
+            epochs = selection["selected_epochs"]
+            fit = _fit_detector(cfg, method, fold, features_dir, splits_file, run_dir / "refit", refit_epochs=epochs)
+            best = Path(fit.ckpt.best_model_path)
+            best_state = safe_load(best, "refit checkpoint")
+        # Test with the epoch that val/auroc selected (or the refit head), not the last one.
+        fit.module.load_state_dict(best_state["state_dict"])
         test = fit.dm.episodes("test")
         scores = fit.module.score_episodes(test)
         bandset = load_bands(fit.calib.bands_path)
@@ -124,7 +132,7 @@ def run_fold(
     ]
     if deltas is not None:  # calibrated rollout scores: the bands in the same z units (alarms unchanged)
         bands = [FoldBand.of(method.label, fold, fb.alpha, d, fb.extra) for fb, d in zip(bands, deltas)]
-    best_score = fit.ckpt.best_model_score
+    best_score = selection["best_val_auroc"]
     info = {
         "method": method.label,
         "head": method.head,
@@ -133,6 +141,8 @@ def run_fold(
         "seconds": round(seconds, 2),
         "epochs": int(fit.trainer.current_epoch),
         "best_val_auroc": None if best_score is None else float(best_score),
+        "selected_epochs": selection["selected_epochs"],
+        "refit_on_val": bool(cfg.detector.refit_on_val),
         "checkpoint": str(best),
         "bands": str(fit.calib.bands_path),
         "n_train": len(fit.dm.episodes("train")),
@@ -157,9 +167,18 @@ class _DetectorFit:
 
 
 def _fit_detector(
-    cfg: EvalConfig, method: MethodConfig, fold: int, features_dir: Path, splits_file: Path, run_dir: Path
+    cfg: EvalConfig,
+    method: MethodConfig,
+    fold: int,
+    features_dir: Path,
+    splits_file: Path,
+    run_dir: Path,
+    refit_epochs: int | None = None,
 ) -> _DetectorFit:
-    """Seed, build the data, head and Trainer of one (method, fold), and fit (the bands are written at fit end)."""
+    """Seed, build the data, head and Trainer of one (method, fold), and fit (the bands are written at fit end).
+
+    refit_epochs: train on train + val for exactly this many epochs, no validation, keep the last epoch.
+    """
     import lightning.pytorch as pl
     from lightning.pytorch.callbacks import ModelCheckpoint
     from lightning.pytorch.loggers import CSVLogger
@@ -170,6 +189,10 @@ def _fit_detector(
 
     det = cfg.detector
     pl.seed_everything(det.seed, workers=True, verbose=False)
+    split_episodes = None
+    if refit_epochs is not None:
+        ids = FeatureDataModule(str(features_dir), str(splits_file), round=fold, kind=method.features).split_ids()
+        split_episodes = {**ids, "train": ids["train"] + ids["val"]}
     dm = FeatureDataModule(
         str(features_dir),
         str(splits_file),
@@ -177,6 +200,7 @@ def _fit_detector(
         kind=method.features,
         batch_size=det.batch_size,
         num_workers=det.num_workers,
+        split_episodes=split_episodes,
     )
     module = FailureDetectorModule(
         head=method.head,
@@ -185,16 +209,18 @@ def _fit_detector(
         weight_decay=det.weight_decay,
         **det.module_args,
     )
-    ckpt = ModelCheckpoint(dirpath=run_dir, filename="best", monitor="val/auroc", mode="max", save_top_k=1)
+    monitor = "val/auroc" if refit_epochs is None else None  # None: the checkpoint is the last epoch
+    ckpt = ModelCheckpoint(dirpath=run_dir, filename="best", monitor=monitor, mode="max", save_top_k=1)
     calib = ConformalCalibration(alphas=cfg.alphas, quantile=cfg.quantile, seed=det.seed)
     callbacks: list[Any] = [ckpt, calib]
-    if det.patience is not None:
+    if det.patience is not None and refit_epochs is None:
         from lightning.pytorch.callbacks import EarlyStopping
 
         # Its place in the list does not matter: calibration runs at fit end, after stopping.
         callbacks.insert(1, EarlyStopping(monitor="val/auroc", mode="max", patience=det.patience))
     trainer = pl.Trainer(
-        max_epochs=det.max_epochs,
+        max_epochs=det.max_epochs if refit_epochs is None else refit_epochs,
+        limit_val_batches=None if refit_epochs is None else 0,  # val is training data now
         accelerator=det.accelerator,
         devices=1,
         callbacks=callbacks,
