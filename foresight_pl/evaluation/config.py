@@ -82,6 +82,10 @@ class DetectorTrainingConfig:
     refit_on_val: bool = False
     """After val/auroc has picked the epoch count E, train a fresh head on train + val for E epochs and use it
     (small data: the val rollouts teach too). False: the selected checkpoint itself (paper)."""
+    ensemble: int = 1
+    """K > 1: a cross-validated ensemble of K heads per fold: the round's train + val rollouts are dealt into K
+    label-stratified parts, member j is selected on part j and trained on the rest, the detector's score is
+    the members' mean per call, and its bands are fitted on that mean (evaluation/ensemble.py). 1: one head."""
     rollout_score: Literal["raw", "calibrated"] = "raw"
     """raw: scores s_t as the head gives them (paper); calibrated: z_t = (s_t − μ_t)/σ_t over the calibration
     successes at call t, bands transformed alike (alarms unchanged, ROC-AUC of max_t z_t); see
@@ -183,6 +187,13 @@ class EvalConfig:
         if self.detector.patience is not None and self.detector.patience < 1:
             found = self.detector.patience
             raise ConfigError(f"evaluate config: detector.patience must be >= 1 or null, found {found}")
+        if self.detector.ensemble < 1:
+            raise ConfigError(f"evaluate config: detector.ensemble must be >= 1, found {self.detector.ensemble}")
+        if self.detector.ensemble > 1 and self.detector.refit_on_val:
+            raise ConfigError(
+                "evaluate config: detector.ensemble > 1 and detector.refit_on_val both set; the ensemble already "
+                "trains on the val rollouts (each member on the parts it does not validate on): choose one"
+            )
         if self.detector.max_epochs < 1:
             raise ConfigError(f"evaluate config: detector.max_epochs must be >= 1, found {self.detector.max_epochs}")
         if self.predictor.mode == "per_fold":

@@ -91,48 +91,60 @@ def run_fold(
     cfg: EvalConfig, method: MethodConfig, fold: int, features_dir: Path, splits_file: Path, run_dir: Path
 ) -> FoldRun:
     """Train, select, calibrate and test one method in one round; returns its test scores and bands."""
-
     from foresight_pl.conformal.callback import load_bands
-    from foresight_pl.io.checkpoints import safe_load
+    from foresight_pl.conformal.functional import fit_bands, successes_only
 
     if run_dir.exists():
         shutil.rmtree(run_dir)  # a re-run must not pick up "best-v1.ckpt" beside an old best.ckpt
     run_dir.mkdir(parents=True)
     start = time.perf_counter()
+    k = cfg.detector.ensemble
     with quiet_lightning(), torch_threads(cfg.detector.num_threads):
-        fit = _fit_detector(cfg, method, fold, features_dir, splits_file, run_dir)
-        best = Path(fit.ckpt.best_model_path)
-        if not best.is_file():
-            raise DataError(f"method {method.label!r}, fold {fold}: training wrote no checkpoint in {run_dir}")
-        best_state = safe_load(best, "best checkpoint")
-        selection = {"best_val_auroc": fit.ckpt.best_model_score, "selected_epochs": int(best_state["epoch"]) + 1}
-        if cfg.detector.refit_on_val:
-            # The selected epoch count, now on train + val; its last epoch is the head (bands fitted on it).
-            epochs = selection["selected_epochs"]
-            fit = _fit_detector(cfg, method, fold, features_dir, splits_file, run_dir / "refit", refit_epochs=epochs)
-            best = Path(fit.ckpt.best_model_path)
-            best_state = safe_load(best, "refit checkpoint")
-        # Test with the epoch that val/auroc selected (or the refit head), not the last one.
-        fit.module.load_state_dict(best_state["state_dict"])
+        if k == 1:
+            members = [_trained_member(cfg, method, fold, features_dir, splits_file, run_dir)]
+        else:
+            members = [
+                _trained_member(cfg, method, fold, features_dir, splits_file, run_dir / f"member{j}", parts)
+                for j, parts in enumerate(_ensemble_parts(cfg, method, fold, features_dir, splits_file))
+            ]
+        fit = members[0].fit
         test = fit.dm.episodes("test")
-        scores = fit.module.score_episodes(test)
-        bandset = load_bands(fit.calib.bands_path)
+        calib = fit.dm.episodes("calib")
+        if k == 1:
+            scores = fit.module.score_episodes(test)
+            bandset = load_bands(fit.calib.bands_path)
+            band_list, n_successes = bandset.bands, bandset.payload.get("n_calib_successes")
+            calib_scores = None  # only scored if the calibrated rollout score needs them
+        else:
+            from foresight_pl.evaluation.ensemble import mean_curves
+
+            # The ensemble is the detector: its own calibration-success curves fit its bands.
+            scores = mean_curves([m.fit.module.score_episodes(test) for m in members])
+            labels = [int(it["label"]) for it in calib]
+            calib_scores = successes_only(
+                mean_curves([m.fit.module.score_episodes(calib) for m in members]), labels, "ensemble calibration part"
+            )
+            c = fit.calib
+            band_list = fit_bands(
+                calib_scores, cfg.alphas, quantile=c.quantile, modulation=c.modulation,
+                split_fraction=c.split_fraction, seed=c.seed,
+            )  # fmt: skip
+            n_successes = len(calib_scores)
         deltas = None
         if cfg.detector.rollout_score == "calibrated":
             from foresight_pl.evaluation.calibrated_scores import calibrate_curves
 
-            calib_eps = [it for it in fit.dm.episodes("calib") if int(it["label"]) == 0]
-            scores, deltas = calibrate_curves(
-                fit.module.score_episodes(calib_eps), scores, [b.delta for b in bandset.bands]
-            )
+            if calib_scores is None:
+                calib_scores = fit.module.score_episodes([it for it in calib if int(it["label"]) == 0])
+            scores, deltas = calibrate_curves(calib_scores, scores, [b.delta for b in band_list])
     seconds = time.perf_counter() - start
     episodes = _episode_scores(method, fold, fit.dm, test, scores)
     bands = [
-        FoldBand(method.label, fold, b, {"q_hat": _finite_or_str(b.q_hat), "n_calib": b.n_calib}) for b in bandset.bands
+        FoldBand(method.label, fold, b, {"q_hat": _finite_or_str(b.q_hat), "n_calib": b.n_calib}) for b in band_list
     ]
     if deltas is not None:  # calibrated rollout scores: the bands in the same z units (alarms unchanged)
         bands = [FoldBand.of(method.label, fold, fb.alpha, d, fb.extra) for fb, d in zip(bands, deltas)]
-    best_score = selection["best_val_auroc"]
+    val_scores = [m.best_val_auroc for m in members if m.best_val_auroc is not None]
     info = {
         "method": method.label,
         "head": method.head,
@@ -140,19 +152,84 @@ def run_fold(
         "fold": fold,
         "seconds": round(seconds, 2),
         "epochs": int(fit.trainer.current_epoch),
-        "best_val_auroc": None if best_score is None else float(best_score),
-        "selected_epochs": selection["selected_epochs"],
+        # the members' mean for an ensemble
+        "best_val_auroc": float(sum(val_scores) / len(val_scores)) if val_scores else None,
+        "selected_epochs": members[0].selected_epochs,
         "refit_on_val": bool(cfg.detector.refit_on_val),
-        "checkpoint": str(best),
-        "bands": str(fit.calib.bands_path),
+        "ensemble": k,
+        "checkpoint": str(members[0].checkpoint),
+        "bands": str(fit.calib.bands_path) if k == 1 else None,  # an ensemble's bands are only in scores.jsonl
         "n_train": len(fit.dm.episodes("train")),
         "n_val": len(fit.dm.episodes("val")),
-        "n_calib": len(fit.dm.episodes("calib")),
-        "n_calib_successes": bandset.payload.get("n_calib_successes"),
+        "n_calib": len(calib),
+        "n_calib_successes": n_successes,
         "n_test": len(test),
         "feature_dim": fit.dm.feature_dim,
     }
+    if k > 1:
+        info["members"] = [
+            {"checkpoint": str(m.checkpoint), "selected_epochs": m.selected_epochs, "best_val_auroc": m.best_val_auroc,
+             "val_ids": list(m.val_ids)}
+            for m in members
+        ]  # fmt: skip
     return FoldRun(episodes, bands, info)
+
+
+@dataclass
+class _Member:
+    """One trained head of a fold, its chosen weights loaded: the fit, its checkpoint, and how it was selected."""
+
+    fit: Any
+    checkpoint: Path
+    selected_epochs: int
+    best_val_auroc: float | None
+    val_ids: list[str]
+
+
+def _trained_member(
+    cfg: EvalConfig,
+    method: MethodConfig,
+    fold: int,
+    features_dir: Path,
+    splits_file: Path,
+    run_dir: Path,
+    parts: dict[str, list[str]] | None = None,
+) -> _Member:
+    """Fit one head (train/val from `parts` if given), select its epoch on val/auroc, refit if configured."""
+    from foresight_pl.io.checkpoints import safe_load
+
+    fit = _fit_detector(cfg, method, fold, features_dir, splits_file, run_dir, parts=parts)
+    best = Path(fit.ckpt.best_model_path)
+    if not best.is_file():
+        raise DataError(f"method {method.label!r}, fold {fold}: training wrote no checkpoint in {run_dir}")
+    state = safe_load(best, "best checkpoint")
+    score = fit.ckpt.best_model_score
+    member = _Member(fit, best, int(state["epoch"]) + 1, None if score is None else float(score), [])
+    member.val_ids = [it["episode_id"] for it in fit.dm.episodes("val")]
+    if cfg.detector.refit_on_val:
+        # The selected epoch count, now on train + val; its last epoch is the head (bands fitted on it).
+        epochs = member.selected_epochs
+        member.fit = _fit_detector(cfg, method, fold, features_dir, splits_file, run_dir / "refit", refit_epochs=epochs)
+        member.checkpoint = Path(member.fit.ckpt.best_model_path)
+        state = safe_load(member.checkpoint, "refit checkpoint")
+    # Test with the epoch that val/auroc selected (or the refit head), not the last one.
+    member.fit.module.load_state_dict(state["state_dict"])
+    return member
+
+
+def _ensemble_parts(
+    cfg: EvalConfig, method: MethodConfig, fold: int, features_dir: Path, splits_file: Path
+) -> list[dict[str, list[str]]]:
+    """The members' split parts: the round's train + val pool dealt into K train/val pairs (ensemble.py)."""
+    from foresight_pl.detectors.datamodule import FeatureDataModule
+    from foresight_pl.evaluation.ensemble import member_splits
+
+    dm = FeatureDataModule(str(features_dir), str(splits_file), round=fold, kind=method.features)
+    ids = dm.split_ids()
+    pool = dm.episodes("train") + dm.episodes("val")
+    pairs = member_splits([it["episode_id"] for it in pool], [int(it["label"]) for it in pool], cfg.detector.ensemble,
+                          seed=cfg.detector.seed)  # fmt: skip
+    return [{**ids, **pair} for pair in pairs]
 
 
 @dataclass
@@ -174,10 +251,12 @@ def _fit_detector(
     splits_file: Path,
     run_dir: Path,
     refit_epochs: int | None = None,
+    parts: dict[str, list[str]] | None = None,
 ) -> _DetectorFit:
     """Seed, build the data, head and Trainer of one (method, fold), and fit (the bands are written at fit end).
 
     refit_epochs: train on train + val for exactly this many epochs, no validation, keep the last epoch.
+    parts: the episode ids of every split part (an ensemble member's); None: the split file's round.
     """
     import lightning.pytorch as pl
     from lightning.pytorch.callbacks import ModelCheckpoint
@@ -189,9 +268,11 @@ def _fit_detector(
 
     det = cfg.detector
     pl.seed_everything(det.seed, workers=True, verbose=False)
-    split_episodes = None
+    split_episodes = parts
     if refit_epochs is not None:
-        ids = FeatureDataModule(str(features_dir), str(splits_file), round=fold, kind=method.features).split_ids()
+        if parts is None:
+            parts = FeatureDataModule(str(features_dir), str(splits_file), round=fold, kind=method.features).split_ids()
+        ids = parts
         split_episodes = {**ids, "train": ids["train"] + ids["val"]}
     dm = FeatureDataModule(
         str(features_dir),

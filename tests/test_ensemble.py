@@ -1,0 +1,108 @@
+"""Cross-validated detector ensembles (`detector.ensemble: K`): member splits, averaging, the protocol."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from foresight_pl.errors import ConfigError, DataError
+from foresight_pl.evaluation.ensemble import mean_curves, member_splits
+
+
+def _pool(n_fail: int, n_succ: int) -> tuple[list[str], list[int]]:
+    ids = [f"ep{i:03d}" for i in range(n_fail + n_succ)]
+    return ids, [1] * n_fail + [0] * n_succ
+
+
+def test_member_splits_partition_the_pool_stratified_and_deterministic():
+    ids, labels = _pool(13, 11)
+    splits = member_splits(ids, labels, 3, seed=0)
+    vals = [set(s["val"]) for s in splits]
+    assert set().union(*vals) == set(ids) and sum(map(len, vals)) == len(ids)  # disjoint, covering
+    label_of = dict(zip(ids, labels))
+    for s, v in zip(splits, vals):
+        assert set(s["train"]) == set(ids) - v  # each member trains on everything it does not validate on
+        n_fail = sum(label_of[e] for e in v)
+        assert abs(n_fail - 13 / 3) < 1 and abs(len(v) - n_fail - 11 / 3) < 1.5  # stratified by label
+    assert member_splits(ids, labels, 3, seed=0) == splits
+    order = np.random.default_rng(1).permutation(len(ids))  # the input order does not change the parts
+    shuffled = member_splits([ids[i] for i in order], [labels[i] for i in order], 3, seed=0)
+    assert [set(s["val"]) for s in shuffled] == vals
+    assert [set(s["val"]) for s in member_splits(ids, labels, 3, seed=1)] != vals
+
+
+def test_member_splits_refuse_parts_without_both_labels_and_k_below_two():
+    ids, labels = _pool(2, 10)
+    with pytest.raises(DataError, match="without both"):
+        member_splits(ids, labels, 3)
+    with pytest.raises(ConfigError, match="K >= 2"):
+        member_splits(ids, labels, 1)
+    with pytest.raises(DataError, match="distinct ids"):
+        member_splits(["a", "a"], [0, 1], 2)
+
+
+def test_mean_curves_is_the_per_call_mean_and_checks_lengths():
+    a = [np.array([0.2, 0.4]), np.array([1.0])]
+    b = [np.array([0.6, 0.0]), np.array([0.5])]
+    out = mean_curves([a, b])
+    assert np.allclose(out[0], [0.4, 0.2]) and np.allclose(out[1], [0.75])
+    with pytest.raises(DataError, match="lengths"):
+        mean_curves([a, [np.array([0.1]), np.array([0.5])]])
+    with pytest.raises(DataError, match="numbers of episodes"):
+        mean_curves([a, b[:1]])
+
+
+def test_ensemble_evaluation_averages_members_selected_on_their_own_parts(tmp_path, one_thread):
+    from foresight_pl.conformal.functional import fit_bands
+    from foresight_pl.data.splits import Splits, make_splits
+    from foresight_pl.detectors.datamodule import FeatureDataModule
+    from foresight_pl.detectors.module import FailureDetectorModule
+    from foresight_pl.detectors.synthetic import write_synthetic_features
+    from foresight_pl.evaluation.config import DetectorTrainingConfig, EvalConfig, MethodConfig
+    from foresight_pl.evaluation.protocol import run_evaluation
+    from foresight_pl.evaluation.records import read_scores
+
+    index = write_synthetic_features(tmp_path / "f", num_episodes=48, dim=6, seed=0)
+    splits = make_splits(SimpleNamespace(episodes=index.episodes, dataset="toy"), n_folds=3, seed=0, ratios=(4, 2, 2))
+    splits_path = splits.to_path(tmp_path / "splits.json")
+    cfg = EvalConfig(
+        features=str(tmp_path / "f"), splits=str(splits_path), output_dir=str(tmp_path / "eval"), folds=[0],
+        alphas=[0.2, 0.5], methods=[MethodConfig(head="mlp", features="predicted", head_args={"hidden_dim": 8})],
+        detector=DetectorTrainingConfig(max_epochs=4, batch_size=8, lr=1e-2, num_threads=1, ensemble=3),
+        figures=False, progress=False,
+    )  # fmt: skip
+    out = run_evaluation(cfg)
+    info = out.run["runs"][0]
+    sp = Splits.from_path(splits_path)
+    pool = set(sp.episodes(0, "train")) | set(sp.episodes(0, "val"))
+    members = info["members"]
+    assert info["ensemble"] == 3 and len(members) == 3
+    vals = [set(m["val_ids"]) for m in members]
+    assert set().union(*vals) == pool and sum(map(len, vals)) == len(pool)  # every pool rollout validates once
+    assert info["n_train"] + info["n_val"] == len(pool)
+
+    # Independent recomputation: each member checkpoint scores the test and calibration parts; the detector's
+    # scores are their per-call mean and its bands are fitted on the mean calibration-success curves.
+    dm = FeatureDataModule(str(tmp_path / "f"), str(splits_path), round=0, kind="predicted")
+    test, calib = dm.episodes("test"), dm.episodes("calib")
+    modules = [FailureDetectorModule.load_from_checkpoint(m["checkpoint"], map_location="cpu") for m in members]
+    test_scores = [np.mean([mod.score_episodes([ep])[0] for mod in modules], axis=0) for ep in test]
+    episodes, bands = read_scores(out.files["scores"])
+    by_id = {e.episode_id: e.scores for e in episodes}
+    for ep, expected in zip(test, test_scores):
+        assert np.allclose(by_id[ep["episode_id"]], expected, atol=1e-6)
+    succ = [ep for ep in calib if int(ep["label"]) == 0]
+    calib_mean = [np.mean([mod.score_episodes([ep])[0] for mod in modules], axis=0) for ep in succ]
+    expected_bands = fit_bands(calib_mean, [0.2, 0.5], seed=0)
+    for fb, eb in zip(sorted(bands, key=lambda b: b.alpha), expected_bands):
+        assert np.allclose(fb.delta, eb.delta, atol=1e-6)
+    assert info["n_calib_successes"] == len(succ)
+    # a member alone scores differently (the mean is not one member's curve)
+    assert not np.allclose(modules[0].score_episodes(test[:1])[0], test_scores[0])
+
+    with pytest.raises(ConfigError, match="choose one"):
+        EvalConfig(features="x", detector=DetectorTrainingConfig(ensemble=2, refit_on_val=True)).validate()
+    with pytest.raises(ConfigError, match="ensemble must be >= 1"):
+        EvalConfig(features="x", detector=DetectorTrainingConfig(ensemble=0)).validate()
