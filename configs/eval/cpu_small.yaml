@@ -29,6 +29,7 @@ detector:                           # training of every detector (FailureDetecto
   module_args:                      # more FailureDetectorModule arguments
     standardize: true               # features standardised with the training calls' mean/std (z_h: small spread, large offsets)
     max_loss_weight: 0.0            # no max-score loss term: λ = 0.5 and 1.0 scored lower (docs/quality.md)
+  ensemble: 1                       # K > 1: cross-validated ensemble of K heads on train + val parts (evaluation only; docs/evaluation.md)
   refit_on_val: false               # true: retrain on train + val for the selected epoch count (helps from ~100 val rollouts; docs/quality.md)
   rollout_score: calibrated         # (s_t − μ_t)/σ_t by the calib successes before the max (ROC only; alarms unchanged) | raw: s_t (paper)
   accelerator: cpu                  # cpu | gpu | auto (one device per detector run)
