@@ -92,7 +92,6 @@ def run_fold(
 ) -> FoldRun:
     """Train, select, calibrate and test one method in one round; returns its test scores and bands."""
     from foresight_pl.conformal.callback import load_bands
-    from foresight_pl.conformal.functional import fit_bands, successes_only
 
     if run_dir.exists():
         shutil.rmtree(run_dir)  # a re-run must not pick up "best-v1.ckpt" beside an old best.ckpt
@@ -116,19 +115,7 @@ def run_fold(
             band_list, n_successes = bandset.bands, bandset.payload.get("n_calib_successes")
             calib_scores = None  # only scored if the calibrated rollout score needs them
         else:
-            from foresight_pl.evaluation.ensemble import mean_curves
-
-            # The ensemble is the detector: its own calibration-success curves fit its bands.
-            scores = mean_curves([m.fit.module.score_episodes(test) for m in members])
-            labels = [int(it["label"]) for it in calib]
-            calib_scores = successes_only(
-                mean_curves([m.fit.module.score_episodes(calib) for m in members]), labels, "ensemble calibration part"
-            )
-            c = fit.calib
-            band_list = fit_bands(
-                calib_scores, cfg.alphas, quantile=c.quantile, modulation=c.modulation,
-                split_fraction=c.split_fraction, seed=c.seed,
-            )  # fmt: skip
+            scores, calib_scores, band_list = _ensemble_scores(cfg, members, test, calib)
             n_successes = len(calib_scores)
         deltas = None
         if cfg.detector.rollout_score == "calibrated":
@@ -173,6 +160,27 @@ def run_fold(
             for m in members
         ]  # fmt: skip
     return FoldRun(episodes, bands, info)
+
+
+def _ensemble_scores(cfg: EvalConfig, members: list[_Member], test: list, calib: list) -> tuple[list, list, list]:
+    """An ensemble's test curves, calibration-success curves and bands: the members' per-call means.
+
+    The ensemble is the detector: its bands are fitted on its own calibration-success curves, with the
+    settings of the members' ConformalCalibration callback. -> (M × (T,), S × (T,), one Band per α)
+    """
+    from foresight_pl.conformal.functional import fit_bands, successes_only
+    from foresight_pl.evaluation.ensemble import mean_curves
+
+    scores = mean_curves([m.fit.module.score_episodes(test) for m in members])
+    labels = [int(it["label"]) for it in calib]
+    calib_mean = mean_curves([m.fit.module.score_episodes(calib) for m in members])
+    calib_scores = successes_only(calib_mean, labels, "ensemble calibration part")
+    c = members[0].fit.calib
+    bands = fit_bands(
+        calib_scores, cfg.alphas, quantile=c.quantile, modulation=c.modulation, split_fraction=c.split_fraction,
+        seed=c.seed,
+    )  # fmt: skip
+    return scores, calib_scores, bands
 
 
 @dataclass
