@@ -52,6 +52,8 @@ def test_mean_curves_is_the_per_call_mean_and_checks_lengths():
         mean_curves([a, [np.array([0.1]), np.array([0.5])]])
     with pytest.raises(DataError, match="numbers of episodes"):
         mean_curves([a, b[:1]])
+    with pytest.raises(DataError, match="no member scores"):
+        mean_curves([])
 
 
 def test_ensemble_evaluation_averages_members_selected_on_their_own_parts(tmp_path, one_thread):

@@ -160,9 +160,7 @@ class FailureDetectorModule(pl.LightningModule):
                 f"model.input_dim is {self.head.input_dim} but the datamodule's {getattr(dm, 'kind', '')} "
                 f"features have width {dim}"
             )
-        inner = getattr(self.head, "inner", self.head)  # InputTransformHead wraps the registered head
-        wants = hasattr(self.head, "set_statistics") or hasattr(inner, "set_horizon")
-        if stage == "fit" and wants and hasattr(dm, "episodes"):
+        if stage == "fit" and hasattr(dm, "episodes"):
             self._fit_training_statistics([it["x"] for it in dm.episodes("train")])
         if stage == "fit" and self.hparams.class_balance and hasattr(dm, "class_counts"):
             n_succ, n_fail = dm.class_counts("train")
@@ -177,7 +175,7 @@ class FailureDetectorModule(pl.LightningModule):
 
             mean, std = feature_statistics(train)
             self.head.set_statistics(mean, std, call_scale=median_length)
-        inner = getattr(self.head, "inner", self.head)
+        inner = getattr(self.head, "inner", self.head)  # InputTransformHead wraps the registered head
         if hasattr(inner, "set_horizon"):
             # Heads that read the call index (binned_linear) size their stages by a typical training rollout.
             inner.set_horizon(median_length)

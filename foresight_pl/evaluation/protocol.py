@@ -156,7 +156,7 @@ def run_fold(
     if k > 1:
         info["members"] = [
             {"checkpoint": str(m.checkpoint), "selected_epochs": m.selected_epochs, "best_val_auroc": m.best_val_auroc,
-             "val_ids": list(m.val_ids)}
+             "val_ids": m.val_ids}
             for m in members
         ]  # fmt: skip
     return FoldRun(episodes, bands, info)
@@ -212,12 +212,14 @@ def _trained_member(
         raise DataError(f"method {method.label!r}, fold {fold}: training wrote no checkpoint in {run_dir}")
     state = safe_load(best, "best checkpoint")
     score = fit.ckpt.best_model_score
-    member = _Member(fit, best, int(state["epoch"]) + 1, None if score is None else float(score), [])
-    member.val_ids = [it["episode_id"] for it in fit.dm.episodes("val")]
+    ids = fit.dm.split_ids()
+    member = _Member(fit, best, int(state["epoch"]) + 1, None if score is None else float(score), ids["val"])
     if cfg.detector.refit_on_val:
         # The selected epoch count, now on train + val; its last epoch is the head (bands fitted on it).
-        epochs = member.selected_epochs
-        member.fit = _fit_detector(cfg, method, fold, features_dir, splits_file, run_dir / "refit", refit_epochs=epochs)
+        refit_parts = {**ids, "train": ids["train"] + ids["val"]}
+        member.fit = _fit_detector(
+            cfg, method, fold, features_dir, splits_file, run_dir / "refit", refit_parts, member.selected_epochs
+        )
         member.checkpoint = Path(member.fit.ckpt.best_model_path)
         state = safe_load(member.checkpoint, "refit checkpoint")
     # Test with the epoch that val/auroc selected (or the refit head), not the last one.
@@ -234,9 +236,9 @@ def _ensemble_parts(
 
     dm = FeatureDataModule(str(features_dir), str(splits_file), round=fold, kind=method.features)
     ids = dm.split_ids()
-    pool = dm.episodes("train") + dm.episodes("val")
-    pairs = member_splits([it["episode_id"] for it in pool], [int(it["label"]) for it in pool], cfg.detector.ensemble,
-                          seed=cfg.detector.seed)  # fmt: skip
+    pool = ids["train"] + ids["val"]
+    labels = [int(dm.index.episode(e).label) for e in pool]  # from index.json: no features loaded here
+    pairs = member_splits(pool, labels, cfg.detector.ensemble, seed=cfg.detector.seed)
     return [{**ids, **pair} for pair in pairs]
 
 
@@ -258,13 +260,13 @@ def _fit_detector(
     features_dir: Path,
     splits_file: Path,
     run_dir: Path,
-    refit_epochs: int | None = None,
     parts: dict[str, list[str]] | None = None,
+    refit_epochs: int | None = None,
 ) -> _DetectorFit:
     """Seed, build the data, head and Trainer of one (method, fold), and fit (the bands are written at fit end).
 
-    refit_epochs: train on train + val for exactly this many epochs, no validation, keep the last epoch.
-    parts: the episode ids of every split part (an ensemble member's); None: the split file's round.
+    parts: the episode ids of every split part (an ensemble member's, a refit's); None: the split file's round.
+    refit_epochs: train for exactly this many epochs, no validation, keep the last epoch (a refit).
     """
     import lightning.pytorch as pl
     from lightning.pytorch.callbacks import ModelCheckpoint
@@ -276,12 +278,6 @@ def _fit_detector(
 
     det = cfg.detector
     pl.seed_everything(det.seed, workers=True, verbose=False)
-    split_episodes = parts
-    if refit_epochs is not None:
-        if parts is None:
-            parts = FeatureDataModule(str(features_dir), str(splits_file), round=fold, kind=method.features).split_ids()
-        ids = parts
-        split_episodes = {**ids, "train": ids["train"] + ids["val"]}
     dm = FeatureDataModule(
         str(features_dir),
         str(splits_file),
@@ -289,7 +285,7 @@ def _fit_detector(
         kind=method.features,
         batch_size=det.batch_size,
         num_workers=det.num_workers,
-        split_episodes=split_episodes,
+        split_episodes=parts,
     )
     module = FailureDetectorModule(
         head=method.head,
