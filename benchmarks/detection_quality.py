@@ -91,11 +91,11 @@ def run_probes(features: Path, kind: str, splits_file: Path, cfg, probe_parts: l
     return out_eps, out_bands
 
 
-def head_args_from(cfg) -> dict[str, dict[str, Any]]:
-    """head name -> head_args of the config's first method with that head."""
-    found: dict[str, dict[str, Any]] = {}
+def head_templates(cfg) -> dict[str, Any]:
+    """head name -> the config's first method with that head (its head_args and detector overrides)."""
+    found: dict[str, Any] = {}
     for m in cfg.methods:
-        found.setdefault(m.head, dict(m.head_args))
+        found.setdefault(m.head, m)
     return found
 
 
@@ -137,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     configs = args.config or DEFAULT_CONFIGS
     cfg_args = [a for c in configs for a in ("--config", c)] + base + overrides
     cfg = parse_eval_config(cfg_args)
-    heads = heads or list(head_args_from(cfg))
+    heads = heads or list(head_templates(cfg))
     dirs = {k: Path(args.features) for k in kinds if k != "pixels"}
     if "pixels" in kinds:
         if not args.rollouts:
@@ -164,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
                          "summary": m["summary"], "alpha": m["chosen_alpha"]})  # fmt: skip
         print(f"probes: {time.perf_counter() - t0:.1f} s", flush=True)
     if not args.no_heads:
-        hargs = head_args_from(cfg)
+        templates = head_templates(cfg)
         groups: dict[Path, list[str]] = {}
         for kind in kinds:
             groups.setdefault(dirs[kind], []).append(kind)
@@ -173,8 +173,11 @@ def main(argv: list[str] | None = None) -> int:
 
             gcfg = parse_eval_config([*cfg_args, "--output_dir", str(out / f"heads-{'-'.join(group_kinds)}")])
             gcfg.features = str(d)
-            gcfg.methods = [MethodConfig(head=h, features=k, head_args=hargs.get(h, {})) for k in group_kinds
-                            for h in heads]  # fmt: skip
+            gcfg.methods = [
+                MethodConfig(head=h, features=k, head_args=dict(templates[h].head_args) if h in templates else {},
+                             detector=dict(templates[h].detector) if h in templates else {})
+                for k in group_kinds for h in heads
+            ]  # fmt: skip
             gcfg.figure_methods = None
             res = run_evaluation(gcfg.validate())
             for m in res.results["methods"]:

@@ -56,7 +56,8 @@ class BinnedLinearHead(CallCountHead):
         """Per-step failure logits: (B, T, D), mask (B, T) bool -> (B, T)."""
         self.check_input(x, mask)
         b = self.bins(torch.arange(x.shape[1], device=x.device))
-        return (self.dropout(x) * self.weight[b][None]).sum(-1) + self.bias[b][None]
+        # einsum contracts D per call without a (B, T, D) product tensor (full-batch fits hold every episode).
+        return torch.einsum("btd,td->bt", self.dropout(x), self.weight[b]) + self.bias[b][None]
 
     def step(self, x_t: torch.Tensor, state: int) -> tuple[torch.Tensor, int]:
         """One call: (B, D), calls seen -> logits (B,), calls seen + 1."""

@@ -72,7 +72,9 @@ class InputTransformHead(DetectorHead):
     def _transform(self, x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
         # x (..., D), t (...) call indices -> (..., D [+ 1])
         if self.standardize:
-            x = (x - self.mean.to(x.dtype)) / self.std.to(x.dtype)
+            # x·(1/std) − mean/std in one fused pass: full-batch fits (L-BFGS) run this on every episode per step.
+            scale = 1.0 / self.std.to(x.dtype)
+            x = torch.addcmul(-self.mean.to(x.dtype) * scale, x, scale)
         if self.call_feature:
             x = torch.cat([x, (t.to(x.dtype) / self.call_scale.to(x.dtype))[..., None]], dim=-1)
         return x

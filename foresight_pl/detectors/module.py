@@ -18,6 +18,7 @@ from foresight_pl.registry import DETECTORS
 from foresight_pl.trainer.finite import check_finite_checkpoint, check_finite_loss
 
 EarlyWeight = Literal["none", "ramp", "decay"]
+Optimizer = Literal["adam", "lbfgs"]
 
 
 def early_detection_weights(
@@ -85,6 +86,13 @@ class FailureDetectorModule(pl.LightningModule):
         max_loss_weight: λ in (1 − λ)·per-call loss + λ·BCE(max_t logit_t, y), class-weighted. The
             rollout score is the max over calls, so λ > 0 trains what is evaluated (a failure needs one
             high call, a success none). 0 (default) is the paper's per-call loss.
+        optimizer: ``adam`` (paper) or ``lbfgs``: full-batch L-BFGS (strong Wolfe line search) on the
+            training loss + (weight_decay / 2)·Σ‖W‖² over the weight matrices, the objective that Adam's
+            coupled weight decay descends, solved towards its optimum instead of stopped early. For
+            convex heads (binned_linear) that optimum is unique, so the fit no longer depends on which
+            epoch a small val split happens to favour (docs/quality.md, round 4). Needs every training
+            episode in one batch (data.batch_size ≥ training episodes); one epoch = one L-BFGS step.
+        lbfgs_iterations: L-BFGS iterations (closure evaluations bound ×1.25) per epoch.
     """
 
     def __init__(
@@ -103,6 +111,8 @@ class FailureDetectorModule(pl.LightningModule):
         standardize: bool = False,
         call_feature: bool = False,
         max_loss_weight: float = 0.0,
+        optimizer: Optimizer = "adam",
+        lbfgs_iterations: int = 20,
     ) -> None:
         super().__init__()
         self.save_hyperparameters()
@@ -115,6 +125,10 @@ class FailureDetectorModule(pl.LightningModule):
             )
         if not 0.0 <= max_loss_weight <= 1.0:
             raise ConfigError(f"model.max_loss_weight: expected a value in [0, 1], found {max_loss_weight}")
+        if optimizer not in ("adam", "lbfgs"):
+            raise ConfigError(f"model.optimizer: expected 'adam' or 'lbfgs', found {optimizer!r}")
+        if lbfgs_iterations < 1:
+            raise ConfigError(f"model.lbfgs_iterations: expected a positive integer, found {lbfgs_iterations}")
         if lr <= 0 or weight_decay < 0:
             raise ConfigError(f"model.lr must be > 0 and weight_decay >= 0, found {lr}, {weight_decay}")
         DETECTORS.get(head)  # fail early, with "did you mean", on an unknown head name
@@ -161,7 +175,14 @@ class FailureDetectorModule(pl.LightningModule):
                 f"features have width {dim}"
             )
         if stage == "fit" and hasattr(dm, "episodes"):
-            self._fit_training_statistics([it["x"] for it in dm.episodes("train")])
+            train = [it["x"] for it in dm.episodes("train")]
+            self._fit_training_statistics(train)
+            batch_size = getattr(dm, "batch_size", None)
+            if self.hparams.get("optimizer", "adam") == "lbfgs" and batch_size is not None and batch_size < len(train):
+                raise ConfigError(
+                    f"model.optimizer lbfgs trains on the whole training split in one batch: expected "
+                    f"data.batch_size >= {len(train)} training episodes, found {batch_size}"
+                )
         if stage == "fit" and self.hparams.class_balance and hasattr(dm, "class_counts"):
             n_succ, n_fail = dm.class_counts("train")
             n = n_succ + n_fail
@@ -180,9 +201,21 @@ class FailureDetectorModule(pl.LightningModule):
             # Heads that read the call index (binned_linear) size their stages by a typical training rollout.
             inner.set_horizon(median_length)
 
+    def _decayed(self) -> list[torch.nn.Parameter]:
+        return [p for p in self.parameters() if p.requires_grad and p.ndim >= 2]
+
     def configure_optimizers(self) -> torch.optim.Optimizer:
-        """Adam with L2 (weight_decay) on weight matrices only."""
-        decay = [p for p in self.parameters() if p.requires_grad and p.ndim >= 2]
+        """Adam with L2 (weight_decay) on weight matrices only, or full-batch L-BFGS (see ``optimizer``)."""
+        if self.hparams.get("optimizer", "adam") == "lbfgs":
+            iters = int(self.hparams.get("lbfgs_iterations", 20))
+            return torch.optim.LBFGS(
+                [p for p in self.parameters() if p.requires_grad],
+                lr=1.0,  # the line search picks the step
+                max_iter=iters,
+                history_size=20,
+                line_search_fn="strong_wolfe",
+            )
+        decay = self._decayed()
         no_decay = [p for p in self.parameters() if p.requires_grad and p.ndim < 2]
         return torch.optim.Adam(
             [
@@ -226,10 +259,13 @@ class FailureDetectorModule(pl.LightningModule):
     # -- loops -------------------------------------------------------------------------------------------
 
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> torch.Tensor:
-        """One batch of padded episodes -> loss."""
+        """One batch of padded episodes -> loss (with L-BFGS: loss + (weight_decay / 2)·Σ‖W‖²)."""
         loss = self.loss(self(batch["x"], batch["mask"]), batch)
         check_finite_loss(loss, self.global_step, batch.get("episode_id"), "failure detector")
         self.log("train/loss", loss, on_step=False, on_epoch=True, batch_size=len(batch["label"]), sync_dist=True)
+        if self.hparams.get("optimizer", "adam") == "lbfgs" and self.hparams.weight_decay > 0:
+            # L-BFGS has no weight decay of its own: the L2 term joins the objective it minimises.
+            loss = loss + 0.5 * self.hparams.weight_decay * sum((p * p).sum() for p in self._decayed())
         return loss
 
     def _eval_step(self, batch: dict[str, Any], prefix: str, metric: BinaryAUROC) -> None:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -27,6 +27,9 @@ class MethodConfig:
     name and meaning as FailureDetectorModule's `head_kwargs`."""
     head_args: dict[str, Any] = field(default_factory=dict)
     """Older name of `head_kwargs`, still accepted (give one of the two)."""
+    detector: dict[str, Any] = field(default_factory=dict)
+    """This method's overrides of the shared `detector` settings, same keys (e.g. {batch_size: 4096,
+    weight_decay: 1.0e-4, module_args: {optimizer: lbfgs}}); module_args are merged key by key."""
 
     def __post_init__(self) -> None:
         if self.head_args and self.head_kwargs and self.head_args != self.head_kwargs:
@@ -157,6 +160,10 @@ class EvalConfig:
     progress: bool = True
     """Print one progress line per (method, fold)."""
 
+    def method_detector(self, method: MethodConfig) -> DetectorTrainingConfig:
+        """The detector settings one method trains with: the shared ones, its overrides on top."""
+        return method_detector(self.detector, method)
+
     def validate(self) -> EvalConfig:
         """Check values that the types alone do not; raises ConfigError."""
         if not self.features:
@@ -182,20 +189,9 @@ class EvalConfig:
             raise ConfigError(f"evaluate config: figure_methods {unknown} are not among the methods {labels}")
         if not self.folds or len(set(self.folds)) != len(self.folds) or any(f < 0 for f in self.folds):
             raise ConfigError(f"evaluate config: `folds` must be distinct non-negative rounds, found {self.folds}")
-        if self.detector.num_threads is not None and self.detector.num_threads < 1:
-            raise ConfigError(f"evaluate config: detector.num_threads must be >= 1, found {self.detector.num_threads}")
-        if self.detector.patience is not None and self.detector.patience < 1:
-            found = self.detector.patience
-            raise ConfigError(f"evaluate config: detector.patience must be >= 1 or null, found {found}")
-        if self.detector.ensemble < 1:
-            raise ConfigError(f"evaluate config: detector.ensemble must be >= 1, found {self.detector.ensemble}")
-        if self.detector.ensemble > 1 and self.detector.refit_on_val:
-            raise ConfigError(
-                "evaluate config: detector.ensemble > 1 and detector.refit_on_val both set; the ensemble already "
-                "trains on the val rollouts (each member on the parts it does not validate on): choose one"
-            )
-        if self.detector.max_epochs < 1:
-            raise ConfigError(f"evaluate config: detector.max_epochs must be >= 1, found {self.detector.max_epochs}")
+        check_detector(self.detector, "detector")
+        for m in self.methods:
+            check_detector(self.method_detector(m), f"method {m.label!r}: detector")
         if self.predictor.mode == "per_fold":
             missing = [k for k in ("fit_config", "extract_config") if not getattr(self.predictor, k)]
             if missing or not self.rollouts:
@@ -216,6 +212,52 @@ class EvalConfig:
             "evaluate config: no splits file given and no splits.json found in "
             f"rollouts={self.rollouts!r} or features={self.features!r}; run `foresight data split` first"
         )
+
+
+def method_detector(shared: DetectorTrainingConfig, method: MethodConfig) -> DetectorTrainingConfig:
+    """Shared detector settings with one method's `detector` overrides on top (module_args merged by key)."""
+    known = {f.name: f for f in fields(DetectorTrainingConfig)}
+    unknown = sorted(set(method.detector) - set(known))
+    if unknown:
+        raise ConfigError(
+            f"evaluate method {method.label!r}: detector overrides {unknown} are not detector settings; "
+            f"expected some of {sorted(known)}"
+        )
+    over = dict(method.detector)
+    for key, value in over.items():
+        default = getattr(shared, key)
+        numeric = isinstance(default, (int, float)) and not isinstance(default, bool)
+        bad = (
+            (isinstance(default, bool) and not isinstance(value, bool))
+            or (numeric and (isinstance(value, bool) or not isinstance(value, (int, float))))
+            or (key == "module_args" and not isinstance(value, dict))
+        )
+        if bad and not (value is None and key in ("patience", "num_threads")):
+            raise ConfigError(
+                f"evaluate method {method.label!r}: detector.{key} expected a {type(default).__name__}, found {value!r}"
+            )
+    if "module_args" in over:
+        over["module_args"] = {**shared.module_args, **over["module_args"]}
+    return replace(shared, **over)
+
+
+def check_detector(det: DetectorTrainingConfig, where: str) -> None:
+    """Check detector settings the types alone do not; `where` names them in the message (ConfigError)."""
+    if det.num_threads is not None and det.num_threads < 1:
+        raise ConfigError(f"evaluate config: {where}.num_threads must be >= 1, found {det.num_threads}")
+    if det.patience is not None and det.patience < 1:
+        raise ConfigError(f"evaluate config: {where}.patience must be >= 1 or null, found {det.patience}")
+    if det.ensemble < 1:
+        raise ConfigError(f"evaluate config: {where}.ensemble must be >= 1, found {det.ensemble}")
+    if det.ensemble > 1 and det.refit_on_val:
+        raise ConfigError(
+            f"evaluate config: {where}.ensemble > 1 and {where}.refit_on_val both set; the ensemble already "
+            "trains on the val rollouts (each member on the parts it does not validate on): choose one"
+        )
+    if det.max_epochs < 1:
+        raise ConfigError(f"evaluate config: {where}.max_epochs must be >= 1, found {det.max_epochs}")
+    if det.batch_size < 1:
+        raise ConfigError(f"evaluate config: {where}.batch_size must be >= 1, found {det.batch_size}")
 
 
 def build_parser():

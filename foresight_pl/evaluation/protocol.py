@@ -22,7 +22,7 @@ import shutil
 import time
 import warnings
 from collections.abc import Callable, Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -92,6 +92,8 @@ def run_fold(
 ) -> FoldRun:
     """Train, select, calibrate and test one method in one round; returns its test scores and bands."""
     from foresight_pl.conformal.callback import load_bands
+
+    cfg = replace(cfg, detector=cfg.method_detector(method))  # the method's own overrides, from here on
 
     if run_dir.exists():
         shutil.rmtree(run_dir)  # a re-run must not pick up "best-v1.ckpt" beside an old best.ckpt
