@@ -28,6 +28,25 @@ def one_thread():
 
 
 @pytest.fixture(scope="session")
+def feature_set(tmp_path_factory):
+    """make(name, num_episodes, dim, seed) -> (features dir, splits file): synthetic detector features and a
+    3-fold 4:2:2 split file of them, in a fresh folder per call."""
+    from types import SimpleNamespace
+
+    from foresight_pl.data.splits import make_splits
+    from foresight_pl.detectors.synthetic import write_synthetic_features
+
+    def make(name: str, num_episodes: int, dim: int, seed: int) -> tuple[Path, Path]:
+        root = tmp_path_factory.mktemp(name)
+        index = write_synthetic_features(root / "f", num_episodes=num_episodes, dim=dim, seed=seed)
+        episodes = SimpleNamespace(episodes=index.episodes, dataset="toy")
+        splits = make_splits(episodes, n_folds=3, seed=0, ratios=(4, 2, 2))
+        return root / "f", splits.to_path(root / "splits.json")
+
+    return make
+
+
+@pytest.fixture(scope="session")
 def tiny_rollouts(tmp_path_factory) -> Path:
     """Six synthetic episodes at 64 px (seed 0), in two shards of uneven size."""
     out = tmp_path_factory.mktemp("tiny_rollouts") / "rollouts"

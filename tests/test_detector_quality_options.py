@@ -14,22 +14,14 @@ import torch.nn.functional as F
 from foresight_pl.detectors.datamodule import FeatureDataModule
 from foresight_pl.detectors.input_transform import InputTransformHead, feature_statistics
 from foresight_pl.detectors.module import FailureDetectorModule, early_detection_weights
-from foresight_pl.detectors.synthetic import write_synthetic_features
 from foresight_pl.errors import ConfigError, DataError
 from foresight_pl.features.shards import iter_feature_episodes
 from foresight_pl.registry import DETECTORS
 
 
 @pytest.fixture(scope="module")
-def feats(tmp_path_factory) -> tuple[Path, Path]:
-    from types import SimpleNamespace
-
-    from foresight_pl.data.splits import make_splits
-
-    root = tmp_path_factory.mktemp("qopt")
-    index = write_synthetic_features(root / "f", num_episodes=36, dim=6, seed=0)
-    splits = make_splits(SimpleNamespace(episodes=index.episodes, dataset="toy"), n_folds=3, seed=0, ratios=(4, 2, 2))
-    return root / "f", splits.to_path(root / "splits.json")
+def feats(feature_set) -> tuple[Path, Path]:
+    return feature_set("qopt", num_episodes=36, dim=6, seed=0)
 
 
 def _trainer(tmp_path: Path, epochs: int = 1, callbacks=()) -> pl.Trainer:

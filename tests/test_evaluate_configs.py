@@ -29,6 +29,12 @@ def test_shipped_eval_configs_parse(path):
     assert {(m.head, m.features) for m in cfg.methods} == {(h, k) for h in heads for k in ("predicted", "hidden")}
     if path.stem == "cpu_small":
         assert cfg.detector.rollout_score == "calibrated" and cfg.detector.module_args["standardize"]
+        # binned_linear alone is fitted by full-batch L-BFGS and refitted on train + val; the paper's heads keep Adam.
+        for m in cfg.methods:
+            det = cfg.method_detector(m)
+            lbfgs = det.module_args.get("optimizer", "adam") == "lbfgs"
+            assert lbfgs == det.refit_on_val == (m.head == "binned_linear") and det.module_args["standardize"]
+            assert not lbfgs or (det.batch_size >= 4096 and det.weight_decay == 1e-4)
     if cfg.predictor.mode == "per_fold":
         assert (ROOT / cfg.predictor.fit_config).is_file() and (ROOT / cfg.predictor.extract_config).is_file()
         assert cfg.detector.max_epochs == 300 and cfg.detector.batch_size == 512 and cfg.detector.lr == 1e-4

@@ -12,21 +12,13 @@ from sklearn.linear_model import LogisticRegression
 
 from foresight_pl.detectors.datamodule import FeatureDataModule
 from foresight_pl.detectors.module import FailureDetectorModule
-from foresight_pl.detectors.synthetic import write_synthetic_features
 from foresight_pl.errors import ConfigError
 from foresight_pl.evaluation.config import DetectorTrainingConfig, EvalConfig, MethodConfig, method_detector
 
 
 @pytest.fixture(scope="module")
-def feats(tmp_path_factory) -> tuple[Path, Path]:
-    from types import SimpleNamespace
-
-    from foresight_pl.data.splits import make_splits
-
-    root = tmp_path_factory.mktemp("lbfgs")
-    index = write_synthetic_features(root / "f", num_episodes=36, dim=5, seed=3)
-    splits = make_splits(SimpleNamespace(episodes=index.episodes, dataset="toy"), n_folds=3, seed=0, ratios=(4, 2, 2))
-    return root / "f", splits.to_path(root / "splits.json")
+def feats(feature_set) -> tuple[Path, Path]:
+    return feature_set("lbfgs", num_episodes=36, dim=5, seed=3)
 
 
 def _fit(tmp_path: Path, dm: FeatureDataModule, module: FailureDetectorModule, epochs: int) -> None:

@@ -12,8 +12,15 @@ methods:
   - {head: mlp, features: hidden, head_kwargs: {hidden_dim: 64}}
   - {head: lstm, features: hidden, head_kwargs: {hidden_dim: 64}}
   - {head: transformer, features: hidden, head_kwargs: {hidden_dim: 64, ff_dim: 256}}
-  - {head: binned_linear, features: predicted, head_kwargs: {num_bins: 8}}  # one linear read-out per 1/8 rollout
-  - {head: binned_linear, features: hidden, head_kwargs: {num_bins: 8}}
+  # one linear read-out per 1/8 rollout, fitted by full-batch L-BFGS and refitted on train + val (as cpu_small)
+  - head: binned_linear
+    features: predicted
+    head_kwargs: {num_bins: 8}
+    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, module_args: {optimizer: lbfgs}}
+  - head: binned_linear
+    features: hidden
+    head_kwargs: {num_bins: 8}
+    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, module_args: {optimizer: lbfgs}}
 detector:
   max_epochs: 40                   # epochs per fit at most (cpu_small: 60); the best val/auroc epoch is kept
   patience: 10                     # stop after 10 epochs without a better val/auroc (cpu_small: 15)

@@ -18,8 +18,17 @@ methods:                            # heads × feature kinds, all on identical s
   - {head: mlp, features: hidden, head_args: {hidden_dim: 64}}
   - {head: lstm, features: hidden, head_args: {hidden_dim: 64}}
   - {head: transformer, features: hidden, head_args: {hidden_dim: 64, ff_dim: 256}}
-  - {head: binned_linear, features: predicted, head_args: {num_bins: 8}}  # a linear read-out per 1/8 of a rollout
-  - {head: binned_linear, features: hidden, head_args: {num_bins: 8}}     # (docs/quality.md: best on the sim data)
+  # binned_linear: a linear read-out per 1/8 of a rollout (docs/quality.md: best on the sim data), fitted to the
+  # optimum of its convex loss by full-batch L-BFGS (all training episodes in one batch, L2 λ 1e-4), then refitted
+  # on train + val for the selected epoch count; the `detector:` keys override the shared ones below for it only.
+  - head: binned_linear
+    features: predicted
+    head_args: {num_bins: 8}
+    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, module_args: {optimizer: lbfgs}}
+  - head: binned_linear
+    features: hidden
+    head_args: {num_bins: 8}
+    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, module_args: {optimizer: lbfgs}}
 detector:                           # training of every detector (FailureDetectorModule + FeatureDataModule)
   max_epochs: 60                    # upper bound; patience below ends most fits earlier
   patience: 15                      # stop after 15 epochs without a better val/auroc (the best epoch is kept)
@@ -30,7 +39,7 @@ detector:                           # training of every detector (FailureDetecto
     standardize: true               # features standardised with the training calls' mean/std (z_h: small spread, large offsets)
     max_loss_weight: 0.0            # no max-score loss term: λ = 0.5 and 1.0 scored lower (docs/quality.md)
   ensemble: 1                       # K > 1: cross-validated ensemble of K heads on train + val parts (evaluation only; docs/evaluation.md)
-  refit_on_val: false               # true: retrain on train + val for the selected epoch count (helps from ~100 val rollouts; docs/quality.md)
+  refit_on_val: false               # true: retrain on train + val for the selected epoch count (Adam heads: helps from ~100 val rollouts; docs/quality.md)
   rollout_score: calibrated         # (s_t − μ_t)/σ_t by the calib successes before the max (ROC only; alarms unchanged) | raw: s_t (paper)
   accelerator: cpu                  # cpu | gpu | auto (one device per detector run)
   num_workers: 0                    # DataLoader workers; features are in memory, 0 is fastest
