@@ -86,7 +86,7 @@ def test_method_detector_overrides_merge_and_refuse_unknown_keys():
     assert method_detector(shared, MethodConfig()) == shared
     with pytest.raises(ConfigError, match=r"detector overrides \['batchsize'\] are not detector settings"):
         method_detector(shared, MethodConfig(detector={"batchsize": 8}))
-    with pytest.raises(ConfigError, match=r"detector.batch_size expected a int, found 'big'"):
+    with pytest.raises(ConfigError, match=r"detector\.batch_size expected int, found 'big'"):
         method_detector(shared, MethodConfig(detector={"batch_size": "big"}))
     bad = MethodConfig(head="mlp", features="hidden", detector={"ensemble": 3, "refit_on_val": True})
     with pytest.raises(ConfigError, match=r"method 'mlp/hidden': detector\.ensemble > 1"):

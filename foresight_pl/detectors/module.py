@@ -91,7 +91,8 @@ class FailureDetectorModule(pl.LightningModule):
             coupled weight decay descends, solved towards its optimum instead of stopped early. For
             convex heads (binned_linear) that optimum is unique, so the fit no longer depends on which
             epoch a small val split happens to favour (docs/quality.md, round 4). Needs every training
-            episode in one batch (data.batch_size ≥ training episodes); one epoch = one L-BFGS step.
+            episode in one batch (data.batch_size ≥ training episodes); one epoch = one L-BFGS step; ``lr`` is
+            not used (the line search sets the step).
         lbfgs_iterations: L-BFGS iterations (closure evaluations bound ×1.25) per epoch.
     """
 

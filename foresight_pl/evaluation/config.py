@@ -216,8 +216,8 @@ class EvalConfig:
 
 def method_detector(shared: DetectorTrainingConfig, method: MethodConfig) -> DetectorTrainingConfig:
     """Shared detector settings with one method's `detector` overrides on top (module_args merged by key)."""
-    known = {f.name: f for f in fields(DetectorTrainingConfig)}
-    unknown = sorted(set(method.detector) - set(known))
+    known = {f.name for f in fields(DetectorTrainingConfig)}
+    unknown = sorted(set(method.detector) - known)
     if unknown:
         raise ConfigError(
             f"evaluate method {method.label!r}: detector overrides {unknown} are not detector settings; "
@@ -234,7 +234,7 @@ def method_detector(shared: DetectorTrainingConfig, method: MethodConfig) -> Det
         )
         if bad and not (value is None and key in ("patience", "num_threads")):
             raise ConfigError(
-                f"evaluate method {method.label!r}: detector.{key} expected a {type(default).__name__}, found {value!r}"
+                f"evaluate method {method.label!r}: detector.{key} expected {type(default).__name__}, found {value!r}"
             )
     if "module_args" in over:
         over["module_args"] = {**shared.module_args, **over["module_args"]}
