@@ -109,7 +109,7 @@ def test_fit_console_script_writes_checkpoint_with_bands(features: Path, tmp_pat
 
 
 def test_binned_linear_config_fits_through_the_console_script(features: Path, tmp_path: Path) -> None:
-    # configs/detector/binned_linear.yaml: the small-data head, standardised, early stopping on val/auroc.
+    # configs/detector/binned_linear.yaml: the small-data head, standardised, L-BFGS, early stopping on val/auroc.
     run = tmp_path / "run"
     cmd = [
         sys.executable, "-m", "foresight_pl", "fit", "--config", str(CONFIGS / "binned_linear.yaml"),
@@ -121,6 +121,7 @@ def test_binned_linear_config_fits_through_the_console_script(features: Path, tm
     ckpt = next(run.rglob("best.ckpt"))
     module = FailureDetectorModule.load_from_checkpoint(ckpt)
     assert module.hparams.head == "binned_linear" and module.hparams.standardize and module.bands
+    assert module.hparams.optimizer == "lbfgs" and module.hparams.weight_decay == 1e-4
     inner = module.head.inner
     assert inner.num_bins == 8 and int(inner.bin_calls) >= 2  # ⌈median length (10..24 calls) / 8⌉
     x = torch.randn(1, 30, 16)

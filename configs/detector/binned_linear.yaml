@@ -1,6 +1,7 @@
 # Failure detector for small data (ours, not the paper's): one linear read-out per 1/8 of a rollout
-# (binned_linear, docs/detectors.md) on standardised z_p, trained as in configs/eval/cpu_small.yaml, then the
-# functional conformal band fitted on the calibration successes at fit end.
+# (binned_linear, docs/detectors.md) on standardised z_p, fitted as in configs/eval/cpu_small.yaml (full-batch L-BFGS
+# to the optimum of its convex loss; `foresight evaluate` also refits it on train + val), then the functional
+# conformal band fitted on the calibration successes at fit end.
 #   foresight fit --config configs/detector/binned_linear.yaml --data.features_dir DIR --data.splits FILE [--data.round R]
 # Writes runs/detector/binned_linear/logs/version_N/{checkpoints/best.ckpt, checkpoints/bands.json, metrics.csv, config.yaml};
 # best.ckpt carries the bands under the key "foresight_bands" (foresight_pl.conformal.callback.load_bands reads both).
@@ -21,9 +22,9 @@ trainer:
   callbacks:
     - class_path: lightning.pytorch.callbacks.EarlyStopping
       init_args:
-        monitor: val/auroc         # stop after 15 epochs without a better val/auroc (best epoch kept below)
+        monitor: val/auroc         # stop after 8 epochs (L-BFGS steps) without a better val/auroc (best kept below)
         mode: max                  # higher is better
-        patience: 15               # as configs/eval/cpu_small.yaml
+        patience: 8                # as binned_linear in configs/eval/cpu_small.yaml
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
         monitor: val/auroc         # model selection: ROC-AUC of the per-episode max score on the val split
@@ -48,8 +49,10 @@ model:
       bin_calls: null              # b; null = ceil(median training length / num_bins), set when fit starts
       dropout: 0.0                 # input dropout (none: the read-out is linear and L2-regularised)
     input_dim: null                # null: taken from the features (data.feature_dim) when fit starts
-    lr: 1.0e-3                     # Adam learning rate (cpu_small; the paper's 1e-4 for its bigger heads)
-    weight_decay: 1.0e-2           # L2 λ as Adam weight decay on weight matrices (paper: 1e-2)
+    optimizer: lbfgs               # full-batch L-BFGS on loss + (weight_decay/2)·‖W‖² (docs/quality.md round 4) | adam (paper)
+    lbfgs_iterations: 20           # L-BFGS iterations per epoch (one epoch = one L-BFGS step)
+    lr: 1.0e-3                     # Adam's learning rate, used only with optimizer: adam (L-BFGS's line search sets its step)
+    weight_decay: 1.0e-4           # L2 λ on the weight matrices (with adam: its coupled weight decay; paper 1e-2 for Adam)
     class_balance: true            # weight rollouts by N / (2 n_class) of the training split
     early_weight: ramp             # early-detection weighting of failure rollouts: none | ramp | decay
     early_ramp_start: 0.2          # ramp: weight of a failure's first call ...
@@ -64,6 +67,6 @@ data:
     splits: null                   # split file from `foresight data split`; null = <features_dir>/splits.json
     round: 0                       # cross-validation round r: fold r is the test set
     kind: predicted                # detector input: predicted (z_p, the paper's choice) | hidden (z_h) | policy
-    batch_size: 16                 # episodes per training batch (~50 training rollouts: a few steps per epoch)
+    batch_size: 4096               # episodes per training batch: L-BFGS needs the whole training split in one (adam: 16)
     eval_batch_size: null          # episodes per val/calib/test batch; null = batch_size
     num_workers: 0                 # episodes are held in memory; workers would only add start-up time
