@@ -173,9 +173,10 @@ def main(argv: list[str] | None = None) -> int:
 
             gcfg = parse_eval_config([*cfg_args, "--output_dir", str(out / f"heads-{'-'.join(group_kinds)}")])
             gcfg.features = str(d)
+            plain = {h: MethodConfig(head=h) for h in heads}  # a head named on --heads but not in the config
             gcfg.methods = [
-                MethodConfig(head=h, features=k, head_args=dict(templates[h].head_args) if h in templates else {},
-                             detector=dict(templates[h].detector) if h in templates else {})
+                MethodConfig(head=h, features=k, head_args=dict(templates.get(h, plain[h]).head_args),
+                             detector=dict(templates.get(h, plain[h]).detector))
                 for k in group_kinds for h in heads
             ]  # fmt: skip
             gcfg.figure_methods = None

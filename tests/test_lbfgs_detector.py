@@ -88,6 +88,12 @@ def test_method_detector_overrides_merge_and_refuse_unknown_keys():
         method_detector(shared, MethodConfig(detector={"batchsize": 8}))
     with pytest.raises(ConfigError, match=r"detector\.batch_size expected int, found 'big'"):
         method_detector(shared, MethodConfig(detector={"batch_size": "big"}))
+    with pytest.raises(ConfigError, match=r"detector\.patience expected int, found '8'"):
+        method_detector(shared, MethodConfig(detector={"patience": "8"}))  # shared patience is None: still typed
+    with pytest.raises(ConfigError, match=r"detector\.refit_on_val expected bool, found 1"):
+        method_detector(shared, MethodConfig(detector={"refit_on_val": 1}))
+    unbounded = MethodConfig(detector={"patience": None})
+    assert method_detector(DetectorTrainingConfig(patience=5), unbounded).patience is None
     bad = MethodConfig(head="mlp", features="hidden", detector={"ensemble": 3, "refit_on_val": True})
     with pytest.raises(ConfigError, match=r"method 'mlp/hidden': detector\.ensemble > 1"):
         EvalConfig(features="x", methods=[bad]).validate()

@@ -179,7 +179,7 @@ class FailureDetectorModule(pl.LightningModule):
             train = [it["x"] for it in dm.episodes("train")]
             self._fit_training_statistics(train)
             batch_size = getattr(dm, "batch_size", None)
-            if self.hparams.get("optimizer", "adam") == "lbfgs" and batch_size is not None and batch_size < len(train):
+            if self._lbfgs and batch_size is not None and batch_size < len(train):
                 raise ConfigError(
                     f"model.optimizer lbfgs trains on the whole training split in one batch: expected "
                     f"data.batch_size >= {len(train)} training episodes, found {batch_size}"
@@ -202,12 +202,17 @@ class FailureDetectorModule(pl.LightningModule):
             # Heads that read the call index (binned_linear) size their stages by a typical training rollout.
             inner.set_horizon(median_length)
 
+    @property
+    def _lbfgs(self) -> bool:
+        # hparams.get: checkpoints written before the option existed load as Adam fits.
+        return self.hparams.get("optimizer", "adam") == "lbfgs"
+
     def _decayed(self) -> list[torch.nn.Parameter]:
         return [p for p in self.parameters() if p.requires_grad and p.ndim >= 2]
 
     def configure_optimizers(self) -> torch.optim.Optimizer:
         """Adam with L2 (weight_decay) on weight matrices only, or full-batch L-BFGS (see ``optimizer``)."""
-        if self.hparams.get("optimizer", "adam") == "lbfgs":
+        if self._lbfgs:
             iters = int(self.hparams.get("lbfgs_iterations", 20))
             return torch.optim.LBFGS(
                 [p for p in self.parameters() if p.requires_grad],
@@ -264,7 +269,7 @@ class FailureDetectorModule(pl.LightningModule):
         loss = self.loss(self(batch["x"], batch["mask"]), batch)
         check_finite_loss(loss, self.global_step, batch.get("episode_id"), "failure detector")
         self.log("train/loss", loss, on_step=False, on_epoch=True, batch_size=len(batch["label"]), sync_dist=True)
-        if self.hparams.get("optimizer", "adam") == "lbfgs" and self.hparams.weight_decay > 0:
+        if self._lbfgs and self.hparams.weight_decay > 0:
             # L-BFGS has no weight decay of its own: the L2 term joins the objective it minimises.
             loss = loss + 0.5 * self.hparams.weight_decay * sum((p * p).sum() for p in self._decayed())
         return loss

@@ -216,29 +216,34 @@ class EvalConfig:
 
 def method_detector(shared: DetectorTrainingConfig, method: MethodConfig) -> DetectorTrainingConfig:
     """Shared detector settings with one method's `detector` overrides on top (module_args merged by key)."""
-    known = {f.name for f in fields(DetectorTrainingConfig)}
-    unknown = sorted(set(method.detector) - known)
+    annotations = {f.name: str(f.type) for f in fields(DetectorTrainingConfig)}
+    unknown = sorted(set(method.detector) - set(annotations))
     if unknown:
         raise ConfigError(
             f"evaluate method {method.label!r}: detector overrides {unknown} are not detector settings; "
-            f"expected some of {sorted(known)}"
+            f"expected some of {sorted(annotations)}"
         )
     over = dict(method.detector)
     for key, value in over.items():
-        default = getattr(shared, key)
-        numeric = isinstance(default, (int, float)) and not isinstance(default, bool)
-        bad = (
-            (isinstance(default, bool) and not isinstance(value, bool))
-            or (numeric and (isinstance(value, bool) or not isinstance(value, (int, float))))
-            or (key == "module_args" and not isinstance(value, dict))
-        )
-        if bad and not (value is None and key in ("patience", "num_threads")):
-            raise ConfigError(
-                f"evaluate method {method.label!r}: detector.{key} expected {type(default).__name__}, found {value!r}"
-            )
+        expected = annotations[key].split(" |")[0]  # "int | None" -> "int"; None is fine where the type says so
+        if not _override_fits(expected, value, nullable="None" in annotations[key]):
+            raise ConfigError(f"evaluate method {method.label!r}: detector.{key} expected {expected}, found {value!r}")
     if "module_args" in over:
         over["module_args"] = {**shared.module_args, **over["module_args"]}
     return replace(shared, **over)
+
+
+def _override_fits(expected: str, value: Any, nullable: bool) -> bool:
+    """Whether an override value fits its field's annotation (bool, numbers, dicts; strings are checked where used)."""
+    if value is None:
+        return nullable
+    if expected == "bool":
+        return isinstance(value, bool)
+    if expected in ("int", "float"):
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if expected.startswith("dict"):
+        return isinstance(value, dict)
+    return True
 
 
 def check_detector(det: DetectorTrainingConfig, where: str) -> None:
