@@ -66,8 +66,8 @@ def _fit_predictor(shards: Path, out: Path) -> Path:
     return out / "checkpoints" / "last.ckpt"
 
 
-def _fit_detector(features: Path, head: str, out: Path, calibrate: bool = True) -> Path:
-    module = FailureDetectorModule(head=head, head_kwargs=HEADS[head], lr=1e-3)
+def _fit_detector(features: Path, head: str, out: Path, calibrate: bool = True, **module_args) -> Path:
+    module = FailureDetectorModule(head=head, head_kwargs=HEADS[head], lr=1e-3, **module_args)
     dm = FeatureDataModule(str(features), split_episodes=SPLIT, kind="predicted", batch_size=8)
     callbacks = [ModelCheckpoint(dirpath=out, filename="best", monitor="val/auroc", mode="max", save_top_k=1)]
     if calibrate:
@@ -170,6 +170,40 @@ def test_monitor_scores_and_alarms_equal_offline_pipeline(pipeline, head):
     assert first_alarm(offline32[0], delta) == t0
     steps = _replay(FailureMonitor(monitor.backbone, monitor.head, delta), ep)
     assert [s.first_alarm_call for s in steps] == [None] * t0 + [t0] * (ep.num_calls - t0)
+
+
+def test_monitor_applies_the_detectors_score_smoothing(pipeline):
+    """A detector with score_smoothing: its bands record the factor, the monitor smooths online as offline."""
+    det = _fit_detector(pipeline["features"], "lstm", pipeline["root"] / "det_lstm_smoothed", score_smoothing=0.3)
+    bands = load_bands(det)
+    assert bands.payload["score_smoothing"] == 0.3
+    monitor = FailureMonitor.from_checkpoints(pipeline["predictor"], det, alpha=0.5)
+    assert monitor.score_smoothing == 0.3
+    xs = [pipeline["records"][e]["predicted"] for e in EPISODES]
+    offline = _offline_scores(det, xs)
+    # The same weights without smoothing, smoothed by hand: s~_t = 0.3 s_t + 0.7 s~_{t-1}.
+    raw_module = FailureDetectorModule.load_from_checkpoint(det, map_location="cpu", score_smoothing=None)
+    raw = raw_module.score_episodes([{"x": torch.from_numpy(np.asarray(x, np.float32))} for x in xs])
+    for ep_id, ref, r in zip(EPISODES, offline, raw):
+        by_hand = [r[0]]
+        for v in r[1:]:
+            by_hand.append(0.3 * v + 0.7 * by_hand[-1])
+        np.testing.assert_allclose(ref, by_hand, atol=1e-6, rtol=0)  # float32 arithmetic
+        assert not np.allclose(ref, r, atol=1e-4)  # the smoothing did change the scores
+        steps = _replay(monitor, pipeline["episodes"][ep_id])
+        np.testing.assert_allclose([s.score for s in steps], ref, atol=1e-5, rtol=0)
+        assert monitor.first_alarm_call == first_alarm(ref, bands.for_alpha(0.5))
+    # A snapshot carries the smoothing state: restoring and replaying the last call gives the same score.
+    ep = pipeline["episodes"][EPISODES[0]]
+    monitor.reset()
+    _replay(monitor, ep, upto=10)
+    snap = monitor.snapshot()
+    s10 = monitor.step(ep.frames[10], ep.chunks[10], None if ep.states is None else ep.states[10]).score
+    monitor.restore(snap)
+    assert monitor.step(ep.frames[10], ep.chunks[10], None if ep.states is None else ep.states[10]).score == s10
+    # Bands fitted on unsmoothed scores cannot be used with a smoothing detector.
+    with pytest.raises(ConfigError, match="smoothed with factor None"):
+        FailureMonitor.from_checkpoints(pipeline["predictor"], det, alpha=0.5, bands=pipeline["detectors"]["lstm"])
 
 
 def test_loaded_weights_are_the_checkpoints(pipeline):

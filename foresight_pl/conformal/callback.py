@@ -122,6 +122,8 @@ class ConformalCalibration(pl.Callback):
             "version": 1,
             "checkpoint": best.name if best is not None else None,
             "head": hp.get("head"),
+            # the band holds only for scores smoothed the same way (the monitor reads this)
+            "score_smoothing": hp.get("score_smoothing"),
             "feature_kind": getattr(dm, "kind", None),
             "round": getattr(dm, "round", None),
             "quantile": self.quantile,

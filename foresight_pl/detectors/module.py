@@ -13,6 +13,7 @@ import torch.nn.functional as F
 from torchmetrics.classification import BinaryAUROC
 
 from foresight_pl.detectors.base import DetectorHead
+from foresight_pl.detectors.smoothing import check_smoothing, smooth_scores
 from foresight_pl.errors import ConfigError
 from foresight_pl.registry import DETECTORS
 from foresight_pl.trainer.finite import check_finite_checkpoint, check_finite_loss
@@ -94,6 +95,10 @@ class FailureDetectorModule(pl.LightningModule):
             episode in one batch (data.batch_size ≥ training episodes); one epoch = one L-BFGS step; ``lr`` is
             not used (the line search sets the step).
         lbfgs_iterations: L-BFGS iterations (closure evaluations bound ×1.25) per epoch.
+        score_smoothing: factor a of a causal EMA over the per-call failure probabilities,
+            s̃_t = a·s_t + (1 − a)·s̃_{t−1} (:mod:`foresight_pl.detectors.smoothing`), applied wherever scores
+            come out (val/auroc, ``score_episodes``, the bands, the online monitor); training is unchanged.
+            None (default) = the paper's raw per-call score; cpu_small uses 0.3 (docs/quality.md, round 5).
     """
 
     def __init__(
@@ -114,6 +119,7 @@ class FailureDetectorModule(pl.LightningModule):
         max_loss_weight: float = 0.0,
         optimizer: Optimizer = "adam",
         lbfgs_iterations: int = 20,
+        score_smoothing: float | None = None,
     ) -> None:
         super().__init__()
         self.save_hyperparameters()
@@ -130,6 +136,7 @@ class FailureDetectorModule(pl.LightningModule):
             raise ConfigError(f"model.optimizer: expected 'adam' or 'lbfgs', found {optimizer!r}")
         if lbfgs_iterations < 1:
             raise ConfigError(f"model.lbfgs_iterations: expected a positive integer, found {lbfgs_iterations}")
+        check_smoothing(score_smoothing)
         if lr <= 0 or weight_decay < 0:
             raise ConfigError(f"model.lr must be > 0 and weight_decay >= 0, found {lr}, {weight_decay}")
         DETECTORS.get(head)  # fail early, with "did you mean", on an unknown head name
@@ -239,6 +246,10 @@ class FailureDetectorModule(pl.LightningModule):
             raise ConfigError("the detector head is not built yet: set model.input_dim or call trainer.fit first")
         return self.head(x, mask)
 
+    def scores(self, logits: torch.Tensor) -> torch.Tensor:
+        """Failure scores from logits: sigmoid, then the causal score smoothing if set: (B, T) -> (B, T)."""
+        return smooth_scores(torch.sigmoid(logits), self.hparams.get("score_smoothing"))
+
     def loss(self, logits: torch.Tensor, batch: dict[str, Any]) -> torch.Tensor:
         """Class-weighted mean over rollouts of the (early-weighted) masked mean BCE: (B, T) -> ()."""
         mask, label = batch["mask"], batch["label"].to(logits.dtype)
@@ -277,7 +288,7 @@ class FailureDetectorModule(pl.LightningModule):
     def _eval_step(self, batch: dict[str, Any], prefix: str, metric: BinaryAUROC) -> None:
         logits = self(batch["x"], batch["mask"])
         loss = self.loss(logits, batch)
-        metric.update(masked_max(torch.sigmoid(logits), batch["mask"]), batch["label"].long())
+        metric.update(masked_max(self.scores(logits), batch["mask"]), batch["label"].long())
         bs = len(batch["label"])
         self.log(f"{prefix}/loss", loss, on_step=False, on_epoch=True, batch_size=bs, sync_dist=True)
         self.log(f"{prefix}/auroc", metric, on_step=False, on_epoch=True, batch_size=bs)
@@ -292,7 +303,7 @@ class FailureDetectorModule(pl.LightningModule):
 
     def predict_step(self, batch: dict[str, Any], batch_idx: int) -> list[dict[str, Any]]:
         """Per-episode scores: one dict per episode with episode_id, label and scores (T_i,) numpy."""
-        scores = torch.sigmoid(self(batch["x"], batch["mask"])).detach().cpu()
+        scores = self.scores(self(batch["x"], batch["mask"])).detach().cpu()
         return [
             {"episode_id": e, "label": int(y), "scores": scores[i, :n].numpy()}
             for i, (e, y, n) in enumerate(zip(batch["episode_id"], batch["label"], batch["length"].tolist()))
@@ -309,7 +320,7 @@ class FailureDetectorModule(pl.LightningModule):
         try:
             for start in range(0, len(episodes), batch_size):
                 batch = pad_collate(episodes[start : start + batch_size])
-                scores = torch.sigmoid(self(batch["x"].to(self.device), batch["mask"].to(self.device)))
+                scores = self.scores(self(batch["x"].to(self.device), batch["mask"].to(self.device)))
                 scores = scores.to(torch.float64).cpu().numpy()
                 out += [scores[i, :n] for i, n in enumerate(batch["length"].tolist())]
         finally:

@@ -30,6 +30,7 @@ from foresight_pl.backbones.base import Backbone
 from foresight_pl.backbones.checkpoints import check_state_dict
 from foresight_pl.conformal.functional import Band
 from foresight_pl.detectors.base import DetectorHead
+from foresight_pl.detectors.smoothing import check_smoothing, smooth_step
 from foresight_pl.errors import CheckpointError, ConfigError, DataError, ForesightError
 
 FEATURE_KINDS = ("predicted", "hidden")
@@ -117,6 +118,8 @@ class FailureMonitor:
         on_nonfinite: a NaN or infinite score is never "no alarm": ``raise`` (default) rejects the call with a
             DataError and leaves the state unchanged (the caller decides, e.g. stops the robot); ``alarm``
             accepts the call as a crossing (score nan, alarm latched), for a loop that only reads alarms.
+        score_smoothing: the detector's causal score smoothing factor (``model.score_smoothing``; the band was
+            fitted on scores smoothed so), None for none. ``from_checkpoints`` reads it from the bands.
     """
 
     def __init__(
@@ -131,7 +134,9 @@ class FailureMonitor:
         frame_size: tuple[int, int] | None = None,
         record_timings: bool = False,
         on_nonfinite: str = "raise",
+        score_smoothing: float | None = None,
     ) -> None:
+        self.score_smoothing = check_smoothing(score_smoothing, "FailureMonitor score_smoothing")
         if on_nonfinite not in ON_NONFINITE:
             raise ConfigError(
                 f"FailureMonitor on_nonfinite: expected one of {list(ON_NONFINITE)}, found {on_nonfinite!r}"
@@ -214,7 +219,9 @@ class FailureMonitor:
             device, dtype, frame_size, record_timings, on_nonfinite: see :class:`FailureMonitor`.
         """
         bb = load_backbone(predictor_ckpt, backbone)
-        head, payload = load_detector(detector_ckpt)
+        module = load_detector_module(detector_ckpt)
+        head, payload = module.head.eval(), module.bands
+        trained_smoothing = module.hparams.get("score_smoothing")
         from foresight_pl.conformal.callback import BandSet, load_bands
 
         band: Band | None = None
@@ -233,6 +240,15 @@ class FailureMonitor:
                 )
             band = band_set.for_alpha(alpha)
         kind = feature_kind or (payload or {}).get("feature_kind") or "predicted"
+        smoothing = trained_smoothing
+        if payload is not None and "score_smoothing" in payload:
+            smoothing = payload["score_smoothing"]
+            if band is not None and smoothing != trained_smoothing:
+                raise ConfigError(
+                    f"the bands ({band_set.where}) were fitted on scores smoothed with factor {smoothing}, but the "
+                    f"detector {detector_ckpt} smooths with {trained_smoothing} (model.score_smoothing): its scores "
+                    "cannot be compared with that band; use the bands fitted with this detector"
+                )
         return cls(
             bb,
             head,
@@ -243,6 +259,7 @@ class FailureMonitor:
             frame_size=frame_size,
             record_timings=record_timings,
             on_nonfinite=on_nonfinite,
+            score_smoothing=smoothing,
         )
 
     # -- the stream ------------------------------------------------------------------------------------
@@ -255,6 +272,7 @@ class FailureMonitor:
         self._states.clear()
         self._head_state = self.head.init_state(1, device=self.device, dtype=self.dtype)
         self._t = 0
+        self._smoothed: float | None = None  # s̃_{t−1} of the score smoothing
         self._first_alarm: int | None = None
         self._frame_size = self.frame_size
         self.last_timings = {}
@@ -375,7 +393,7 @@ class FailureMonitor:
             t2 = time.perf_counter()
             timings["predictor"] = t2 - t1
         logit, head_state = self.head.step(x.to(self.dtype), self._head_state)
-        score = float(torch.sigmoid(logit.float())[0])
+        score = smooth_step(float(torch.sigmoid(logit.float())[0]), self._smoothed, self.score_smoothing)
         nonfinite = not math.isfinite(score)
         if nonfinite and self.on_nonfinite == "raise":
             raise DataError(
@@ -395,6 +413,7 @@ class FailureMonitor:
             if state_t is not None:
                 self._states.push(state_t)
         self._head_state = head_state
+        self._smoothed = score
         if self._frame_size is None:
             self._frame_size = (int(frame_t.shape[0]), int(frame_t.shape[1]))
         self._t = t + 1
@@ -433,6 +452,7 @@ class FailureMonitor:
         }
         return {
             "t": self._t,
+            "smoothed": self._smoothed,
             "first_alarm": self._first_alarm,
             "frame_size": self._frame_size,
             "episode_id": self.episode_id,
@@ -446,6 +466,7 @@ class FailureMonitor:
             buf, ring.next, ring.count = snapshot["rings"][name]
             ring.buf = None if buf is None else buf.clone()
         self._t = snapshot["t"]
+        self._smoothed = snapshot.get("smoothed")
         self._first_alarm = snapshot["first_alarm"]
         self._frame_size = snapshot["frame_size"]
         self.episode_id = snapshot["episode_id"]
@@ -460,7 +481,9 @@ class FailureMonitor:
         """
         with torch.no_grad():
             for x in features.to(device=self.device, dtype=self.dtype):
-                _, self._head_state = self.head.step(x[None], self._head_state)
+                logit, self._head_state = self.head.step(x[None], self._head_state)
+                score = float(torch.sigmoid(logit.float())[0])
+                self._smoothed = smooth_step(score, self._smoothed, self.score_smoothing)
                 self._t += 1
 
 
@@ -557,6 +580,12 @@ def _refuse_nonfinite(state: Mapping[str, Any], path: Path, what: str) -> None:
 
 def load_detector(detector_ckpt: str | Path) -> tuple[DetectorHead, dict[str, Any] | None]:
     """The trained head of a FailureDetectorModule checkpoint and its stored bands payload (or None)."""
+    module = load_detector_module(detector_ckpt)
+    return module.head.eval(), module.bands
+
+
+def load_detector_module(detector_ckpt: str | Path) -> Any:
+    """A FailureDetectorModule from its checkpoint (head built, bands read); CheckpointError if unusable."""
     from foresight_pl.detectors.module import FailureDetectorModule
     from foresight_pl.io.checkpoints import read_lightning_checkpoint
 
@@ -573,4 +602,4 @@ def load_detector(detector_ckpt: str | Path) -> tuple[DetectorHead, dict[str, An
         ) from err
     if module.head is None:
         raise CheckpointError(f"{path}: the checkpoint records no input_dim, so its detector head cannot be built")
-    return module.head.eval(), module.bands
+    return module
