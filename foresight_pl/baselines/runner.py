@@ -114,7 +114,10 @@ def _bands(cfg: Any, label: str, fold: int, calibration: str, succ: list[np.ndar
     from foresight_pl.evaluation.records import FoldBand
 
     if calibration == "fcp":
-        fitted = fit_bands(succ, cfg.alphas, quantile=cfg.quantile, seed=cfg.detector.seed)
+        fitted = fit_bands(
+            succ, cfg.alphas, quantile=cfg.quantile, modulation=cfg.modulation, split_fraction=cfg.split_fraction,
+            seed=cfg.detector.seed,
+        )  # fmt: skip
         return [FoldBand(label, fold, b, {"q_hat": _enc(b.q_hat), "n_calib": b.n_calib}) for b in fitted]
     maxima = np.array([float(np.max(s)) for s in succ])
     out = []

@@ -97,7 +97,8 @@ class FailureDetectorModule(pl.LightningModule):
         lbfgs_iterations: L-BFGS iterations (closure evaluations bound ×1.25) per epoch.
         score_smoothing: factor a of a causal EMA over the per-call failure probabilities,
             s̃_t = a·s_t + (1 − a)·s̃_{t−1} (:mod:`foresight_pl.detectors.smoothing`), applied wherever scores
-            come out (val/auroc, ``score_episodes``, the bands, the online monitor); training is unchanged.
+            come out (``score_episodes``, ``predict_step``, the bands, the online monitor); training and the
+            val/auroc that selects the epoch are unchanged (they read the per-call score).
             None (default) = the paper's raw per-call score; cpu_small uses 0.3 (docs/quality.md, round 5).
     """
 
@@ -288,7 +289,9 @@ class FailureDetectorModule(pl.LightningModule):
     def _eval_step(self, batch: dict[str, Any], prefix: str, metric: BinaryAUROC) -> None:
         logits = self(batch["x"], batch["mask"])
         loss = self.loss(logits, batch)
-        metric.update(masked_max(self.scores(logits), batch["mask"]), batch["label"].long())
+        # Selection reads the unsmoothed per-call score: a smoothed val/auroc peaked after the first L-BFGS step on
+        # every fold of the sim sets (an underfit head; docs/quality.md, round 5), so smoothing is post-processing.
+        metric.update(masked_max(torch.sigmoid(logits), batch["mask"]), batch["label"].long())
         bs = len(batch["label"])
         self.log(f"{prefix}/loss", loss, on_step=False, on_epoch=True, batch_size=bs, sync_dist=True)
         self.log(f"{prefix}/auroc", metric, on_step=False, on_epoch=True, batch_size=bs)

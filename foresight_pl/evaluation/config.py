@@ -149,6 +149,10 @@ class EvalConfig:
     """Significance levels α of the band sweep (default: the paper's grid)."""
     quantile: Literal["finite_sample", "linear"] = "finite_sample"
     """Band quantile: finite_sample (rank ⌈(n+1)(1−α)⌉, carries the guarantee) or linear (reference code)."""
+    modulation: Literal["tfunc", "std"] = "tfunc"
+    """Band width σ_t: tfunc (the reference) or std (pointwise std over the mean part); docs/conformal.md."""
+    split_fraction: float = 0.3
+    """Share of the calibration successes that give μ_t, σ_t (the rest give q̂); 0.3 is the reference split."""
     detector: DetectorTrainingConfig = field(default_factory=DetectorTrainingConfig)
     """Detector training settings shared by every method."""
     predictor: PredictorConfig = field(default_factory=PredictorConfig)
@@ -171,6 +175,10 @@ class EvalConfig:
         if not self.methods and not self.baselines:
             raise ConfigError("evaluate config: `methods` or `baselines` must list at least one method, found none")
         self.alphas = list(check_alphas(self.alphas, "evaluate config `alphas`"))
+        if not 0.0 < float(self.split_fraction) < 1.0:
+            raise ConfigError(
+                f"evaluate config: `split_fraction` must lie strictly between 0 and 1, found {self.split_fraction!r}"
+            )
         from foresight_pl.baselines.runner import check_baseline_config
 
         for b in self.baselines:

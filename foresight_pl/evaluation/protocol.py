@@ -298,7 +298,10 @@ def _fit_detector(
     )
     monitor = "val/auroc" if refit_epochs is None else None  # None: the checkpoint is the last epoch
     ckpt = ModelCheckpoint(dirpath=run_dir, filename="best", monitor=monitor, mode="max", save_top_k=1)
-    calib = ConformalCalibration(alphas=cfg.alphas, quantile=cfg.quantile, seed=det.seed)
+    calib = ConformalCalibration(
+        alphas=cfg.alphas, quantile=cfg.quantile, modulation=cfg.modulation, split_fraction=cfg.split_fraction,
+        seed=det.seed,
+    )  # fmt: skip
     callbacks: list[Any] = [ckpt, calib]
     if det.patience is not None and refit_epochs is None:
         from lightning.pytorch.callbacks import EarlyStopping
