@@ -117,6 +117,20 @@ def test_split_is_seeded_disjoint_and_covers() -> None:
     assert len(a) == 1 and len(b) == 1  # int(0.6) = 0 is raised to 1 so A is never empty
     a, b = split_calibration(10, shuffle=False)
     assert a.tolist() == [0, 1, 2] and b.tolist() == list(range(3, 10))
+    a, b = split_calibration(3, split_fraction=0.5, min_first=2)
+    assert len(a) == 2 and len(b) == 1  # int(1.5) = 1 is raised to the 2 a sample std needs
+
+
+def test_std_band_takes_two_successes_for_its_std_when_there_are_three() -> None:
+    succ = [np.array([0.1, 0.2]), np.array([0.3, 0.1]), np.array([0.2, 0.5])]
+    band = fit_band(succ, 0.5, quantile="linear", modulation="std", split_fraction=0.5, shuffle=False)
+    assert (band.n_mean, band.n_score) == (2, 1)
+    # by hand: A = the first two, μ = (0.2, 0.15), σ = ddof-1 std = (0.1414.., 0.0707..), B's sup-score is q̂
+    sigma = np.array([np.std([0.1, 0.3], ddof=1), np.std([0.2, 0.1], ddof=1)]) + 1e-8
+    np.testing.assert_allclose(band.sigma, sigma)
+    assert band.q_hat == pytest.approx(max(abs(0.2 - 0.2) / sigma[0], abs(0.5 - 0.15) / sigma[1]))
+    with pytest.raises(DataError, match=r"modulation .std. needs at least 2 trajectories .* found 1"):
+        fit_band(succ[:2], 0.5, quantile="linear", modulation="std", split_fraction=0.5)
 
 
 def test_single_success_uses_it_for_both_parts() -> None:
@@ -256,7 +270,7 @@ def test_bad_calibration_sets() -> None:
     with pytest.raises(DataError, match="trajectory 0 must be a non-empty 1-D array"):
         fit_band([[]], 0.1)
     with pytest.raises(DataError, match="at least 2 trajectories in the mean part"):
-        fit_band([[0.1], [0.2], [0.3]], 0.5, modulation="std")
+        fit_band([[0.1], [0.2]], 0.5, modulation="std")  # A can take 1 of 2 (B must keep one)
     with pytest.raises(ConfigError, match="quantile: expected one of"):
         fit_band(FIXTURE, 0.1, quantile="nearest")
     with pytest.raises(ConfigError, match="split_fraction"):

@@ -118,12 +118,13 @@ def pad_last_value(scores: Sequence[Any], length: int | None = None) -> np.ndarr
 
 
 def split_calibration(
-    n: int, *, split_fraction: float = 0.3, seed: int | None = 0, shuffle: bool = True
+    n: int, *, split_fraction: float = 0.3, seed: int | None = 0, shuffle: bool = True, min_first: int = 1
 ) -> tuple[np.ndarray, np.ndarray]:
     """Indices of set A (mean/modulation) and set B (scores) among n successes: -> (n1,), (n2,).
 
-    n1 = int(split_fraction · n) as in the reference, but at least 1 and at most n − 1 so neither set
-    is empty; with a single success both sets are that one trajectory (as SAFE does).
+    n1 = int(split_fraction · n) as in the reference, but at least ``min_first`` (1; the std modulation asks
+    for 2, the fewest a sample std needs) and at most n − 1 so neither set is empty; with a single success
+    both sets are that one trajectory (as SAFE does).
     """
     if not 0.0 < float(split_fraction) < 1.0:
         raise ConfigError(f"split_fraction: expected a fraction strictly between 0 and 1, found {split_fraction!r}")
@@ -132,7 +133,7 @@ def split_calibration(
     if n == 1:
         return np.array([0]), np.array([0])
     order = np.random.default_rng(seed).permutation(n) if shuffle else np.arange(n)
-    n1 = min(max(1, int(split_fraction * n)), n - 1)
+    n1 = min(max(min_first, int(split_fraction * n)), n - 1)
     return np.sort(order[:n1]), np.sort(order[n1:])
 
 
@@ -397,7 +398,11 @@ def fit_bands(
     if not seqs:
         raise DataError("calibration successes: no trajectories to fit the band on (the set is empty)")
     padded = pad_last_value(seqs, horizon)
-    idx_a, idx_b = split_calibration(len(seqs), split_fraction=split_fraction, seed=seed, shuffle=shuffle)
+    # std needs two trajectories in A: with few successes (n = 3, f = 0.5 gives n1 = 1) A takes a second one.
+    min_first = 2 if modulation == "std" else 1
+    idx_a, idx_b = split_calibration(
+        len(seqs), split_fraction=split_fraction, seed=seed, shuffle=shuffle, min_first=min_first
+    )
     set_a, set_b = padded[idx_a], padded[idx_b]
     mu = mean_function(set_a)
     bands = []
