@@ -78,8 +78,12 @@ def test_evaluate_stage_from_prepared_features(tmp_path, capsys):
     run = json.loads((out / "eval" / "run.json").read_text())
     # configs/demo/eval.yaml: width-64 heads, 8-bin linear heads, 1 epoch from --detector-epochs.
     assert run["config"]["detector"]["max_epochs"] == 1
+    assert (run["config"]["modulation"], run["config"]["split_fraction"]) == ("std", 0.5)
     for m in run["config"]["methods"]:
         assert m["head_args"] == {"num_bins": 8} if m["head"] == "binned_linear" else m["head_args"]["hidden_dim"] == 64
+        # binned_linear alone is scored by the smoothed per-call probability (cpu_small's small-data choice)
+        smoothing = m["detector"].get("module_args", {}).get("score_smoothing")
+        assert smoothing == (0.3 if m["head"] == "binned_linear" else None)
     assert list((out / "eval" / "figures").glob("curve_*.png"))
 
 

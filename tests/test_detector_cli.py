@@ -15,7 +15,7 @@ import pytest
 import torch
 from lightning.pytorch import LightningDataModule, LightningModule
 
-from foresight_pl.conformal.callback import BANDS_KEY, PAPER_ALPHAS, ConformalCalibration, load_bands
+from foresight_pl.conformal.callback import BANDS_KEY, PAPER_ALPHAS, BandSet, ConformalCalibration, load_bands
 from foresight_pl.conformal.functional import fit_bands
 from foresight_pl.data.splits import make_splits
 from foresight_pl.detectors.datamodule import FeatureDataModule
@@ -122,6 +122,11 @@ def test_binned_linear_config_fits_through_the_console_script(features: Path, tm
     module = FailureDetectorModule.load_from_checkpoint(ckpt)
     assert module.hparams.head == "binned_linear" and module.hparams.standardize and module.bands
     assert module.hparams.optimizer == "lbfgs" and module.hparams.weight_decay == 1e-4
+    # its band: σ_t = pointwise std over half the calibration successes (the cpu_small band, docs/quality.md)
+    bands = BandSet(module.bands).bands
+    assert {(b.modulation, b.n_mean) for b in bands} == {("std", bands[0].n_calib // 2)}
+    # ... fitted on the smoothed score the detector gives (the monitor checks the two agree)
+    assert module.hparams.score_smoothing == 0.3 and module.bands["score_smoothing"] == 0.3
     inner = module.head.inner
     assert inner.num_bins == 8 and int(inner.bin_calls) >= 2  # ⌈median length (10..24 calls) / 8⌉
     x = torch.randn(1, 30, 16)

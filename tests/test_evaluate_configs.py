@@ -29,12 +29,19 @@ def test_shipped_eval_configs_parse(path):
     assert {(m.head, m.features) for m in cfg.methods} == {(h, k) for h in heads for k in ("predicted", "hidden")}
     if path.stem == "cpu_small":
         assert cfg.detector.rollout_score == "calibrated" and cfg.detector.module_args["standardize"]
+        # Small data: the band's σ_t is the pointwise std over half the calibration successes (docs/quality.md).
+        assert (cfg.modulation, cfg.split_fraction) == ("std", 0.5)
         # binned_linear alone is fitted by full-batch L-BFGS and refitted on train + val; the paper's heads keep Adam.
         for m in cfg.methods:
             det = cfg.method_detector(m)
             lbfgs = det.module_args.get("optimizer", "adam") == "lbfgs"
             assert lbfgs == det.refit_on_val == (m.head == "binned_linear") and det.module_args["standardize"]
             assert not lbfgs or (det.batch_size >= 4096 and det.weight_decay == 1e-4)
+            # ... and scored by the causal average of its per-call probability (a = 0.3); the paper's heads raw.
+            assert det.module_args.get("score_smoothing") == (0.3 if lbfgs else None)
+    else:
+        # The paper's benchmarks keep the reference band (FAIL-Detect / SAFE: Tfunc, 30 % for μ_t, σ_t).
+        assert (cfg.modulation, cfg.split_fraction) == ("tfunc", 0.3)
     if cfg.predictor.mode == "per_fold":
         assert (ROOT / cfg.predictor.fit_config).is_file() and (ROOT / cfg.predictor.extract_config).is_file()
         assert cfg.detector.max_epochs == 300 and cfg.detector.batch_size == 512 and cfg.detector.lr == 1e-4

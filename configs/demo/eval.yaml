@@ -12,18 +12,21 @@ methods:
   - {head: mlp, features: hidden, head_kwargs: {hidden_dim: 64}}
   - {head: lstm, features: hidden, head_kwargs: {hidden_dim: 64}}
   - {head: transformer, features: hidden, head_kwargs: {hidden_dim: 64, ff_dim: 256}}
-  # one linear read-out per 1/8 rollout, fitted by full-batch L-BFGS and refitted on train + val (as cpu_small)
+  # one linear read-out per 1/8 rollout, fitted by full-batch L-BFGS and refitted on train + val, its per-call
+  # score smoothed causally with a = 0.3 (as cpu_small)
   - head: binned_linear
     features: predicted
     head_kwargs: {num_bins: 8}
-    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, module_args: {optimizer: lbfgs}}
+    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
   - head: binned_linear
     features: hidden
     head_kwargs: {num_bins: 8}
-    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, module_args: {optimizer: lbfgs}}
+    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
 detector:
   max_epochs: 40                   # epochs per fit at most (cpu_small: 60); the best val/auroc epoch is kept
   patience: 10                     # stop after 10 epochs without a better val/auroc (cpu_small: 15)
   module_args: {standardize: true, max_loss_weight: 0.0}   # standardised inputs, per-call loss (as cpu_small)
   rollout_score: calibrated        # ROC-AUC of the per-call standardised score (as cpu_small; alarms unchanged)
+modulation: std                    # band: pointwise std over set A (as cpu_small; reference: tfunc)
+split_fraction: 0.5                # half the calibration successes give μ_t, σ_t (as cpu_small; reference: 0.3)
 figure_methods: [binned_linear/predicted]  # the qualitative figure (score, band, frames) of the best head on z_p

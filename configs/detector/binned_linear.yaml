@@ -36,8 +36,8 @@ trainer:
       init_args:
         alphas: [0.02, 0.05, 0.10, 0.15, 0.20, 0.25, 0.30, 0.35, 0.40, 0.45, 0.50, 0.60, 0.70, 0.80, 0.90]   # paper's α grid
         quantile: finite_sample    # q̂ = the ⌈(n+1)(1−α)⌉-th smallest score (guarantee); "linear" = reference code
-        modulation: tfunc          # σ_t as FAIL-Detect/SAFE ("Tfunc"); "std" = pointwise std over set A
-        split_fraction: 0.3        # 30 % of the calibration successes give μ_t, σ_t; 70 % give q̂ (reference split)
+        modulation: std            # σ_t = pointwise std over set A (as cpu_small, docs/quality.md round 5); tfunc = FAIL-Detect/SAFE
+        split_fraction: 0.5        # half the calibration successes give μ_t, σ_t, half give q̂ (as cpu_small; reference 0.3)
         seed: 0                    # seed of that split
         batch_size: 64             # episodes per scoring batch
 model:
@@ -60,6 +60,7 @@ model:
     early_decay_gain: 5.0          # decay: w = 1 + gain * exp(-rate * t/T) (SAFE's optional weighting)
     early_decay_rate: 3.0          # decay: its rate
     standardize: true              # features standardised with the training calls' mean/std (saved in the head)
+    score_smoothing: 0.3           # score = causal average s̃_t = 0.3·s_t + 0.7·s̃_{t−1} of the per-call probability (bands on s̃); null = raw
 data:
   class_path: foresight_pl.detectors.datamodule.FeatureDataModule
   init_args:

@@ -11,6 +11,8 @@ output_dir: demo_output/eval        # results.md/csv/json, sweep.csv, scores.jso
 folds: [0, 1, 2]                    # rounds to run; round r trains/calibrates on the other folds, tests on fold r
 alphas: [0.02, 0.05, 0.10, 0.15, 0.20, 0.25, 0.30, 0.35, 0.40, 0.45, 0.50, 0.60, 0.70, 0.80, 0.90]  # paper grid
 quantile: finite_sample             # band quantile: finite_sample (⌈(n+1)(1−α)⌉-th, guarantee) | linear (reference code)
+modulation: std                     # band width σ_t: std (pointwise std over set A) | tfunc (reference); docs/quality.md round 5
+split_fraction: 0.5                 # calib successes giving μ_t, σ_t (set A; the rest give q̂); 0.3 = reference split
 methods:                            # heads × feature kinds, all on identical splits; width 64 for ~100 rollouts
   - {head: mlp, features: predicted, head_args: {hidden_dim: 64}}
   - {head: lstm, features: predicted, head_args: {hidden_dim: 64}}
@@ -20,15 +22,17 @@ methods:                            # heads × feature kinds, all on identical s
   - {head: transformer, features: hidden, head_args: {hidden_dim: 64, ff_dim: 256}}
   # binned_linear: a linear read-out per 1/8 of a rollout (docs/quality.md: best on the sim data), fitted to the
   # optimum of its convex loss by full-batch L-BFGS (all training episodes in one batch, L2 λ 1e-4), then refitted
-  # on train + val for the selected epoch count; the `detector:` keys override the shared ones below for it only.
+  # on train + val for the selected epoch count; its score is the causal average s̃_t = 0.3·s_t + 0.7·s̃_{t−1} of
+  # the per-call probability (score_smoothing; docs/quality.md round 5: BalAcc up on every 150-rollout set; with a
+  # few hundred rollouts set it to null, see the README). The `detector:` keys override the shared ones below for it only.
   - head: binned_linear
     features: predicted
     head_args: {num_bins: 8}
-    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, module_args: {optimizer: lbfgs}}
+    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
   - head: binned_linear
     features: hidden
     head_args: {num_bins: 8}
-    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, module_args: {optimizer: lbfgs}}
+    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
 detector:                           # training of every detector (FailureDetectorModule + FeatureDataModule)
   max_epochs: 60                    # upper bound; patience below ends most fits earlier
   patience: 15                      # stop after 15 epochs without a better val/auroc (the best epoch is kept)
