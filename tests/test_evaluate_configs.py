@@ -47,6 +47,24 @@ def test_shipped_eval_configs_parse(path):
         assert cfg.detector.max_epochs == 300 and cfg.detector.batch_size == 512 and cfg.detector.lr == 1e-4
 
 
+def test_few_hundred_rollouts_overlay_changes_only_what_it_says():
+    base = parse_eval_config(["--config", str(ROOT / "configs/eval/cpu_small.yaml")])
+    cfg = parse_eval_config(
+        ["--config", str(ROOT / "configs/eval/cpu_small.yaml"),
+         "--config", str(ROOT / "configs/eval/overlays/few_hundred_rollouts.yaml")]
+    )  # fmt: skip
+    assert [m.label for m in cfg.methods] == [m.label for m in base.methods]
+    for m in cfg.methods:
+        det = cfg.method_detector(m)
+        assert det.refit_on_val and det.module_args["standardize"]  # every head refitted, inputs standardised
+        assert det.module_args.get("score_smoothing") is None  # the raw per-call score at this size
+        if m.head == "binned_linear":
+            assert m.head_args == {"num_bins": 16} and det.module_args["optimizer"] == "lbfgs"
+    # the band and the rest of cpu_small are untouched
+    assert (cfg.modulation, cfg.split_fraction, cfg.detector.rollout_score) == ("std", 0.5, "calibrated")
+    assert cfg.detector.max_epochs == base.detector.max_epochs and cfg.detector.lr == base.detector.lr
+
+
 def test_the_callback_grid_is_the_same_list():
     from foresight_pl.conformal.callback import PAPER_ALPHAS as CALLBACK_ALPHAS
 

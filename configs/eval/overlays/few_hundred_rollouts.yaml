@@ -1,0 +1,24 @@
+# Overlay on configs/eval/cpu_small.yaml for a few hundred rollouts (~600 measured; docs/quality.md rounds 3 and 5):
+#   foresight evaluate --config configs/eval/cpu_small.yaml --config configs/eval/overlays/few_hundred_rollouts.yaml ...
+# What differs from cpu_small (built for ~100-150 rollouts), each measured on 600 sim rollouts per task:
+# binned_linear gets 16 bins and no score smoothing (ROC-AUC up on 6 of 6 z cells; smoothing lowered BalAcc on
+# two of three tasks at this size), and every head is refitted on train + val for its selected epoch count (the
+# Adam heads: 31 of 36 cells up with ~100 val rollouts; with ~25 it did not help them). The band stays std / 0.5.
+methods:                            # the whole list is replaced (YAML lists do not merge): cpu_small's eight methods
+  - {head: mlp, features: predicted, head_args: {hidden_dim: 64}}
+  - {head: lstm, features: predicted, head_args: {hidden_dim: 64}}
+  - {head: transformer, features: predicted, head_args: {hidden_dim: 64, ff_dim: 256}}
+  - {head: mlp, features: hidden, head_args: {hidden_dim: 64}}
+  - {head: lstm, features: hidden, head_args: {hidden_dim: 64}}
+  - {head: transformer, features: hidden, head_args: {hidden_dim: 64, ff_dim: 256}}
+  # binned_linear: 16 read-outs per rollout, L-BFGS + refit as in cpu_small, the raw per-call score (no smoothing)
+  - head: binned_linear
+    features: predicted
+    head_args: {num_bins: 16}
+    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, module_args: {optimizer: lbfgs}}
+  - head: binned_linear
+    features: hidden
+    head_args: {num_bins: 16}
+    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, module_args: {optimizer: lbfgs}}
+detector:
+  refit_on_val: true                # every head: retrain on train + val for the epoch count val/auroc selected
