@@ -4,6 +4,7 @@
 # binned_linear gets 16 bins and no score smoothing (ROC-AUC up on 6 of 6 z cells; smoothing lowered BalAcc on
 # two of three tasks at this size), and every head is refitted on train + val for its selected epoch count (the
 # Adam heads: 31 of 36 cells up with ~100 val rollouts; with ~25 it did not help them). The band stays std / 0.5.
+# For z_p / z_h (384 dims): on 768-dim pooled pixels 16 bins lowered ROC-AUC by 0.01-0.03 (keep 8 there).
 methods:                            # the whole list is replaced (YAML lists do not merge): cpu_small's eight methods
   - {head: mlp, features: predicted, head_args: {hidden_dim: 64}}
   - {head: lstm, features: predicted, head_args: {hidden_dim: 64}}
