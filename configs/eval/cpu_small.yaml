@@ -24,7 +24,8 @@ methods:                            # heads × feature kinds, all on identical s
   # optimum of its convex loss by full-batch L-BFGS (all training episodes in one batch, L2 λ 1e-4), then refitted
   # on train + val for the selected epoch count; its score is the causal average s̃_t = 0.3·s_t + 0.7·s̃_{t−1} of
   # the per-call probability (score_smoothing; docs/quality.md round 5: BalAcc up on every 150-rollout set; with a
-  # few hundred rollouts set it to null, see the README). The `detector:` keys override the shared ones below for it only.
+  # few hundred rollouts configs/eval/overlays/few_hundred_rollouts.yaml turns it off). The `detector:` keys override
+  # the shared ones below for it only.
   - head: binned_linear
     features: predicted
     head_args: {num_bins: 8}
