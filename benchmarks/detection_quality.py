@@ -55,6 +55,21 @@ def pixel_dir(out: Path, rollouts: str, size: int, gray: bool) -> Path:
     return d
 
 
+def features_with_pixels(out: Path, features: str, rollouts: str, size: int, gray: bool) -> Path:
+    """A feature directory holding z_h, z_p and pooled pixels, for kinds such as "hidden+pixels"."""
+    from foresight_pl.baselines.pixels import add_pixel_features
+    from foresight_pl.features.shards import read_feature_index
+
+    if "pixels" in read_feature_index(features).feature_dims:
+        return Path(features)  # extracted with pixel_size: already there
+    d = out / f"features-with-pixels-{size}-{'gray' if gray else 'rgb'}"
+    if not (d / "index.json").is_file():  # written once, reused
+        t0 = time.perf_counter()
+        add_pixel_features(features, rollouts, d, size=size, gray=gray)
+        print(f"features + pooled pixels -> {d} ({time.perf_counter() - t0:.1f} s)", flush=True)
+    return d
+
+
 def run_probes(features: Path, kind: str, splits_file: Path, cfg, probe_parts: list[str], C: float):
     """Every probe of PROBES on one kind, every fold: -> (EpisodeScores list, Band list)."""
     import numpy as np
@@ -63,9 +78,13 @@ def run_probes(features: Path, kind: str, splits_file: Path, cfg, probe_parts: l
     from foresight_pl.conformal.functional import fit_bands
     from foresight_pl.data.splits import Splits
     from foresight_pl.evaluation.records import EpisodeScores, FoldBand
+    from foresight_pl.features.kinds import concat_kinds, kind_parts
     from foresight_pl.features.shards import iter_feature_episodes
 
-    eps = {e["episode_id"]: e for e in iter_feature_episodes(features, kinds=[kind])}
+    parts = kind_parts(kind, "--kinds")
+    eps = {e["episode_id"]: e for e in iter_feature_episodes(features, kinds=parts)}
+    for e in eps.values():  # a combined kind ("hidden+pixels") is read as the per-call concatenation
+        e["features"][kind] = concat_kinds(e["features"], parts, f"episode {e['episode_id']}")
     splits = Splits.from_path(splits_file)
     out_eps, out_bands = [], []
     for fold in cfg.folds:
@@ -141,11 +160,14 @@ def main(argv: list[str] | None = None) -> int:
     cfg_args = [a for c in configs for a in ("--config", c)] + base + overrides
     cfg = parse_eval_config(cfg_args)
     heads = heads or list(head_templates(cfg))
-    dirs = {k: Path(args.features) for k in kinds if k != "pixels"}
+    dirs = {k: Path(args.features) for k in kinds if "pixels" not in k.split("+")}
+    if any("pixels" in k.split("+") for k in kinds) and not args.rollouts:
+        parser.error("the pixels kind needs --rollouts")
     if "pixels" in kinds:
-        if not args.rollouts:
-            parser.error("the pixels kind needs --rollouts")
         dirs["pixels"] = pixel_dir(out, args.rollouts, args.pixel_size, args.gray)
+    for k in kinds:
+        if "+" in k and "pixels" in k.split("+"):  # z_h / z_p with pixels: one directory holding both
+            dirs[k] = features_with_pixels(out, args.features, args.rollouts, args.pixel_size, args.gray)
 
     rows: list[dict[str, Any]] = []
     t_start = time.perf_counter()

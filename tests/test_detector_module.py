@@ -82,13 +82,31 @@ def test_datamodule_parts_padding_and_feature_dim(features) -> None:
         np.testing.assert_array_equal(batch["x"][i, :n].numpy(), dm.episodes("val")[i]["x"].numpy())
 
 
+def test_datamodule_combined_kinds_concatenate_per_call(features) -> None:
+    parts = {k: FeatureDataModule(str(features), kind=k) for k in ("hidden", "policy", "predicted")}
+    both = FeatureDataModule(str(features), kind="policy+hidden")
+    assert both.feature_dim == 3 + 8  # before setup: the parts' widths from index.json
+    for part in ("train", "test"):
+        for i, ep in enumerate(both.episodes(part)):
+            pol, hid = parts["policy"].episodes(part)[i], parts["hidden"].episodes(part)[i]
+            assert ep["episode_id"] == pol["episode_id"] == hid["episode_id"]
+            # in the order named: policy's 3 columns first, then hidden's 8, call by call
+            np.testing.assert_array_equal(ep["x"].numpy(), np.concatenate([pol["x"].numpy(), hid["x"].numpy()], 1))
+    assert not np.array_equal(parts["hidden"].episodes("val")[0]["x"], parts["predicted"].episodes("val")[0]["x"])
+
+
 def test_datamodule_bad_input(features, tmp_path) -> None:
     with pytest.raises(ConfigError, match=r"data\.kind"):
         FeatureDataModule(str(features), kind="latent")
     plain = tmp_path / "plain"
     write_synthetic_features(plain, 6, 4, seed=0)
-    with pytest.raises(DataError, match=r"requested feature kind 'policy' is not in the shards, which hold \['hidden'"):
+    with pytest.raises(DataError, match=r"requested feature kind 'policy' needs \['policy'\].*they hold \['hidden'"):
         FeatureDataModule(str(plain), kind="policy")
+    with pytest.raises(DataError, match=r"'hidden\+policy' needs \['policy'\]"):
+        FeatureDataModule(str(plain), kind="hidden+policy")
+    for bad in ("hidden+", "hidden+hidden", "hidden,predicted"):
+        with pytest.raises(ConfigError, match=r"data\.kind"):
+            FeatureDataModule(str(plain), kind=bad)
     with pytest.raises(DataError, match=r"split file .* not found"):
         FeatureDataModule(str(plain)).setup()
     dm = FeatureDataModule(str(plain), split_episodes={"train": ["syn_00000"], "val": [], "calib": [], "test": []})

@@ -113,3 +113,51 @@ def test_extraction_with_a_trained_predictor_checkpoint_uses_its_weights(tiny_ro
         out = extract_episode_features(backbone.eval(), episode.frames, episode.chunks)
         for kind in ("hidden", "predicted"):
             torch.testing.assert_close(out[kind], ref[kind], atol=1e-6, rtol=0)
+
+
+def test_pixel_kind_is_block_means_and_add_pixel_features_matches_extraction(tiny_rollouts, tmp_path):
+    from foresight_pl.baselines.pixels import add_pixel_features
+    from foresight_pl.detectors.datamodule import FeatureDataModule
+    from foresight_pl.errors import ConfigError, DataError
+    from foresight_pl.features.shards import write_feature_shards
+
+    torch.manual_seed(0)
+    backbone = VJEPA2Backbone(preset="tiny", predictor_preset="tiny", action_dim=4, chunk_len=8, context_len=8)
+    with_px, plain = FeatureExtractor(backbone, pixel_size=8), FeatureExtractor(backbone)
+    fields = ("episode_id", "label", "task", "policy", "exec_horizon", "failure_onset", "frames", "chunks", "states")
+    episodes = list(iter_episodes(tiny_rollouts))
+    records = []
+    for ep in episodes:
+        batch = {k: getattr(ep, k) for k in fields}
+        rec, ref = with_px.predict_step(dict(batch), 0), plain.predict_step(dict(batch), 0)
+        assert "pixels" not in ref
+        for kind in ("hidden", "predicted"):  # the pixels option changes nothing else
+            np.testing.assert_array_equal(rec[kind], ref[kind])
+        # 64 px frames pooled to 8 x 8: exact means of 8 x 8 blocks, RGB in [0, 1], flattened row-major
+        blocks = ep.frames.astype(np.float64).reshape(len(ep.frames), 8, 8, 8, 8, 3).mean(axis=(2, 4)) / 255.0
+        np.testing.assert_allclose(rec["pixels"], blocks.reshape(len(ep.frames), -1), atol=1e-6)
+        records.append((rec, ref))
+    assert with_px.backbone_info()["pixels"] == {"size": 8, "channels": 3}
+    with pytest.raises(ConfigError, match="pixel_size: expected a positive integer"):
+        FeatureExtractor(backbone, pixel_size=0)
+
+    # An extraction without pixels, completed afterwards from the rollouts, equals the extraction with them.
+    write_feature_shards([ref for _, ref in records], tmp_path / "z", backbone_info=plain.backbone_info())
+    index = add_pixel_features(tmp_path / "z", tiny_rollouts, tmp_path / "zpx", size=8)
+    assert index.feature_dims == {"hidden": 96, "predicted": 96, "pixels": 192}  # tiny preset: D = 96
+    added = {e["episode_id"]: e for e in iter_feature_episodes(tmp_path / "zpx")}
+    stored = {e["episode_id"]: e for e in iter_feature_episodes(tmp_path / "z")}
+    for rec, _ in records:
+        got = added[rec["episode_id"]]
+        np.testing.assert_array_equal(got["features"]["hidden"], stored[rec["episode_id"]]["features"]["hidden"])
+        np.testing.assert_allclose(got["features"]["pixels"], rec["pixels"], atol=2e-3)  # float16 storage
+        assert got["label"] == rec["label"] and got["num_calls"] == len(rec["pixels"])
+    dm = FeatureDataModule(str(tmp_path / "zpx"), kind="hidden+pixels", split_episodes={
+        "train": sorted(added), "val": [], "calib": [], "test": []})  # fmt: skip
+    assert dm.feature_dim == 96 + 192
+    with pytest.raises(DataError, match="already holds the pixels kind"):
+        add_pixel_features(tmp_path / "zpx", tiny_rollouts, tmp_path / "again", size=8)
+    stray = dict(records[0][1], episode_id="not_a_rollout")
+    write_feature_shards([stray], tmp_path / "stray", backbone_info=plain.backbone_info())
+    with pytest.raises(DataError, match=r"1 episodes of .*stray have no rollout in .*not_a_rollout"):
+        add_pixel_features(tmp_path / "stray", tiny_rollouts, tmp_path / "stray_px", size=8)

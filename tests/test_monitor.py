@@ -258,6 +258,37 @@ def test_hidden_latents_need_no_predictor_and_match_offline(pipeline):
     assert all(s.threshold == float("inf") and not s.alarm for s in steps)
 
 
+def test_hidden_plus_pixels_detector_matches_offline(pipeline):
+    """A detector trained on extracted "hidden+pixels" features scores the same online, from frames alone."""
+    from foresight_pl.baselines.pixels import add_pixel_features
+
+    root = pipeline["root"]
+    add_pixel_features(pipeline["features"], pipeline["rollouts"], root / "features_px", size=8)
+    module = FailureDetectorModule(head="mlp", head_kwargs=HEADS["mlp"], lr=1e-3, standardize=True)
+    dm = FeatureDataModule(str(root / "features_px"), split_episodes=SPLIT, kind="hidden+pixels", batch_size=8)
+    out = root / "det_hpx"
+    trainer = Trainer(
+        max_epochs=2, accelerator="cpu", devices=1, logger=False, enable_progress_bar=False,
+        enable_model_summary=False, num_sanity_val_steps=0, default_root_dir=out,
+        callbacks=[ModelCheckpoint(dirpath=out, filename="best", monitor="val/auroc", mode="max", save_top_k=1),
+                   ConformalCalibration(alphas=ALPHAS, quantile="linear")],
+    )  # fmt: skip
+    trainer.fit(module, datamodule=dm)
+    assert load_bands(out / "best.ckpt").payload["feature_kind"] == "hidden+pixels"
+    monitor = FailureMonitor.from_checkpoints(pipeline["predictor"], out / "best.ckpt", alpha=0.5, pixel_size=8)
+    assert monitor.kind_parts == ["hidden", "pixels"]
+    ep = pipeline["episodes"]["ep00005"]
+    blocks = ep.frames.astype(np.float64).reshape(ep.num_calls, 8, 8, 8, 8, 3).mean(axis=(2, 4)) / 255.0
+    x = np.concatenate([pipeline["records"]["ep00005"]["hidden"], blocks.reshape(ep.num_calls, -1)], axis=1)
+    ref = _offline_scores(out / "best.ckpt", [x])[0]
+    steps = _replay(monitor, ep)
+    np.testing.assert_allclose([s.score for s in steps], ref, atol=1e-5, rtol=0)
+    with pytest.raises(ConfigError, match=r"'hidden\+pixels' has width .*pixels 16² x 3"):
+        FailureMonitor.from_checkpoints(pipeline["predictor"], out / "best.ckpt", alpha=0.5)  # wrong pixel_size
+    with pytest.raises(ConfigError, match=r"feature_kind: expected kinds from \['predicted', 'hidden', 'pixels'\]"):
+        FailureMonitor(monitor.backbone, monitor.head, None, feature_kind="hidden+policy")
+
+
 def test_dtype_option(pipeline):
     ep = pipeline["episodes"]["ep00002"]
     ref = _offline_scores(pipeline["detectors"]["lstm"], [pipeline["records"]["ep00002"]["predicted"][:10]])[0]
@@ -346,7 +377,7 @@ def test_frame_size_and_configuration_errors(pipeline):
     with pytest.raises(DataError, match=r"\(48, 48\) \(frame_size\), found \(64, 64\)"):
         monitor.step(ep.frames[0], ep.chunks[0], ep.states[0])
     assert monitor.t == 0
-    with pytest.raises(ConfigError, match="width 32, but the backbone's latents have width 96"):
+    with pytest.raises(ConfigError, match=r"width 32, but 'predicted' has width 96 \(backbone feature_dim 96\)"):
         FailureMonitor(backbone, MLPHead(32))
     with pytest.raises(ConfigError, match=r"feature_kind.*found 'policy'"):
         FailureMonitor(backbone, MLPHead(96), feature_kind="policy")

@@ -45,3 +45,51 @@ def write_pixel_features(
     return write_feature_shards(
         pixel_records(rollouts, size, gray), out, backbone_info=info, max_episodes_per_shard=max_episodes_per_shard
     )
+
+
+def add_pixel_features(
+    features_dir: str | Path,
+    rollouts: str | Path,
+    out_dir: str | Path,
+    size: int = 16,
+    gray: bool = False,
+    max_episodes_per_shard: int = 64,
+):
+    """Copy a feature directory with the ``pixels`` kind added from the rollouts' frames: -> FeatureIndex.
+
+    So an existing extraction can feed ``hidden+pixels`` without re-running the encoder. Every feature episode
+    needs its rollout, with one frame per call (DataError naming the episode otherwise); rollouts the feature
+    directory does not hold (e.g. an extraction of some parts only) are not added.
+    """
+    from foresight_pl.features.shards import iter_feature_episodes, read_feature_index, write_feature_shards
+
+    out = Path(out_dir)
+    if (out / "index.json").exists():
+        raise DataError(f"pixel features: {out} already holds a feature index; remove it or choose another folder")
+    index = read_feature_index(features_dir)
+    if "pixels" in index.feature_dims:
+        raise DataError(f"pixel features: {features_dir} already holds the pixels kind")
+    wanted = {e.episode_id for e in index.episodes}
+    pixels = {r["episode_id"]: r for r in pixel_records(rollouts, size, gray) if r["episode_id"] in wanted}
+    missing = sorted(wanted - set(pixels))
+    if missing:
+        raise DataError(
+            f"pixel features: {len(missing)} episodes of {features_dir} have no rollout in {rollouts}, "
+            f"e.g. {missing[:3]}"
+        )
+
+    def records() -> Iterator[dict[str, Any]]:
+        for ep in iter_feature_episodes(features_dir):
+            pix = pixels[ep["episode_id"]]["features"]["pixels"]
+            if len(pix) != ep["num_calls"]:
+                raise DataError(
+                    f"pixel features: episode {ep['episode_id']} has {ep['num_calls']} calls in {features_dir} "
+                    f"but {len(pix)} frames in {rollouts}"
+                )
+            fields = {k: ep[k] for k in ("episode_id", "label", "task", "policy", "num_calls", "failure_onset",
+                                         "exec_horizon")}  # fmt: skip
+            yield {**fields, "features": {**ep["features"], "pixels": pix}}
+
+    info = {**dict(index.backbone or {}), "pixels": {"size": int(size), "channels": 1 if gray else 3,
+                                                      "source": str(rollouts)}}  # fmt: skip
+    return write_feature_shards(records(), out, backbone_info=info, max_episodes_per_shard=max_episodes_per_shard)

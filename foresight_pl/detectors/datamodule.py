@@ -7,12 +7,12 @@ from pathlib import Path
 from typing import Any
 
 import lightning.pytorch as pl
-import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
 from foresight_pl.errors import ConfigError, DataError
-from foresight_pl.features.shards import KINDS, iter_feature_episodes, read_feature_index
+from foresight_pl.features.kinds import concat_kinds, kind_parts
+from foresight_pl.features.shards import iter_feature_episodes, read_feature_index
 
 PARTS: tuple[str, ...] = ("train", "val", "calib", "test")
 
@@ -73,7 +73,8 @@ class FeatureDataModule(pl.LightningDataModule):
         features_dir: feature-shard directory (``features.shards`` format, with index.json).
         splits: split file (``data.splits`` format); default ``<features_dir>/splits.json``.
         round: cross-validation round r (fold r is the test set).
-        kind: feature kind fed to the detector: ``predicted`` (z_p), ``hidden`` (z_h) or ``policy``.
+        kind: feature kind fed to the detector: ``predicted`` (z_p), ``hidden`` (z_h), ``policy``, ``pixels``,
+            or several joined by "+" (e.g. ``hidden+pixels``), concatenated per call in that order.
         batch_size: episodes per training batch.
         eval_batch_size: episodes per val / calib / test batch (default: batch_size).
         num_workers: DataLoader workers (0 is fastest for in-memory tensors).
@@ -92,8 +93,7 @@ class FeatureDataModule(pl.LightningDataModule):
         split_episodes: dict[str, list[str]] | None = None,
     ) -> None:
         super().__init__()
-        if kind not in KINDS:
-            raise ConfigError(f"data.kind: expected one of {list(KINDS)}, found {kind!r}")
+        self.kind_parts = kind_parts(kind, "data.kind")
         if batch_size < 1 or (eval_batch_size is not None and eval_batch_size < 1):
             raise ConfigError(f"data.batch_size: expected a positive integer, found {batch_size}/{eval_batch_size}")
         if round < 0:
@@ -112,13 +112,14 @@ class FeatureDataModule(pl.LightningDataModule):
         self.num_workers = num_workers
         self._split_episodes = split_episodes
         self.index = read_feature_index(self.features_dir)
-        if kind not in self.index.feature_dims:
+        absent = [k for k in self.kind_parts if k not in self.index.feature_dims]
+        if absent:
             raise DataError(
-                f"feature directory {self.features_dir}: requested feature kind {kind!r} is not in the shards, "
-                f"which hold {self.index.kinds}"
+                f"feature directory {self.features_dir}: requested feature kind {kind!r} needs {absent}, which the "
+                f"shards do not hold (they hold {self.index.kinds})"
             )
-        #: Width D of the chosen feature kind (read from index.json, so a model can be sized before setup).
-        self.feature_dim: int = self.index.feature_dims[kind]
+        #: Width D of the chosen kind(s) (read from index.json, so a model can be sized before setup).
+        self.feature_dim: int = sum(self.index.feature_dims[k] for k in self.kind_parts)
         self._parts: dict[str, list[dict[str, Any]]] | None = None
 
     # -- data -----------------------------------------------------------------------------------------
@@ -139,9 +140,10 @@ class FeatureDataModule(pl.LightningDataModule):
         ids = self.split_ids()
         wanted = {e for part in ids.values() for e in part}
         loaded: dict[str, dict[str, Any]] = {}
-        for ep in iter_feature_episodes(self.features_dir, sorted(wanted), kinds=[self.kind]):
+        for ep in iter_feature_episodes(self.features_dir, sorted(wanted), kinds=self.kind_parts):
+            x = concat_kinds(ep["features"], self.kind_parts, f"episode {ep['episode_id']} ({ep['shard']})")
             loaded[ep["episode_id"]] = {
-                "x": torch.from_numpy(np.ascontiguousarray(ep["features"][self.kind])),
+                "x": torch.from_numpy(x),
                 "label": ep["label"],
                 "episode_id": ep["episode_id"],
                 "task": ep["task"],

@@ -19,7 +19,8 @@ class MethodConfig:
     head: str = "transformer"
     """Detector head name in the `foresight_pl.detectors` registry (mlp, lstm, transformer, or a plugin)."""
     features: str = "predicted"
-    """Feature kind the head reads: predicted (z_p), hidden (z_h) or policy (policy embedding)."""
+    """Feature kind the head reads: predicted (z_p), hidden (z_h), policy (policy embedding), pixels (pooled
+    frames), or several joined by "+" and concatenated per call (e.g. hidden+pixels; docs/evaluation.md)."""
     name: str | None = None
     """Row label in the results table; defaults to `<head>/<features>`."""
     head_kwargs: dict[str, Any] = field(default_factory=dict)
@@ -186,12 +187,10 @@ class EvalConfig:
         labels = [m.label for m in self.methods] + [b.method_label for b in self.baselines]
         if len(set(labels)) != len(labels):
             raise ConfigError(f"evaluate config: method names must be unique, found {labels}")
+        from foresight_pl.features.kinds import kind_parts
+
         for m in self.methods:
-            if m.features not in FEATURE_KINDS:
-                raise ConfigError(
-                    f"evaluate config: method {m.label!r} asks for features {m.features!r}; "
-                    f"expected one of {list(FEATURE_KINDS)}"
-                )
+            kind_parts(m.features, f"evaluate config: method {m.label!r} features", FEATURE_KINDS)
         unknown = [m for m in self.figure_methods or [] if m not in labels]
         if unknown:
             raise ConfigError(f"evaluate config: figure_methods {unknown} are not among the methods {labels}")

@@ -19,6 +19,8 @@ from pathlib import Path
 from typing import Any
 
 import lightning.pytorch as pl
+import numpy as np
+import torch
 from lightning.pytorch.callbacks import BasePredictionWriter
 from torch.utils.data import DataLoader, IterableDataset
 
@@ -146,7 +148,11 @@ class FeatureExtractor(pl.LightningModule):
     """Frozen backbone (+ trained AC-predictor weights) mapping one episode to per-call features."""
 
     def __init__(
-        self, backbone: Backbone | None = None, predictor_checkpoint: str | None = None, pool_grid: int | None = None
+        self,
+        backbone: Backbone | None = None,
+        predictor_checkpoint: str | None = None,
+        pool_grid: int | None = None,
+        pixel_size: int | None = None,
     ) -> None:
         """Args:
         backbone: the world model, e.g. {class_path: foresight_pl.backbones.vjepa2.backbone.VJEPA2Backbone}.
@@ -157,6 +163,9 @@ class FeatureExtractor(pl.LightningModule):
         pool_grid: override the backbone's pooling (VJEPA2Backbone ``pool_grid``: 1 = mean over patches,
             g = means of a g x g grid of patch cells); None keeps the backbone's. Pooling does not change the
             predictor, so one checkpoint can be extracted either way.
+        pixel_size: also write the ``pixels`` kind, every call's frame average-pooled to pixel_size x
+            pixel_size RGB in [0, 1] (foresight_pl.baselines.probes.pooled_pixels), so a detector can read
+            ``hidden+pixels``; None (default) writes z_h and z_p only.
         """
         super().__init__()
         if backbone is None:
@@ -173,8 +182,12 @@ class FeatureExtractor(pl.LightningModule):
                     f"found {pool_grid}"
                 )
             backbone.pool_grid = int(pool_grid)
+        bad_size = not isinstance(pixel_size, int) or isinstance(pixel_size, bool) or pixel_size < 1
+        if pixel_size is not None and bad_size:
+            raise ConfigError(f"FeatureExtractor pixel_size: expected a positive integer or null, found {pixel_size!r}")
         self.backbone = backbone
         self.predictor_checkpoint = predictor_checkpoint
+        self.pixel_size = None if pixel_size is None else int(pixel_size)
         self.backbone.requires_grad_(False)
 
     def backbone_info(self) -> dict[str, Any]:
@@ -195,16 +208,24 @@ class FeatureExtractor(pl.LightningModule):
                 else (getattr(b, attr, None))
             )
             info[key] = None if path is None else {"path": str(path), "sha256_16": checkpoint_hash(path)}
+        if self.pixel_size is not None:
+            info["pixels"] = {"size": self.pixel_size, "channels": 3}
         return info
 
     def predict_step(self, batch: dict[str, Any], batch_idx: int) -> dict[str, Any]:
-        """One episode -> its record with "hidden" and "predicted" (T, D) float32 arrays."""
+        """One episode -> its record with "hidden" and "predicted" (T, D) float32 arrays (and "pixels" if set)."""
         self.backbone.eval()
         feats = extract_episode_features(self.backbone, batch["frames"], batch["chunks"], batch["states"])
         record = {k: v for k, v in batch.items() if k not in ("frames", "chunks", "states")}
         record["num_calls"] = int(batch["frames"].shape[0])
         record["hidden"] = feats["hidden"].float().cpu().numpy()
         record["predicted"] = feats["predicted"].float().cpu().numpy()
+        if self.pixel_size is not None:
+            from foresight_pl.baselines.probes import pooled_pixels
+
+            frames = batch["frames"]
+            frames = frames.cpu().numpy() if isinstance(frames, torch.Tensor) else np.asarray(frames)
+            record["pixels"] = pooled_pixels(frames, size=self.pixel_size)
         if record.get("policy_features") is None:
             record.pop("policy_features", None)
         return record

@@ -39,6 +39,12 @@ def _parser() -> ArgumentParser:
         choices=("raise", "alarm"),
         help="a NaN/inf score: raise (default: stop with an error) or alarm (count it as a crossing); docs/monitor.md",
     )
+    rp.add_argument(
+        "--pixel-size",
+        type=int,
+        default=16,
+        help="pooled-pixel grid of a detector on a 'pixels' kind (e.g. hidden+pixels): the extraction's pixel_size",
+    )
     rp.add_argument("--summary", action="store_true", help="print only the summary, not one line per call")
     rp.add_argument("--figure", help="write the score curve with delta_t over a frame strip to this PNG")
     rp.add_argument("--device", default="cpu", help="torch device (default cpu)")
@@ -94,6 +100,7 @@ def replay_main(args: Namespace) -> int:
         frame_size=tuple(index.image_size),
         record_timings=True,
         on_nonfinite=args.on_nonfinite,
+        pixel_size=args.pixel_size,
     )
     episode = next(iter_episodes(args.shards, [args.episode]))
     band = monitor.band
@@ -101,7 +108,7 @@ def replay_main(args: Namespace) -> int:
     print(
         f"episode {episode.episode_id}: task {episode.task}, policy {episode.policy}, label {episode.label} "
         f"({'failure' if episode.label else 'success'}), {episode.num_calls} calls; detector "
-        f"{type(monitor.head).__name__} on {monitor.feature_kind} latents; alpha={args.alpha} "
+        f"{type(monitor.head).__name__} on {monitor.feature_kind} features; alpha={args.alpha} "
         f"(band calibrated over {horizon} calls, held beyond)",
         flush=True,
     )

@@ -28,12 +28,13 @@ import torch
 
 from foresight_pl.backbones.base import Backbone
 from foresight_pl.backbones.checkpoints import check_state_dict
+from foresight_pl.baselines.probes import pooled_pixels
 from foresight_pl.conformal.functional import Band
 from foresight_pl.detectors.base import DetectorHead
 from foresight_pl.detectors.smoothing import check_smoothing, smooth_step
 from foresight_pl.errors import CheckpointError, ConfigError, DataError, ForesightError
 
-FEATURE_KINDS = ("predicted", "hidden")
+FEATURE_KINDS = ("predicted", "hidden", "pixels")  # each alone or joined by "+" (e.g. "hidden+pixels")
 ON_NONFINITE = ("raise", "alarm")  # what a NaN / infinite score does (docs/monitor.md#non-finite-scores)
 COMPONENTS = ("encoder", "predictor", "head")
 
@@ -109,7 +110,9 @@ class FailureMonitor:
         backbone: the world model (its encoder, AC predictor and pooling), e.g. a VJEPA2Backbone.
         head: the detector head (a :class:`DetectorHead` with ``init_state`` / ``step``).
         band: the conformal band δ_t (a :class:`Band` or a 1-D array of thresholds); None never alarms.
-        feature_kind: detector input, "predicted" (z_p, the paper's) or "hidden" (z_h; no predictor call).
+        feature_kind: detector input, "predicted" (z_p, the paper's), "hidden" (z_h; no predictor call),
+            "pixels" (the frame average-pooled to pixel_size², as the extraction's ``pixel_size``), or several
+            joined by "+" in the order the detector was trained on (e.g. "hidden+pixels").
         device: where the models and the buffers live ("cpu", "cuda", ...).
         dtype: floating dtype of the models and buffers (float32 reproduces the offline pipeline to 1e-5).
         frame_size: expected (H, W) of every frame; None takes it from the first frame after each reset.
@@ -120,6 +123,7 @@ class FailureMonitor:
             accepts the call as a crossing (score nan, alarm latched), for a loop that only reads alarms.
         score_smoothing: the detector's causal score smoothing factor (``model.score_smoothing``; the band was
             fitted on scores smoothed so), None for none. ``from_checkpoints`` reads it from the bands.
+        pixel_size: side of the pooled-pixel grid of the ``pixels`` kind (the extraction's ``pixel_size``).
     """
 
     def __init__(
@@ -135,6 +139,7 @@ class FailureMonitor:
         record_timings: bool = False,
         on_nonfinite: str = "raise",
         score_smoothing: float | None = None,
+        pixel_size: int = 16,
     ) -> None:
         self.score_smoothing = check_smoothing(score_smoothing, "FailureMonitor score_smoothing")
         if on_nonfinite not in ON_NONFINITE:
@@ -142,18 +147,23 @@ class FailureMonitor:
                 f"FailureMonitor on_nonfinite: expected one of {list(ON_NONFINITE)}, found {on_nonfinite!r}"
             )
         self.on_nonfinite = on_nonfinite
-        if feature_kind not in FEATURE_KINDS:
-            raise ConfigError(
-                f"FailureMonitor feature_kind: expected one of {list(FEATURE_KINDS)} (the monitor computes "
-                f"world-model latents; policy embeddings come from the policy), found {feature_kind!r}"
-            )
+        from foresight_pl.features.kinds import kind_parts
+
+        # The monitor computes world-model latents and pooled frames; policy embeddings come from the policy.
+        self.kind_parts = kind_parts(feature_kind, "FailureMonitor feature_kind", FEATURE_KINDS)
+        if not isinstance(pixel_size, int) or isinstance(pixel_size, bool) or pixel_size < 1:
+            raise ConfigError(f"FailureMonitor pixel_size: expected a positive integer, found {pixel_size!r}")
+        self.pixel_size = int(pixel_size)
+        widths = {"predicted": backbone.feature_dim, "hidden": backbone.feature_dim, "pixels": 3 * pixel_size**2}
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
             raise ConfigError(f"FailureMonitor dtype: expected a floating torch dtype, found {dtype!r}")
-        if getattr(head, "input_dim", None) != backbone.feature_dim:
+        width = sum(widths[k] for k in self.kind_parts)
+        if getattr(head, "input_dim", None) != width:
             raise ConfigError(
-                f"the detector head takes features of width {getattr(head, 'input_dim', None)}, but the "
-                f"backbone's latents have width {backbone.feature_dim} (feature_dim): the detector was trained "
-                "on another backbone's features"
+                f"the detector head takes features of width {getattr(head, 'input_dim', None)}, but "
+                f"{feature_kind!r} has width {width} (backbone feature_dim {backbone.feature_dim}"
+                + (f", pixels {pixel_size}² x 3" if "pixels" in self.kind_parts else "")
+                + "): the detector was trained on other features"
             )
         if frame_size is not None and (len(frame_size) != 2 or min(frame_size) < 1):
             raise ConfigError(f"FailureMonitor frame_size: expected (H, W) of positive ints, found {frame_size!r}")
@@ -202,6 +212,7 @@ class FailureMonitor:
         frame_size: tuple[int, int] | None = None,
         record_timings: bool = False,
         on_nonfinite: str = "raise",
+        pixel_size: int = 16,
     ) -> FailureMonitor:
         """Build a monitor from an ACPredictorModule checkpoint, a FailureDetectorModule checkpoint and an α.
 
@@ -215,8 +226,9 @@ class FailureMonitor:
                 predictor YAML config whose model.init_args.backbone is used. Its weights are replaced by
                 the checkpoint's.
             bands: a bands.json (or another checkpoint) to take the band from instead of detector_ckpt.
-            feature_kind: override the detector input recorded with the bands ("predicted" / "hidden").
-            device, dtype, frame_size, record_timings, on_nonfinite: see :class:`FailureMonitor`.
+            feature_kind: override the detector input recorded with the bands ("predicted", "hidden", or
+                kinds joined by "+", e.g. "hidden+pixels").
+            device, dtype, frame_size, record_timings, on_nonfinite, pixel_size: see :class:`FailureMonitor`.
         """
         bb = load_backbone(predictor_ckpt, backbone)
         module = load_detector_module(detector_ckpt)
@@ -260,6 +272,7 @@ class FailureMonitor:
             record_timings=record_timings,
             on_nonfinite=on_nonfinite,
             score_smoothing=smoothing,
+            pixel_size=pixel_size,
         )
 
     # -- the stream ------------------------------------------------------------------------------------
@@ -380,14 +393,20 @@ class FailureMonitor:
             _sync(self.device)
             t1 = time.perf_counter()
             timings["encoder"] = t1 - t0
-        if self.feature_kind == "hidden":
-            x = self.backbone.pool(tokens[None])  # (1, D)
-        else:
-            window = self._tokens.window_with(tokens)[None]  # (1, n, N, D), n = min(t + 1, K)
-            chunks = self._chunks.window_with(chunk_t)[None]  # (1, n, Hc, A)
-            states = None if state_t is None else self._states.window_with(state_t)[None]  # (1, n, S)
-            predicted = self.backbone.predict(window, chunks, states)  # (1, n, N, D)
-            x = self.backbone.pool(predicted[:, -1])  # (1, D)
+        parts = []  # the detector input, kind by kind in the trained order
+        for kind in self.kind_parts:
+            if kind == "hidden":
+                parts.append(self.backbone.pool(tokens[None]))  # (1, D)
+            elif kind == "pixels":  # the offline pixels kind: pooled_pixels of the stored uint8 frame
+                pooled = pooled_pixels(frame_t[None].cpu().numpy(), size=self.pixel_size)
+                parts.append(torch.from_numpy(pooled).to(device=self.device, dtype=tokens.dtype))  # (1, 3·size²)
+            else:
+                window = self._tokens.window_with(tokens)[None]  # (1, n, N, D), n = min(t + 1, K)
+                chunks = self._chunks.window_with(chunk_t)[None]  # (1, n, Hc, A)
+                states = None if state_t is None else self._states.window_with(state_t)[None]  # (1, n, S)
+                predicted = self.backbone.predict(window, chunks, states)  # (1, n, N, D)
+                parts.append(self.backbone.pool(predicted[:, -1]))  # (1, D)
+        x = parts[0] if len(parts) == 1 else torch.cat(parts, dim=-1)
         if clock:
             _sync(self.device)
             t2 = time.perf_counter()
@@ -408,7 +427,7 @@ class FailureMonitor:
         # 3. Commit: the call is accepted.
         t = self._t
         self._tokens.push(tokens)
-        if self.feature_kind != "hidden":
+        if "predicted" in self.kind_parts:
             self._chunks.push(chunk_t)
             if state_t is not None:
                 self._states.push(state_t)
