@@ -26,7 +26,10 @@ def test_shipped_eval_configs_parse(path):
     assert tuple(cfg.alphas) == PAPER_ALPHAS
     # The paper's three heads on both latents everywhere; cpu_small adds the small-data binned_linear head.
     heads = ("mlp", "lstm", "transformer") + (("binned_linear",) if path.stem == "cpu_small" else ())
-    assert {(m.head, m.features) for m in cfg.methods} == {(h, k) for h in heads for k in ("predicted", "hidden")}
+    pairs = {(h, k) for h in heads for k in ("predicted", "hidden")}
+    # cpu_small also reads z_h beside the pooled frame (its extraction config writes the pixels kind)
+    extra = {("binned_linear", "hidden+pixels")} if path.stem == "cpu_small" else set()
+    assert {(m.head, m.features) for m in cfg.methods} == pairs | extra
     if path.stem == "cpu_small":
         assert cfg.detector.rollout_score == "calibrated" and cfg.detector.module_args["standardize"]
         # Small data: the band's σ_t is the pointwise std over half the calibration successes (docs/quality.md).
@@ -58,8 +61,9 @@ def test_few_hundred_rollouts_overlay_changes_only_what_it_says():
         det = cfg.method_detector(m)
         assert det.refit_on_val and det.module_args["standardize"]  # every head refitted, inputs standardised
         assert det.module_args.get("score_smoothing") is None  # the raw per-call score at this size
-        if m.head == "binned_linear":
-            assert m.head_args == {"num_bins": 16} and det.module_args["optimizer"] == "lbfgs"
+        if m.head == "binned_linear":  # 16 bins on z, 8 beside the 768 pooled-pixel inputs
+            assert m.head_args == {"num_bins": 8 if "pixels" in m.features else 16}
+            assert det.module_args["optimizer"] == "lbfgs"
     # the band and the rest of cpu_small are untouched
     assert (cfg.modulation, cfg.split_fraction, cfg.detector.rollout_score) == ("std", 0.5, "calibrated")
     assert cfg.detector.max_epochs == base.detector.max_epochs and cfg.detector.lr == base.detector.lr
@@ -107,3 +111,13 @@ def test_missing_round_config_is_a_config_error(tmp_path):
 def test_figure_methods_must_be_configured_methods():
     with pytest.raises(ConfigError, match=r"figure_methods \['lstm/hidden'\] are not among the methods"):
         parse_eval_config(["--features", "x", "--figure_methods", "[lstm/hidden]"])
+
+
+def test_cpu_small_extraction_writes_the_kinds_its_eval_config_reads():
+    import yaml
+
+    cfg = parse_eval_config(["--config", str(ROOT / "configs/eval/cpu_small.yaml")])
+    needed = {k for m in cfg.methods for k in m.features.split("+")}
+    extract = yaml.safe_load((ROOT / "configs/extract/cpu_small.yaml").read_text())["model"]["init_args"]
+    written = {"hidden", "predicted"} | ({"pixels"} if extract.get("pixel_size") else set())
+    assert needed <= written and "pixels" in needed

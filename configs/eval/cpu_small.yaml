@@ -13,7 +13,7 @@ alphas: [0.02, 0.05, 0.10, 0.15, 0.20, 0.25, 0.30, 0.35, 0.40, 0.45, 0.50, 0.60,
 quantile: finite_sample             # band quantile: finite_sample (⌈(n+1)(1−α)⌉-th, guarantee) | linear (reference code)
 modulation: std                     # band width σ_t: std (pointwise std over set A) | tfunc (reference); docs/quality.md round 5
 split_fraction: 0.5                 # calib successes giving μ_t, σ_t (set A; the rest give q̂); 0.3 = reference split
-methods:                            # heads × feature kinds, all on identical splits; width 64 for ~100 rollouts
+methods:                            # heads × feature kinds ("a+b": concatenated per call), identical splits; width 64
   - {head: mlp, features: predicted, head_args: {hidden_dim: 64}}
   - {head: lstm, features: predicted, head_args: {hidden_dim: 64}}
   - {head: transformer, features: predicted, head_args: {hidden_dim: 64, ff_dim: 256}}
@@ -32,6 +32,12 @@ methods:                            # heads × feature kinds, all on identical s
     detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
   - head: binned_linear
     features: hidden
+    head_args: {num_bins: 8}
+    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
+  # the same head on z_h and the 16 x 16 pooled frame side by side (features from configs/extract/cpu_small.yaml,
+  # which writes `pixels`; docs/quality.md round 6: BalAcc ≥ 0.85 on every sim task from ~600 rollouts)
+  - head: binned_linear
+    features: hidden+pixels
     head_args: {num_bins: 8}
     detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
 detector:                           # training of every detector (FailureDetectorModule + FeatureDataModule)
