@@ -100,10 +100,12 @@ def test_datamodule_bad_input(features, tmp_path) -> None:
         FeatureDataModule(str(features), kind="latent")
     plain = tmp_path / "plain"
     write_synthetic_features(plain, 6, 4, seed=0)
-    with pytest.raises(DataError, match=r"requested feature kind 'policy' needs \['policy'\].*they hold \['hidden'"):
+    with pytest.raises(DataError, match=r"requested feature kind 'policy' is not in the shards, which hold \['hidden'"):
         FeatureDataModule(str(plain), kind="policy")
-    with pytest.raises(DataError, match=r"'hidden\+policy' needs \['policy'\]"):
+    with pytest.raises(DataError, match=r"'hidden\+policy' needs \['policy'\], not in the shards"):
         FeatureDataModule(str(plain), kind="hidden+policy")
+    with pytest.raises(DataError, match=r"'hidden\+pixels' needs \['pixels'\].*add_pixel_features"):
+        FeatureDataModule(str(plain), kind="hidden+pixels")
     for bad in ("hidden+", "hidden+hidden", "hidden,predicted"):
         with pytest.raises(ConfigError, match=r"data\.kind"):
             FeatureDataModule(str(plain), kind=bad)

@@ -28,7 +28,7 @@ def test_shipped_eval_configs_parse(path):
     heads = ("mlp", "lstm", "transformer") + (("binned_linear",) if path.stem == "cpu_small" else ())
     pairs = {(h, k) for h in heads for k in ("predicted", "hidden")}
     # cpu_small also reads z_h beside the pooled frame (its extraction config writes the pixels kind)
-    extra = {("binned_linear", "hidden+pixels")} if path.stem == "cpu_small" else set()
+    extra = {("binned_linear", f"{k}+pixels") for k in ("predicted", "hidden")} if path.stem == "cpu_small" else set()
     assert {(m.head, m.features) for m in cfg.methods} == pairs | extra
     if path.stem == "cpu_small":
         assert cfg.detector.rollout_score == "calibrated" and cfg.detector.module_args["standardize"]

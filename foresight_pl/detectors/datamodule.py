@@ -114,9 +114,16 @@ class FeatureDataModule(pl.LightningDataModule):
         self.index = read_feature_index(self.features_dir)
         absent = [k for k in self.kind_parts if k not in self.index.feature_dims]
         if absent:
+            what = "is not in the shards" if len(self.kind_parts) == 1 else f"needs {absent}, not in the shards"
+            hint = (
+                " (write them with `foresight extract ... --model.init_args.pixel_size 16`, or add them to these "
+                "features with foresight_pl.baselines.pixels.add_pixel_features)"
+                if "pixels" in absent
+                else ""
+            )
             raise DataError(
-                f"feature directory {self.features_dir}: requested feature kind {kind!r} needs {absent}, which the "
-                f"shards do not hold (they hold {self.index.kinds})"
+                f"feature directory {self.features_dir}: requested feature kind {kind!r} {what}, "
+                f"which hold {self.index.kinds}{hint}"
             )
         #: Width D of the chosen kind(s) (read from index.json, so a model can be sized before setup).
         self.feature_dim: int = sum(self.index.feature_dims[k] for k in self.kind_parts)
