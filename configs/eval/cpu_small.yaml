@@ -34,8 +34,13 @@ methods:                            # heads × feature kinds ("a+b": concatenate
     features: hidden
     head_args: {num_bins: 8}
     detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
-  # the same head on z_h and the 16 x 16 pooled frame side by side (features from configs/extract/cpu_small.yaml,
-  # which writes `pixels`; docs/quality.md round 6: BalAcc ≥ 0.85 on every sim task from ~600 rollouts)
+  # the same head on z_p / z_h and the 16 x 16 pooled frame side by side (features from
+  # configs/extract/cpu_small.yaml, which writes `pixels`; docs/quality.md round 6: BalAcc ≥ 0.85 on every sim
+  # task from ~600 rollouts, level with z alone at 150)
+  - head: binned_linear
+    features: predicted+pixels
+    head_args: {num_bins: 8}
+    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
   - head: binned_linear
     features: hidden+pixels
     head_args: {num_bins: 8}
