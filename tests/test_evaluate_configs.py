@@ -121,3 +121,14 @@ def test_cpu_small_extraction_writes_the_kinds_its_eval_config_reads():
     extract = yaml.safe_load((ROOT / "configs/extract/cpu_small.yaml").read_text())["model"]["init_args"]
     written = {"hidden", "predicted"} | ({"pixels"} if extract.get("pixel_size") else set())
     assert needed <= written and "pixels" in needed
+
+
+def test_demo_methods_read_only_what_the_demo_extraction_writes():
+    import yaml
+
+    cfg = parse_eval_config(
+        ["--config", str(ROOT / "configs/eval/cpu_small.yaml"), "--config", str(ROOT / "configs/demo/eval.yaml")]
+    )
+    needed = {k for m in cfg.methods for k in m.features.split("+")}
+    demo = yaml.safe_load((ROOT / "configs/demo/extract.yaml").read_text())["model"]["init_args"]
+    assert demo["pixel_size"] is None and needed == {"predicted", "hidden"}

@@ -7,3 +7,6 @@ trainer:
 data:
   init_args:
     num_workers: 0                 # decode in the main process: on 2 cores a worker only competes with the model
+model:
+  init_args:
+    pixel_size: null               # no pooled-pixel kind: the demo's methods read z only (z + pixels scored lower on its mixed set)
