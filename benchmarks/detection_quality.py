@@ -160,13 +160,14 @@ def main(argv: list[str] | None = None) -> int:
     cfg_args = [a for c in configs for a in ("--config", c)] + base + overrides
     cfg = parse_eval_config(cfg_args)
     heads = heads or list(head_templates(cfg))
-    dirs = {k: Path(args.features) for k in kinds if "pixels" not in k.split("+")}
-    if any("pixels" in k.split("+") for k in kinds) and not args.rollouts:
+    with_pixels = [k for k in kinds if "pixels" in k.split("+")]
+    if with_pixels and not args.rollouts:
         parser.error("the pixels kind needs --rollouts")
-    if "pixels" in kinds:
-        dirs["pixels"] = pixel_dir(out, args.rollouts, args.pixel_size, args.gray)
-    for k in kinds:
-        if "+" in k and "pixels" in k.split("+"):  # z_h / z_p with pixels: one directory holding both
+    dirs = {k: Path(args.features) for k in kinds if k not in with_pixels}
+    for k in with_pixels:  # pixels alone: their own shards; with z_h / z_p: one directory holding all of them
+        if k == "pixels":
+            dirs[k] = pixel_dir(out, args.rollouts, args.pixel_size, args.gray)
+        else:
             dirs[k] = features_with_pixels(out, args.features, args.rollouts, args.pixel_size, args.gray)
 
     rows: list[dict[str, Any]] = []

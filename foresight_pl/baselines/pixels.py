@@ -61,7 +61,12 @@ def add_pixel_features(
     needs its rollout, with one frame per call (DataError naming the episode otherwise); rollouts the feature
     directory does not hold (e.g. an extraction of some parts only) are not added.
     """
-    from foresight_pl.features.shards import iter_feature_episodes, read_feature_index, write_feature_shards
+    from foresight_pl.features.shards import (
+        EPISODE_FIELDS,
+        iter_feature_episodes,
+        read_feature_index,
+        write_feature_shards,
+    )
 
     out = Path(out_dir)
     if (out / "index.json").exists():
@@ -86,9 +91,7 @@ def add_pixel_features(
                     f"pixel features: episode {ep['episode_id']} has {ep['num_calls']} calls in {features_dir} "
                     f"but {len(pix)} frames in {rollouts}"
                 )
-            fields = {k: ep[k] for k in ("episode_id", "label", "task", "policy", "num_calls", "failure_onset",
-                                         "exec_horizon")}  # fmt: skip
-            yield {**fields, "features": {**ep["features"], "pixels": pix}}
+            yield {**{k: ep[k] for k in EPISODE_FIELDS}, "features": {**ep["features"], "pixels": pix}}
 
     info = {**dict(index.backbone or {}), "pixels": {"size": int(size), "channels": 1 if gray else 3,
                                                       "source": str(rollouts)}}  # fmt: skip

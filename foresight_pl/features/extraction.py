@@ -19,8 +19,6 @@ from pathlib import Path
 from typing import Any
 
 import lightning.pytorch as pl
-import numpy as np
-import torch
 from lightning.pytorch.callbacks import BasePredictionWriter
 from torch.utils.data import DataLoader, IterableDataset
 
@@ -223,9 +221,7 @@ class FeatureExtractor(pl.LightningModule):
         if self.pixel_size is not None:
             from foresight_pl.baselines.probes import pooled_pixels
 
-            frames = batch["frames"]
-            frames = frames.cpu().numpy() if isinstance(frames, torch.Tensor) else np.asarray(frames)
-            record["pixels"] = pooled_pixels(frames, size=self.pixel_size)
+            record["pixels"] = pooled_pixels(batch["frames"], size=self.pixel_size)
         if record.get("policy_features") is None:
             record.pop("policy_features", None)
         return record

@@ -44,4 +44,4 @@ def concat_kinds(features: Mapping[str, np.ndarray], parts: Sequence[str], where
         raise DataError(f"{where}: the kinds must have one row per call, found lengths {lengths}")
     if len(parts) == 1:
         return np.ascontiguousarray(features[parts[0]])
-    return np.ascontiguousarray(np.concatenate([np.asarray(features[p]) for p in parts], axis=1))
+    return np.concatenate([features[p] for p in parts], axis=1)  # a new, contiguous array

@@ -28,7 +28,7 @@ import torch
 
 from foresight_pl.backbones.base import Backbone
 from foresight_pl.backbones.checkpoints import check_state_dict
-from foresight_pl.baselines.probes import pooled_pixels
+from foresight_pl.baselines.probes import pool_frames
 from foresight_pl.conformal.functional import Band
 from foresight_pl.detectors.base import DetectorHead
 from foresight_pl.detectors.smoothing import check_smoothing, smooth_step
@@ -397,9 +397,8 @@ class FailureMonitor:
         for kind in self.kind_parts:
             if kind == "hidden":
                 parts.append(self.backbone.pool(tokens[None]))  # (1, D)
-            elif kind == "pixels":  # the offline pixels kind: pooled_pixels of the stored uint8 frame
-                pooled = pooled_pixels(frame_t[None].cpu().numpy(), size=self.pixel_size)
-                parts.append(torch.from_numpy(pooled).to(device=self.device, dtype=tokens.dtype))  # (1, 3·size²)
+            elif kind == "pixels":  # the offline pixels kind, pooled on the device from the uint8 frame
+                parts.append(pool_frames(frame_t[None], self.pixel_size).to(tokens.dtype))  # (1, 3·size²)
             else:
                 window = self._tokens.window_with(tokens)[None]  # (1, n, N, D), n = min(t + 1, K)
                 chunks = self._chunks.window_with(chunk_t)[None]  # (1, n, Hc, A)
