@@ -161,3 +161,12 @@ def test_pixel_kind_is_block_means_and_add_pixel_features_matches_extraction(tin
     write_feature_shards([stray], tmp_path / "stray", backbone_info=plain.backbone_info())
     with pytest.raises(DataError, match=r"1 episodes of .*stray have no rollout in .*not_a_rollout"):
         add_pixel_features(tmp_path / "stray", tiny_rollouts, tmp_path / "stray_px", size=8)
+    first = records[0][1]
+    short = {**first, "num_calls": first["num_calls"] - 1, "hidden": first["hidden"][:-1],
+             "predicted": first["predicted"][:-1]}  # fmt: skip
+    write_feature_shards([short], tmp_path / "short", backbone_info=plain.backbone_info())
+    with pytest.raises(DataError, match=rf"episode {first['episode_id']} has {first['num_calls'] - 1} calls .* but "
+                                        rf"{first['num_calls']} frames"):  # fmt: skip
+        add_pixel_features(tmp_path / "short", tiny_rollouts, tmp_path / "short_px", size=8)
+    with pytest.raises(DataError, match=r"zpx already holds a feature index"):
+        add_pixel_features(tmp_path / "z", tiny_rollouts, tmp_path / "zpx", size=8)

@@ -287,6 +287,8 @@ def test_hidden_plus_pixels_detector_matches_offline(pipeline):
         FailureMonitor.from_checkpoints(pipeline["predictor"], out / "best.ckpt", alpha=0.5)  # wrong pixel_size
     with pytest.raises(ConfigError, match=r"feature_kind: expected kinds from \['predicted', 'hidden', 'pixels'\]"):
         FailureMonitor(monitor.backbone, monitor.head, None, feature_kind="hidden+policy")
+    with pytest.raises(ConfigError, match=r"FailureMonitor pixel_size: expected a positive integer, found 0"):
+        FailureMonitor(monitor.backbone, monitor.head, None, feature_kind="hidden+pixels", pixel_size=0)
 
 
 def test_dtype_option(pipeline):
