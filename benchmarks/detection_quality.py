@@ -104,10 +104,10 @@ def run_probes(features: Path, kind: str, splits_file: Path, cfg, probe_parts: l
                                   task=e["task"], policy=e["policy"], exec_horizon=int(e["exec_horizon"] or 1),
                                   failure_onset=e["failure_onset"])
                 )  # fmt: skip
-            # The same band settings as the heads' ConformalCalibration (quantile, modulation, split, seed).
+            # The same band settings as the heads' ConformalCalibration (quantile, modulation, split, scheme, seed).
             for b in fit_bands(
                 calib_curves, cfg.alphas, quantile=cfg.quantile, modulation=cfg.modulation,
-                split_fraction=cfg.split_fraction, seed=cfg.detector.seed,
+                split_fraction=cfg.split_fraction, seed=cfg.detector.seed, scheme=cfg.band_scheme,
             ):  # fmt: skip
                 out_bands.append(FoldBand(label, fold, b, {"n_calib": b.n_calib}))
     return out_eps, out_bands

@@ -57,3 +57,31 @@ def test_evaluate_fits_bands_with_the_configured_settings_on_smoothed_scores(tmp
 def test_split_fraction_outside_the_unit_interval_is_refused(bad):
     with pytest.raises(ConfigError, match="split_fraction"):
         EvalConfig(features="x", split_fraction=bad).validate()
+
+
+def test_evaluate_band_scheme_jackknife_reaches_every_band(tmp_path, feature_set, one_thread):
+    from foresight_pl.evaluation.protocol import run_evaluation
+
+    features, splits = feature_set("bandjk", num_episodes=96, dim=5, seed=5)
+    cfg = EvalConfig(
+        features=str(features), splits=str(splits), output_dir=str(tmp_path / "eval"), folds=[0], alphas=[0.2, 0.5],
+        methods=[MethodConfig(head="binned_linear", features="hidden", head_args={"num_bins": 2})], figures=False,
+        progress=False, modulation="std", band_scheme="jackknife",
+        detector=DetectorTrainingConfig(max_epochs=2, batch_size=8, lr=1e-2, num_threads=1),
+    )  # fmt: skip
+    run = run_evaluation(cfg.validate()).run["runs"][0]
+    payload = json.loads(Path(run["bands"]).read_text())
+    module = FailureDetectorModule.load_from_checkpoint(run["checkpoint"], map_location="cpu")
+    eps = {e["episode_id"]: e for e in iter_feature_episodes(features, kinds=["hidden"])}
+    calib = [i for i in Splits.from_path(splits).episodes(0, "calib") if int(eps[i]["label"]) == 0]
+    raw = module.score_episodes([{"x": torch.as_tensor(np.asarray(eps[i]["features"]["hidden"]))} for i in calib])
+    expected = fit_bands(raw, [0.2, 0.5], modulation="std", scheme="jackknife")
+    assert payload["scheme"] == "jackknife"
+    for band, ref in zip(payload["bands"], expected):
+        assert band["scheme"] == "jackknife" and band["n_mean"] == band["n_score"] == len(calib)
+        np.testing.assert_allclose([float(v) for v in band["delta"]], ref.delta, atol=1e-5)
+
+
+def test_unknown_band_scheme_is_refused():
+    with pytest.raises(ConfigError, match="band_scheme"):
+        EvalConfig(features="x", band_scheme="loo").validate()  # type: ignore[arg-type]

@@ -116,7 +116,7 @@ def _bands(cfg: Any, label: str, fold: int, calibration: str, succ: list[np.ndar
     if calibration == "fcp":
         fitted = fit_bands(
             succ, cfg.alphas, quantile=cfg.quantile, modulation=cfg.modulation, split_fraction=cfg.split_fraction,
-            seed=cfg.detector.seed,
+            seed=cfg.detector.seed, scheme=cfg.band_scheme,
         )  # fmt: skip
         return [FoldBand(label, fold, b, {"q_hat": _enc(b.q_hat), "n_calib": b.n_calib}) for b in fitted]
     maxima = np.array([float(np.max(s)) for s in succ])

@@ -12,7 +12,7 @@ import lightning.pytorch as pl
 import torch
 
 from foresight_pl.conformal.alphas import PAPER_ALPHAS, check_alphas
-from foresight_pl.conformal.functional import Band, fit_bands, successes_only
+from foresight_pl.conformal.functional import SCHEMES, Band, fit_bands, successes_only
 from foresight_pl.data.io import write_json_atomic
 from foresight_pl.errors import CheckpointError, ConfigError, DataError
 from foresight_pl.io.checkpoints import safe_load
@@ -36,6 +36,8 @@ class ConformalCalibration(pl.Callback):
         quantile: ``finite_sample`` (rank ⌈(n+1)(1−α)⌉, guarantee) or ``linear`` (reference code).
         modulation: σ_t as ``tfunc`` (the reference) or ``std``.
         split_fraction: share of the calibration successes used for μ_t and σ_t (the rest give q̂).
+        scheme: ``split`` (sets A and B, the paper) or ``jackknife`` (every success gives μ, σ and a
+            leave-one-out score; for ~10 calibration successes, docs/conformal.md).
         seed: seed of the A/B split of the calibration successes.
         batch_size: episodes per scoring batch.
     """
@@ -48,6 +50,7 @@ class ConformalCalibration(pl.Callback):
         split_fraction: float = 0.3,
         seed: int = 0,
         batch_size: int = 64,
+        scheme: str = "split",
     ) -> None:
         super().__init__()
         self.alphas = list(check_alphas(alphas, "ConformalCalibration alphas"))
@@ -56,8 +59,11 @@ class ConformalCalibration(pl.Callback):
                 f"ConformalCalibration: quantile must be finite_sample|linear and modulation tfunc|std, "
                 f"found {quantile!r}, {modulation!r}"
             )
+        if scheme not in SCHEMES:
+            raise ConfigError(f"ConformalCalibration: scheme must be one of {list(SCHEMES)}, found {scheme!r}")
         self.quantile = quantile
         self.modulation = modulation
+        self.scheme = scheme
         self.split_fraction = split_fraction
         self.seed = seed
         self.batch_size = batch_size
@@ -115,6 +121,7 @@ class ConformalCalibration(pl.Callback):
             modulation=self.modulation,
             split_fraction=self.split_fraction,
             seed=self.seed,
+            scheme=self.scheme,
         )
         hp = dict(pl_module.hparams)
         return {
@@ -129,6 +136,7 @@ class ConformalCalibration(pl.Callback):
             "quantile": self.quantile,
             "modulation": self.modulation,
             "split_fraction": self.split_fraction,
+            "scheme": self.scheme,
             "seed": self.seed,
             "n_calib_episodes": len(episodes),
             "n_calib_successes": len(succ),

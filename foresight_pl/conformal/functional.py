@@ -14,6 +14,13 @@ to fail. The steps of :func:`fit_band`:
    code of FAIL-Detect and SAFE);
 6. δ_t = μ_t + q̂·σ_t for t < L, held at δ_{L-1} beyond the calibrated horizon.
 
+``scheme="jackknife"`` replaces steps 2–4 for small calibration sets (docs/conformal.md): every success
+gives a score, r_i = max_t (s_i(t) − μ_t^(−i)) / σ_t^(−i) with μ, σ from the *other* successes, and μ_t, σ_t
+of the band come from all of them, so no success is spent on only one of the two jobs. A fresh success
+compared with μ, σ of all n is scored like each r_i (against stats of successes other than itself; the
+r_i use n − 1 of them, which makes them slightly larger), so the false-alarm rate stays at about α
+(measured in tests/test_conformal_jackknife.py); unlike the split it is not a finite-sample guarantee.
+
 An alarm is the first t with s(t) ≥ δ_t (inclusive, as both references), and it latches.
 """
 
@@ -34,9 +41,12 @@ from foresight_pl.errors import ConfigError, DataError
 
 QuantileMode = Literal["finite_sample", "linear"]
 Modulation = Literal["tfunc", "std"]
+Scheme = Literal["split", "jackknife"]
 Overflow = Literal["inf", "error"]
 QUANTILE_MODES: tuple[str, ...] = ("finite_sample", "linear")
 MODULATIONS: tuple[str, ...] = ("tfunc", "std")
+#: split: sets A and B (the paper, finite-sample guarantee); jackknife: every success in both, leave-one-out.
+SCHEMES: tuple[str, ...] = ("split", "jackknife")
 #: Added to σ_t so that a step where every trajectory of A agrees does not divide by zero (as the reference).
 SIGMA_EPS = 1e-8
 
@@ -245,6 +255,7 @@ class Band:
     split_fraction: float = 0.3
     seed: int | None = 0
     shuffle: bool = True
+    scheme: str = "split"
     extra: dict = field(default_factory=dict)
 
     @property
@@ -278,6 +289,7 @@ class Band:
             "split_fraction": self.split_fraction,
             "seed": self.seed,
             "shuffle": self.shuffle,
+            "scheme": self.scheme,
             "horizon": self.horizon,
             "mu": [float(v) for v in self.mu],
             "sigma": [float(v) for v in self.sigma],
@@ -303,6 +315,7 @@ class Band:
                 split_fraction=float(d.get("split_fraction", 0.3)),
                 seed=d.get("seed"),
                 shuffle=bool(d.get("shuffle", True)),
+                scheme=str(d.get("scheme", "split")),
                 extra=dict(d.get("extra", {})),
             )
         except KeyError as err:
@@ -359,6 +372,7 @@ def fit_band(
     shuffle: bool = True,
     horizon: int | None = None,
     overflow: Overflow = "inf",
+    scheme: Scheme = "split",
 ) -> Band:
     """Fit δ_t on calibration successes: N trajectories (T_i,) (or an (N, T) array) -> Band over L = max T_i.
 
@@ -375,6 +389,7 @@ def fit_band(
         shuffle=shuffle,
         horizon=horizon,
         overflow=overflow,
+        scheme=scheme,
     )[0]
 
 
@@ -389,15 +404,19 @@ def fit_bands(
     shuffle: bool = True,
     horizon: int | None = None,
     overflow: Overflow = "inf",
+    scheme: Scheme = "split",
 ) -> list[Band]:
     """One band per α, all from the same A/B split of the same successes (see :func:`fit_band`)."""
     alphas = list(check_alphas(alphas, "alphas"))
     _check_choice(quantile, QUANTILE_MODES, "quantile")
     _check_choice(modulation, MODULATIONS, "modulation")
+    _check_choice(scheme, SCHEMES, "scheme")
     seqs = as_trajectories(success_scores)
     if not seqs:
         raise DataError("calibration successes: no trajectories to fit the band on (the set is empty)")
     padded = pad_last_value(seqs, horizon)
+    if scheme == "jackknife":
+        return _jackknife_bands(padded, alphas, quantile, modulation, overflow, [len(x) for x in seqs])
     # std needs two trajectories in A: with few successes (n = 3, f = 0.5 gives n1 = 1) A takes a second one.
     min_first = 2 if modulation == "std" else 1
     idx_a, idx_b = split_calibration(
@@ -429,6 +448,51 @@ def fit_bands(
                 extra={"calib_lengths": {"min": min(map(len, seqs)), "max": max(map(len, seqs))}},
             )
         )
+    return bands
+
+
+def _modulation(set_a: np.ndarray, mu: np.ndarray, modulation: str, alpha: float) -> np.ndarray:
+    """σ_t of one mean part: (n1, T), (T,) -> (T,)."""
+    return tfunc_modulation(set_a, mu, alpha) if modulation == "tfunc" else std_modulation(set_a)
+
+
+def jackknife_scores(padded: np.ndarray, modulation: str, alpha: float) -> np.ndarray:
+    """Leave-one-out scores r_i = max_t (s_i − μ^(−i)) / σ^(−i): (n, T) -> (n,); μ, σ over the other n − 1."""
+    n = padded.shape[0]
+    r = np.empty(n, dtype=np.float64)
+    for i in range(n):
+        others = np.delete(padded, i, axis=0)
+        mu = mean_function(others)
+        r[i] = nonconformity_scores(padded[i : i + 1], mu, _modulation(others, mu, modulation, alpha))[0]
+    return r
+
+
+def _jackknife_bands(
+    padded: np.ndarray, alphas: list[float], quantile: str, modulation: str, overflow: str, lengths: list[int]
+) -> list[Band]:
+    """Bands of scheme ``jackknife``: q̂ from the leave-one-out scores, μ and σ over all successes."""
+    n = padded.shape[0]
+    fewest = 3 if modulation == "std" else 2  # each leave-one-out part needs what its modulation needs
+    if n < fewest:
+        raise DataError(
+            f"band scheme 'jackknife' with modulation {modulation!r} needs at least {fewest} calibration "
+            f"successes, found {n}"
+        )
+    mu = mean_function(padded)
+    bands = []
+    for alpha in alphas:
+        r = jackknife_scores(padded, modulation, alpha)
+        q_hat = conformal_quantile(r, alpha, quantile, overflow)  # type: ignore[arg-type]
+        sigma = _modulation(padded, mu, modulation, alpha)
+        delta = mu + q_hat * sigma if math.isfinite(q_hat) else np.full_like(mu, math.inf)
+        bands.append(
+            Band(
+                alpha=alpha, mu=mu, sigma=sigma, q_hat=q_hat, delta=delta, quantile=quantile,
+                modulation=modulation, n_calib=n, n_mean=n, n_score=n, split_fraction=0.0, seed=None,
+                shuffle=False, scheme="jackknife",
+                extra={"calib_lengths": {"min": min(lengths), "max": max(lengths)}},
+            )
+        )  # fmt: skip
     return bands
 
 

@@ -154,6 +154,8 @@ class EvalConfig:
     """Band width σ_t: tfunc (the reference) or std (pointwise std over the mean part); docs/conformal.md."""
     split_fraction: float = 0.3
     """Share of the calibration successes that give μ_t, σ_t (the rest give q̂); 0.3 is the reference split."""
+    band_scheme: Literal["split", "jackknife"] = "split"
+    """split: sets A / B (the paper, finite-sample guarantee); jackknife: leave-one-out, all successes in both."""
     detector: DetectorTrainingConfig = field(default_factory=DetectorTrainingConfig)
     """Detector training settings shared by every method."""
     predictor: PredictorConfig = field(default_factory=PredictorConfig)
@@ -180,6 +182,8 @@ class EvalConfig:
             raise ConfigError(
                 f"evaluate config: `split_fraction` must lie strictly between 0 and 1, found {self.split_fraction!r}"
             )
+        if self.band_scheme not in ("split", "jackknife"):
+            raise ConfigError(f"evaluate config: `band_scheme` must be split or jackknife, found {self.band_scheme!r}")
         from foresight_pl.baselines.runner import check_baseline_config
 
         for b in self.baselines:

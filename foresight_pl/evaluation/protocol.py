@@ -180,7 +180,7 @@ def _ensemble_scores(cfg: EvalConfig, members: list[_Member], test: list, calib:
     c = members[0].fit.calib
     bands = fit_bands(
         calib_scores, cfg.alphas, quantile=c.quantile, modulation=c.modulation, split_fraction=c.split_fraction,
-        seed=c.seed,
+        seed=c.seed, scheme=c.scheme,
     )  # fmt: skip
     return scores, calib_scores, bands
 
@@ -300,7 +300,7 @@ def _fit_detector(
     ckpt = ModelCheckpoint(dirpath=run_dir, filename="best", monitor=monitor, mode="max", save_top_k=1)
     calib = ConformalCalibration(
         alphas=cfg.alphas, quantile=cfg.quantile, modulation=cfg.modulation, split_fraction=cfg.split_fraction,
-        seed=det.seed,
+        seed=det.seed, scheme=cfg.band_scheme,
     )  # fmt: skip
     callbacks: list[Any] = [ckpt, calib]
     if det.patience is not None and refit_epochs is None:
