@@ -121,6 +121,20 @@ def head_templates(cfg) -> dict[str, Any]:
     return found
 
 
+def method_template(cfg, head: str, kind: str) -> Any:
+    """The config's method for this head on this kind, else its first method with the head, else a plain one.
+
+    So a benchmark of an overlay runs each (head, kind) with the settings the overlay gives it (e.g. 16 bins on
+    z_h, 8 on z_h + pixels), and a kind the config does not list with the head's first settings.
+    """
+    from foresight_pl.evaluation.config import MethodConfig
+
+    for m in cfg.methods:
+        if m.head == head and m.features == kind:
+            return m
+    return head_templates(cfg).get(head, MethodConfig(head=head))
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run probes and heads, print and write the side-by-side table."""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -190,7 +204,6 @@ def main(argv: list[str] | None = None) -> int:
                          "summary": m["summary"], "alpha": m["chosen_alpha"]})  # fmt: skip
         print(f"probes: {time.perf_counter() - t0:.1f} s", flush=True)
     if not args.no_heads:
-        templates = head_templates(cfg)
         groups: dict[Path, list[str]] = {}
         for kind in kinds:
             groups.setdefault(dirs[kind], []).append(kind)
@@ -199,10 +212,9 @@ def main(argv: list[str] | None = None) -> int:
 
             gcfg = parse_eval_config([*cfg_args, "--output_dir", str(out / f"heads-{'-'.join(group_kinds)}")])
             gcfg.features = str(d)
-            plain = {h: MethodConfig(head=h) for h in heads}  # a head named on --heads but not in the config
             gcfg.methods = [
-                MethodConfig(head=h, features=k, head_args=dict(templates.get(h, plain[h]).head_args),
-                             detector=dict(templates.get(h, plain[h]).detector))
+                MethodConfig(head=h, features=k, head_args=dict(method_template(cfg, h, k).head_args),
+                             detector=dict(method_template(cfg, h, k).detector))
                 for k in group_kinds for h in heads
             ]  # fmt: skip
             gcfg.figure_methods = None

@@ -132,3 +132,20 @@ def test_demo_methods_read_only_what_the_demo_extraction_writes():
     needed = {k for m in cfg.methods for k in m.features.split("+")}
     demo = yaml.safe_load((ROOT / "configs/demo/extract.yaml").read_text())["model"]["init_args"]
     assert demo["pixel_size"] is None and needed == {"predicted", "hidden"}
+
+
+def test_detection_quality_benchmark_runs_each_kind_with_the_configs_own_settings_for_it():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("detection_quality", ROOT / "benchmarks/detection_quality.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    cfg = parse_eval_config(
+        ["--config", str(ROOT / "configs/eval/cpu_small.yaml"),
+         "--config", str(ROOT / "configs/eval/overlays/few_hundred_rollouts.yaml")]
+    )  # fmt: skip
+    template = bench.method_template
+    bins = {k: template(cfg, "binned_linear", k).head_args["num_bins"] for k in ("hidden", "hidden+pixels")}
+    assert bins == {"hidden": 16, "hidden+pixels": 8}  # the overlay's own row for each kind
+    assert bench.method_template(cfg, "binned_linear", "pixels").head_args == {"num_bins": 16}  # unlisted: first row
+    assert bench.method_template(cfg, "my_head", "hidden").head == "my_head"  # a head the config lacks: plain
