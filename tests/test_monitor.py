@@ -275,8 +275,11 @@ def test_hidden_plus_pixels_detector_matches_offline(pipeline):
     )  # fmt: skip
     trainer.fit(module, datamodule=dm)
     assert load_bands(out / "best.ckpt").payload["feature_kind"] == "hidden+pixels"
-    monitor = FailureMonitor.from_checkpoints(pipeline["predictor"], out / "best.ckpt", alpha=0.5, pixel_size=8)
-    assert monitor.kind_parts == ["hidden", "pixels"]
+    # the pooled frame's side is read from the head's input width (8 here), or given as the extraction's
+    monitor = FailureMonitor.from_checkpoints(pipeline["predictor"], out / "best.ckpt", alpha=0.5)
+    assert monitor.kind_parts == ["hidden", "pixels"] and monitor.pixel_size == 8
+    given = FailureMonitor.from_checkpoints(pipeline["predictor"], out / "best.ckpt", alpha=0.5, pixel_size=8)
+    assert given.pixel_size == 8
     ep = pipeline["episodes"]["ep00005"]
     blocks = ep.frames.astype(np.float64).reshape(ep.num_calls, 8, 8, 8, 8, 3).mean(axis=(2, 4)) / 255.0
     x = np.concatenate([pipeline["records"]["ep00005"]["hidden"], blocks.reshape(ep.num_calls, -1)], axis=1)
@@ -284,7 +287,10 @@ def test_hidden_plus_pixels_detector_matches_offline(pipeline):
     steps = _replay(monitor, ep)
     np.testing.assert_allclose([s.score for s in steps], ref, atol=1e-5, rtol=0)
     with pytest.raises(ConfigError, match=r"'hidden\+pixels' has width .*pixels 16² x 3"):
-        FailureMonitor.from_checkpoints(pipeline["predictor"], out / "best.ckpt", alpha=0.5)  # wrong pixel_size
+        FailureMonitor.from_checkpoints(pipeline["predictor"], out / "best.ckpt", alpha=0.5, pixel_size=16)
+    z_only = FailureMonitor.from_checkpoints(pipeline["predictor"], pipeline["detectors"]["lstm"])
+    with pytest.raises(ConfigError, match=r"values are left, not 3 · size² for a pooled frame"):
+        FailureMonitor(z_only.backbone, z_only.head, None, feature_kind="hidden+pixels")  # nothing left for pixels
     with pytest.raises(ConfigError, match=r"feature_kind: expected kinds from \['predicted', 'hidden', 'pixels'\]"):
         FailureMonitor(monitor.backbone, monitor.head, None, feature_kind="hidden+policy")
     with pytest.raises(ConfigError, match=r"FailureMonitor pixel_size: expected a positive integer, found 0"):

@@ -42,8 +42,9 @@ def _parser() -> ArgumentParser:
     rp.add_argument(
         "--pixel-size",
         type=int,
-        default=16,
-        help="pooled-pixel grid of a detector on a 'pixels' kind (e.g. hidden+pixels): the extraction's pixel_size",
+        default=None,
+        help="pooled-pixel grid of a detector on a 'pixels' kind (e.g. hidden+pixels): the extraction's "
+        "pixel_size (default: read from the detector's input width)",
     )
     rp.add_argument("--summary", action="store_true", help="print only the summary, not one line per call")
     rp.add_argument("--figure", help="write the score curve with delta_t over a frame strip to this PNG")

@@ -98,6 +98,19 @@ class _Ring:
         self.count = min(self.count + 1, self.capacity)
 
 
+def _pixel_size_of(input_dim: int | None, parts: Sequence[str], feature_dim: int) -> int:
+    """Side of the pooled frame a head on z + pixels was trained with, from its input width."""
+    rest = (input_dim or 0) - feature_dim * sum(k != "pixels" for k in parts)
+    size = math.isqrt(max(rest, 0) // 3)
+    if rest <= 0 or 3 * size * size != rest:
+        raise ConfigError(
+            f"the detector head takes features of width {input_dim}: after {'+'.join(parts)}'s latents "
+            f"({feature_dim} each) {rest} values are left, not 3 · size² for a pooled frame; "
+            "pass the extraction's pixel_size"
+        )
+    return size
+
+
 def _sync(device: torch.device) -> None:
     if device.type == "cuda":
         torch.cuda.synchronize(device)
@@ -123,7 +136,8 @@ class FailureMonitor:
             accepts the call as a crossing (score nan, alarm latched), for a loop that only reads alarms.
         score_smoothing: the detector's causal score smoothing factor (``model.score_smoothing``; the band was
             fitted on scores smoothed so), None for none. ``from_checkpoints`` reads it from the bands.
-        pixel_size: side of the pooled-pixel grid of the ``pixels`` kind (the extraction's ``pixel_size``).
+        pixel_size: side of the pooled-pixel grid of the ``pixels`` kind (the extraction's ``pixel_size``);
+            None: read from the head's input width (what is left after z_p / z_h is 3 · size²).
     """
 
     def __init__(
@@ -139,7 +153,7 @@ class FailureMonitor:
         record_timings: bool = False,
         on_nonfinite: str = "raise",
         score_smoothing: float | None = None,
-        pixel_size: int = 16,
+        pixel_size: int | None = None,
     ) -> None:
         self.score_smoothing = check_smoothing(score_smoothing, "FailureMonitor score_smoothing")
         if on_nonfinite not in ON_NONFINITE:
@@ -151,10 +165,14 @@ class FailureMonitor:
 
         # The monitor computes world-model latents and pooled frames; policy embeddings come from the policy.
         self.kind_parts = kind_parts(feature_kind, "FailureMonitor feature_kind", FEATURE_KINDS)
-        if not isinstance(pixel_size, int) or isinstance(pixel_size, bool) or pixel_size < 1:
+        if pixel_size is None and "pixels" in self.kind_parts:
+            pixel_size = _pixel_size_of(getattr(head, "input_dim", None), self.kind_parts, backbone.feature_dim)
+        bad_size = not isinstance(pixel_size, int) or isinstance(pixel_size, bool) or pixel_size < 1
+        if pixel_size is not None and bad_size:
             raise ConfigError(f"FailureMonitor pixel_size: expected a positive integer, found {pixel_size!r}")
-        self.pixel_size = int(pixel_size)
-        widths = {"predicted": backbone.feature_dim, "hidden": backbone.feature_dim, "pixels": 3 * pixel_size**2}
+        self.pixel_size = None if pixel_size is None else int(pixel_size)
+        pixel_width = 3 * (pixel_size or 0) ** 2
+        widths = {"predicted": backbone.feature_dim, "hidden": backbone.feature_dim, "pixels": pixel_width}
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
             raise ConfigError(f"FailureMonitor dtype: expected a floating torch dtype, found {dtype!r}")
         width = sum(widths[k] for k in self.kind_parts)
@@ -212,7 +230,7 @@ class FailureMonitor:
         frame_size: tuple[int, int] | None = None,
         record_timings: bool = False,
         on_nonfinite: str = "raise",
-        pixel_size: int = 16,
+        pixel_size: int | None = None,
     ) -> FailureMonitor:
         """Build a monitor from an ACPredictorModule checkpoint, a FailureDetectorModule checkpoint and an α.
 
