@@ -122,9 +122,12 @@ def test_binned_linear_config_fits_through_the_console_script(features: Path, tm
     module = FailureDetectorModule.load_from_checkpoint(ckpt)
     assert module.hparams.head == "binned_linear" and module.hparams.standardize and module.bands
     assert module.hparams.optimizer == "lbfgs" and module.hparams.weight_decay == 1e-4
-    # its band: σ_t = pointwise std over half the calibration successes (the cpu_small band, docs/quality.md)
+    # its band: σ_t = pointwise std over every calibration success, scores leave-one-out (the cpu_small band)
     bands = BandSet(module.bands).bands
-    assert {(b.modulation, b.n_mean) for b in bands} == {("std", bands[0].n_calib // 2)}
+    assert {(b.modulation, b.scheme, b.n_mean, b.n_score) for b in bands} == {
+        ("std", "jackknife", bands[0].n_calib, bands[0].n_calib)
+    }
+    assert module.bands["scheme"] == "jackknife"
     # ... fitted on the smoothed score the detector gives (the monitor checks the two agree)
     assert module.hparams.score_smoothing == 0.3 and module.bands["score_smoothing"] == 0.3
     inner = module.head.inner

@@ -27,13 +27,15 @@ def test_shipped_eval_configs_parse(path):
     # The paper's three heads on both latents everywhere; cpu_small adds the small-data binned_linear head.
     heads = ("mlp", "lstm", "transformer") + (("binned_linear",) if path.stem == "cpu_small" else ())
     pairs = {(h, k) for h in heads for k in ("predicted", "hidden")}
-    # cpu_small also reads z_h beside the pooled frame (its extraction config writes the pixels kind)
-    extra = {("binned_linear", f"{k}+pixels") for k in ("predicted", "hidden")} if path.stem == "cpu_small" else set()
+    # cpu_small also reads the pooled frame, alone and beside z (its extraction config writes the pixels kind)
+    pixel_kinds = ("pixels", "predicted+pixels", "hidden+pixels")
+    extra = {("binned_linear", k) for k in pixel_kinds} if path.stem == "cpu_small" else set()
     assert {(m.head, m.features) for m in cfg.methods} == pairs | extra
     if path.stem == "cpu_small":
         assert cfg.detector.rollout_score == "calibrated" and cfg.detector.module_args["standardize"]
-        # Small data: the band's σ_t is the pointwise std over half the calibration successes (docs/quality.md).
-        assert (cfg.modulation, cfg.split_fraction) == ("std", 0.5)
+        # Small data: the band's σ_t is the pointwise std, every calibration success used leave-one-out
+        # (docs/quality.md rounds 5 and 7).
+        assert (cfg.modulation, cfg.split_fraction, cfg.band_scheme) == ("std", 0.5, "jackknife")
         # binned_linear alone is fitted by full-batch L-BFGS and refitted on train + val; the paper's heads keep Adam.
         for m in cfg.methods:
             det = cfg.method_detector(m)
@@ -43,8 +45,8 @@ def test_shipped_eval_configs_parse(path):
             # ... and scored by the causal average of its per-call probability (a = 0.3); the paper's heads raw.
             assert det.module_args.get("score_smoothing") == (0.3 if lbfgs else None)
     else:
-        # The paper's benchmarks keep the reference band (FAIL-Detect / SAFE: Tfunc, 30 % for μ_t, σ_t).
-        assert (cfg.modulation, cfg.split_fraction) == ("tfunc", 0.3)
+        # The paper's benchmarks keep the reference band (FAIL-Detect / SAFE: Tfunc, 30 % for μ_t, σ_t, split).
+        assert (cfg.modulation, cfg.split_fraction, cfg.band_scheme) == ("tfunc", 0.3, "split")
     if cfg.predictor.mode == "per_fold":
         assert (ROOT / cfg.predictor.fit_config).is_file() and (ROOT / cfg.predictor.extract_config).is_file()
         assert cfg.detector.max_epochs == 300 and cfg.detector.batch_size == 512 and cfg.detector.lr == 1e-4
@@ -65,7 +67,7 @@ def test_few_hundred_rollouts_overlay_changes_only_what_it_says():
             assert m.head_args == {"num_bins": 8 if "pixels" in m.features else 16}
             assert det.module_args["optimizer"] == "lbfgs"
     # the band and the rest of cpu_small are untouched
-    assert (cfg.modulation, cfg.split_fraction, cfg.detector.rollout_score) == ("std", 0.5, "calibrated")
+    assert (cfg.modulation, cfg.band_scheme, cfg.detector.rollout_score) == ("std", "jackknife", "calibrated")
     assert cfg.detector.max_epochs == base.detector.max_epochs and cfg.detector.lr == base.detector.lr
 
 
@@ -147,5 +149,7 @@ def test_detection_quality_benchmark_runs_each_kind_with_the_configs_own_setting
     template = bench.method_template
     bins = {k: template(cfg, "binned_linear", k).head_args["num_bins"] for k in ("hidden", "hidden+pixels")}
     assert bins == {"hidden": 16, "hidden+pixels": 8}  # the overlay's own row for each kind
-    assert bench.method_template(cfg, "binned_linear", "pixels").head_args == {"num_bins": 16}  # unlisted: first row
+    assert bench.method_template(cfg, "binned_linear", "pixels").head_args == {"num_bins": 8}
+    unlisted = bench.method_template(cfg, "binned_linear", "predicted+hidden")
+    assert unlisted.features == "predicted" and unlisted.head_args == {"num_bins": 16}  # the head's first row
     assert bench.method_template(cfg, "my_head", "hidden").head == "my_head"  # a head the config lacks: plain

@@ -28,5 +28,6 @@ detector:
   module_args: {standardize: true, max_loss_weight: 0.0}   # standardised inputs, per-call loss (as cpu_small)
   rollout_score: calibrated        # ROC-AUC of the per-call standardised score (as cpu_small; alarms unchanged)
 modulation: std                    # band: pointwise std over set A (as cpu_small; reference: tfunc)
-split_fraction: 0.5                # half the calibration successes give μ_t, σ_t (as cpu_small; reference: 0.3)
+split_fraction: 0.5                # with band_scheme split: half the successes give μ_t, σ_t (as cpu_small; reference: 0.3)
+band_scheme: jackknife             # every calibration success gives μ_t, σ_t and a leave-one-out score (as cpu_small; reference: split)
 figure_methods: [binned_linear/predicted]  # the qualitative figure (score, band, frames) of the best head on z_p

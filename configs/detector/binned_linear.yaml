@@ -37,7 +37,8 @@ trainer:
         alphas: [0.02, 0.05, 0.10, 0.15, 0.20, 0.25, 0.30, 0.35, 0.40, 0.45, 0.50, 0.60, 0.70, 0.80, 0.90]   # paper's α grid
         quantile: finite_sample    # q̂ = the ⌈(n+1)(1−α)⌉-th smallest score (guarantee); "linear" = reference code
         modulation: std            # σ_t = pointwise std over set A (as cpu_small, docs/quality.md round 5); tfunc = FAIL-Detect/SAFE
-        split_fraction: 0.5        # half the calibration successes give μ_t, σ_t, half give q̂ (as cpu_small; reference 0.3)
+        split_fraction: 0.5        # with scheme split: half the calibration successes give μ_t, σ_t, half give q̂ (reference 0.3)
+        scheme: jackknife          # every success gives μ_t, σ_t and a leave-one-out score (as cpu_small; docs/conformal.md) | split
         seed: 0                    # seed of that split
         batch_size: 64             # episodes per scoring batch
 model:

@@ -12,7 +12,8 @@ folds: [0, 1, 2]                    # rounds to run; round r trains/calibrates o
 alphas: [0.02, 0.05, 0.10, 0.15, 0.20, 0.25, 0.30, 0.35, 0.40, 0.45, 0.50, 0.60, 0.70, 0.80, 0.90]  # paper grid
 quantile: finite_sample             # band quantile: finite_sample (⌈(n+1)(1−α)⌉-th, guarantee) | linear (reference code)
 modulation: std                     # band width σ_t: std (pointwise std over set A) | tfunc (reference); docs/quality.md round 5
-split_fraction: 0.5                 # calib successes giving μ_t, σ_t (set A; the rest give q̂); 0.3 = reference split
+split_fraction: 0.5                 # with band_scheme split: calib successes giving μ_t, σ_t (set A; the rest give q̂); 0.3 = reference
+band_scheme: jackknife              # every calib success gives μ_t, σ_t and a leave-one-out score (docs/conformal.md; quality.md round 7) | split (paper)
 methods:                            # heads × feature kinds ("a+b": concatenated per call), identical splits; width 64
   - {head: mlp, features: predicted, head_args: {hidden_dim: 64}}
   - {head: lstm, features: predicted, head_args: {hidden_dim: 64}}
@@ -34,9 +35,15 @@ methods:                            # heads × feature kinds ("a+b": concatenate
     features: hidden
     head_args: {num_bins: 8}
     detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
-  # the same head on z_p / z_h and the 16 x 16 pooled frame side by side (features from
-  # configs/extract/cpu_small.yaml, which writes `pixels`; docs/quality.md round 6: BalAcc ≥ 0.85 on every sim
-  # task from ~600 rollouts, level with z alone at 150)
+  # the same head on the 8 x 8 pooled frame alone (features from configs/extract/cpu_small.yaml, which writes
+  # `pixels`): a reference input, not the world model; docs/quality.md round 7: the best ROC-AUC at 150 sim
+  # rollouts on two of three tasks (on the third z is better)
+  - head: binned_linear
+    features: pixels
+    head_args: {num_bins: 8}
+    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
+  # ... and on z_p / z_h beside the pooled frame (docs/quality.md round 6: BalAcc ≥ 0.85 on every sim task from
+  # ~600 rollouts, level with z alone at 150)
   - head: binned_linear
     features: predicted+pixels
     head_args: {num_bins: 8}

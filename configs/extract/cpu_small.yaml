@@ -12,7 +12,7 @@ model:
     predictor_checkpoint: null  # REQUIRED: the `foresight fit` checkpoint of configs/predictor/cpu_small.yaml
     backbone: null              # rebuilt from that checkpoint's hyper-parameters, with its trained weights
     pool_grid: null             # null: the checkpoint backbone's pooling; 1 = mean over patches, 2 = 2 x 2 cell means
-    pixel_size: 16              # also write `pixels` (frames average-pooled to 16 x 16 RGB) for hidden+pixels heads; null: z only
+    pixel_size: 8               # also write `pixels` (frames average-pooled to 8 x 8 RGB, 192 values) for pixels / hidden+pixels heads (quality.md round 7: 8 beat 16 alone); null: z only
 data:
   class_path: foresight_pl.features.extraction.RolloutEpisodesDataModule
   init_args:

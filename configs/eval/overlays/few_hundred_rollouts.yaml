@@ -5,7 +5,8 @@
 # two of three tasks at this size), and every head is refitted on train + val for its selected epoch count (the
 # Adam heads: 31 of 36 cells up with ~100 val rollouts; with ~25 it did not help them). The band stays std / 0.5.
 # For z_p / z_h (384 dims): on 768-dim pooled pixels 16 bins lowered ROC-AUC by 0.01-0.03 (keep 8 there).
-methods:                            # the whole list is replaced (YAML lists do not merge): cpu_small's ten methods
+# The band (std, jackknife) is cpu_small's: with ~50 calibration successes the jackknife is level with the split.
+methods:                            # the whole list is replaced (YAML lists do not merge): cpu_small's eleven methods
   - {head: mlp, features: predicted, head_args: {hidden_dim: 64}}
   - {head: lstm, features: predicted, head_args: {hidden_dim: 64}}
   - {head: transformer, features: predicted, head_args: {hidden_dim: 64, ff_dim: 256}}
@@ -21,8 +22,12 @@ methods:                            # the whole list is replaced (YAML lists do 
     features: hidden
     head_args: {num_bins: 16}
     detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, module_args: {optimizer: lbfgs}}
-  # z_p / z_h beside the pooled frame keep 8 bins (the measured best with pixels): the settings that reached
-  # BalAcc ≥ 0.85 on all three sim tasks at 600 rollouts (docs/quality.md round 6)
+  # the pooled frame alone, and z_p / z_h beside it, keep 8 bins (the measured best with pixels): z + pixels are
+  # the settings that reached BalAcc ≥ 0.85 on all three sim tasks at 600 rollouts (docs/quality.md rounds 6-7)
+  - head: binned_linear
+    features: pixels
+    head_args: {num_bins: 8}
+    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, module_args: {optimizer: lbfgs}}
   - head: binned_linear
     features: predicted+pixels
     head_args: {num_bins: 8}
