@@ -66,8 +66,10 @@ def test_few_hundred_rollouts_overlay_changes_only_what_it_says():
         if m.head == "binned_linear":  # 16 bins on z, 8 beside the 768 pooled-pixel inputs
             assert m.head_args == {"num_bins": 8 if "pixels" in m.features else 16}
             assert det.module_args["optimizer"] == "lbfgs"
-    # the band and the rest of cpu_small are untouched
-    assert (cfg.modulation, cfg.band_scheme, cfg.detector.rollout_score) == ("std", "jackknife", "calibrated")
+    # the rest of cpu_small is untouched
+    # the band: cpu_small's std / 0.5, with the split again (the jackknife helps only with ~10 successes)
+    assert (base.band_scheme, cfg.band_scheme) == ("jackknife", "split")
+    assert (cfg.modulation, cfg.split_fraction, cfg.detector.rollout_score) == ("std", 0.5, "calibrated")
     assert cfg.detector.max_epochs == base.detector.max_epochs and cfg.detector.lr == base.detector.lr
 
 

@@ -5,7 +5,8 @@
 # two of three tasks at this size), and every head is refitted on train + val for its selected epoch count (the
 # Adam heads: 31 of 36 cells up with ~100 val rollouts; with ~25 it did not help them). The band stays std / 0.5.
 # For z_p / z_h (384 dims): on 768-dim pooled pixels 16 bins lowered ROC-AUC by 0.01-0.03 (keep 8 there).
-# The band (std, jackknife) is cpu_small's: with ~50 calibration successes the jackknife is level with the split.
+# The band goes back to the split (its finite-sample guarantee): with ~50 calibration successes per round the
+# jackknife no longer helps (600 sim rollouts: BalAcc -0.014 ... +0.003, docs/quality.md round 7).
 methods:                            # the whole list is replaced (YAML lists do not merge): cpu_small's eleven methods
   - {head: mlp, features: predicted, head_args: {hidden_dim: 64}}
   - {head: lstm, features: predicted, head_args: {hidden_dim: 64}}
@@ -36,5 +37,6 @@ methods:                            # the whole list is replaced (YAML lists do 
     features: hidden+pixels
     head_args: {num_bins: 8}
     detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, module_args: {optimizer: lbfgs}}
+band_scheme: split                  # sets A / B, half each (cpu_small's split_fraction 0.5 and std modulation)
 detector:
   refit_on_val: true                # every head: retrain on train + val for the epoch count val/auroc selected
