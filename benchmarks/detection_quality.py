@@ -4,9 +4,9 @@
         [--config configs/eval/tiny.yaml --config configs/demo/eval.yaml] [--kinds predicted,hidden,pixels] \
         [--heads mlp,binned_linear] [-- any `foresight evaluate` override, e.g. --detector.max_epochs 50]
 
-For one feature directory (z_h "hidden", z_p "predicted") and, for the ``pixels`` kind, the rollout shards
-(16 x 16 average-pooled frames, written once as feature shards under OUT/pixels-16-rgb), on the same split
-file and folds:
+For one feature directory (z_h "hidden", z_p "predicted") and, for the ``pixels`` kind, the pooled frames
+the extraction wrote (cpu_small: 8 x 8) or, if it wrote none, the rollout shards pooled here (--pixel-size,
+default 16; written once as feature shards under OUT/pixels-16-rgb), on the same split file and folds:
 
 * the probes of foresight_pl.baselines.probes (early/mid/last-call logistic regression, per-call max,
   per-call standardised max), trained on the train + val parts of each round (the data a head learns and
@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -53,6 +54,14 @@ def pixel_dir(out: Path, rollouts: str, size: int, gray: bool) -> Path:
         write_pixel_features(rollouts, d, size=size, gray=gray)
         print(f"pooled pixels -> {d} ({time.perf_counter() - t0:.1f} s)", flush=True)
     return d
+
+
+def extracted_pixel_size(features: str) -> int | None:
+    """Side of the pooled frames a feature directory already holds (cpu_small's extraction writes 8), or None."""
+    from foresight_pl.features.shards import read_feature_index
+
+    width = read_feature_index(features).feature_dims.get("pixels")
+    return None if width is None else math.isqrt(int(width) // 3)
 
 
 def features_with_pixels(out: Path, features: str, rollouts: str, size: int, gray: bool) -> Path:
@@ -145,7 +154,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--config", action="append", default=None, help="eval config(s), in order (repeatable)")
     parser.add_argument("--kinds", default="predicted,hidden,pixels")
     parser.add_argument("--heads", default=None, help="comma-separated heads (default: the config's methods' heads)")
-    parser.add_argument("--pixel-size", type=int, default=16)
+    parser.add_argument(
+        "--pixel-size", type=int, default=None,
+        help="side of the pooled frames (default: the extraction's, if it wrote pixels; else 16)",
+    )  # fmt: skip
     parser.add_argument("--gray", action="store_true", help="grayscale pooled pixels (default RGB)")
     parser.add_argument("--probe-C", type=float, default=1.0, help="inverse L2 strength of the probes")
     parser.add_argument("--probe-parts", default="train,val", help="parts the probes train on")
@@ -177,12 +189,18 @@ def main(argv: list[str] | None = None) -> int:
     with_pixels = [k for k in kinds if "pixels" in k.split("+")]
     if with_pixels and not args.rollouts:
         parser.error("the pixels kind needs --rollouts")
+    extracted = extracted_pixel_size(args.features) if with_pixels else None
+    if extracted is not None and args.pixel_size not in (None, extracted):
+        parser.error(f"--pixel-size {args.pixel_size}: {args.features} already holds {extracted} x {extracted} pixels")
+    size = args.pixel_size or extracted or 16
     dirs = {k: Path(args.features) for k in kinds if k not in with_pixels}
-    for k in with_pixels:  # pixels alone: their own shards; with z_h / z_p: one directory holding all of them
-        if k == "pixels":
-            dirs[k] = pixel_dir(out, args.rollouts, args.pixel_size, args.gray)
+    for k in with_pixels:  # the extraction's own pooled frames if it wrote them, else pooled here from the rollouts
+        if extracted is not None:
+            dirs[k] = Path(args.features)
+        elif k == "pixels":
+            dirs[k] = pixel_dir(out, args.rollouts, size, args.gray)
         else:
-            dirs[k] = features_with_pixels(out, args.features, args.rollouts, args.pixel_size, args.gray)
+            dirs[k] = features_with_pixels(out, args.features, args.rollouts, size, args.gray)
 
     rows: list[dict[str, Any]] = []
     t_start = time.perf_counter()
@@ -226,8 +244,8 @@ def main(argv: list[str] | None = None) -> int:
     seconds = time.perf_counter() - t_start
     report = {"name": args.name, "features": args.features, "rollouts": args.rollouts, "splits": splits,
               "configs": configs, "overrides": overrides, "probe_C": args.probe_C, "probe_parts": args.probe_parts,
-              "pixel_size": args.pixel_size, "gray": args.gray, "seconds": round(seconds, 1), "rows": rows,
-              "ratios": ratios(rows)}  # fmt: skip
+              "pixel_size": size if with_pixels else None, "gray": args.gray, "seconds": round(seconds, 1),
+              "rows": rows, "ratios": ratios(rows)}  # fmt: skip
     (out / "quality.json").write_text(json.dumps(report, indent=1) + "\n")
     md = table_markdown(report)
     (out / "quality.md").write_text(md)
