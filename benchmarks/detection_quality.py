@@ -230,11 +230,11 @@ def main(argv: list[str] | None = None) -> int:
 
             gcfg = parse_eval_config([*cfg_args, "--output_dir", str(out / f"heads-{'-'.join(group_kinds)}")])
             gcfg.features = str(d)
+            templates = {(h, k): method_template(cfg, h, k) for k in group_kinds for h in heads}
             gcfg.methods = [
-                MethodConfig(head=h, features=k, head_args=dict(method_template(cfg, h, k).head_args),
-                             detector=dict(method_template(cfg, h, k).detector))
-                for k in group_kinds for h in heads
-            ]  # fmt: skip
+                MethodConfig(head=h, features=k, head_args=dict(t.head_args), detector=dict(t.detector))
+                for (h, k), t in templates.items()
+            ]
             gcfg.figure_methods = None
             res = run_evaluation(gcfg.validate())
             for m in res.results["methods"]:

@@ -93,3 +93,11 @@ def test_jackknife_needs_three_successes_with_std_and_names_the_scheme():
         fit_band([np.zeros(3), np.ones(3)], 0.5, modulation="std", scheme="jackknife")
     with pytest.raises(ConfigError, match="scheme"):
         fit_band([np.zeros(3)] * 4, 0.5, scheme="loo")  # type: ignore[arg-type]
+
+
+def test_the_callback_refuses_an_unknown_scheme_by_name():
+    from foresight_pl.conformal.callback import ConformalCalibration
+
+    expected = r"ConformalCalibration: scheme must be one of \['split', 'jackknife'\], found 'loo'"
+    with pytest.raises(ConfigError, match=expected):
+        ConformalCalibration(scheme="loo")

@@ -479,11 +479,12 @@ def _jackknife_bands(
             f"successes, found {n}"
         )
     mu = mean_function(padded)
+    # std does not depend on α: one set of leave-one-out scores and one σ serve the whole grid (Tfunc does).
+    fixed = (jackknife_scores(padded, modulation, 0.5), std_modulation(padded)) if modulation == "std" else None
     bands = []
     for alpha in alphas:
-        r = jackknife_scores(padded, modulation, alpha)
+        r, sigma = fixed or (jackknife_scores(padded, modulation, alpha), tfunc_modulation(padded, mu, alpha))
         q_hat = conformal_quantile(r, alpha, quantile, overflow)  # type: ignore[arg-type]
-        sigma = _modulation(padded, mu, modulation, alpha)
         delta = mu + q_hat * sigma if math.isfinite(q_hat) else np.full_like(mu, math.inf)
         bands.append(
             Band(

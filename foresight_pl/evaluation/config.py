@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from foresight_pl.conformal.alphas import PAPER_ALPHAS, check_alphas
+from foresight_pl.conformal.functional import SCHEMES
 from foresight_pl.errors import ConfigError
 
 FEATURE_KINDS = ("predicted", "hidden", "policy", "pixels")
@@ -182,7 +183,7 @@ class EvalConfig:
             raise ConfigError(
                 f"evaluate config: `split_fraction` must lie strictly between 0 and 1, found {self.split_fraction!r}"
             )
-        if self.band_scheme not in ("split", "jackknife"):
+        if self.band_scheme not in SCHEMES:
             raise ConfigError(f"evaluate config: `band_scheme` must be split or jackknife, found {self.band_scheme!r}")
         from foresight_pl.baselines.runner import check_baseline_config
 
