@@ -84,6 +84,9 @@ def test_evaluate_stage_from_prepared_features(tmp_path, capsys):
         # binned_linear alone is scored by the smoothed per-call probability (cpu_small's small-data choice)
         smoothing = m["detector"].get("module_args", {}).get("score_smoothing")
         assert smoothing == (0.3 if m["head"] == "binned_linear" else None)
+        assert m["detector"].get("cross_fit", 1) == (5 if m["head"] == "binned_linear" else 1)
+    binned = [r for r in run["runs"] if r["head"] == "binned_linear"]
+    assert binned and all(r["cross_fit"] == 5 and len(r["members"]) == 5 for r in binned)
     assert list((out / "eval" / "figures").glob("curve_*.png"))
 
 

@@ -44,7 +44,10 @@ def test_shipped_eval_configs_parse(path):
             assert not lbfgs or (det.batch_size >= 4096 and det.weight_decay == 1e-4)
             # ... and scored by the causal average of its per-call probability (a = 0.3); the paper's heads raw.
             assert det.module_args.get("score_smoothing") == (0.3 if lbfgs else None)
+            # ... and cross-fitted in 5 parts (every non-test rollout calibrates once, round 8); Adam heads: off.
+            assert det.cross_fit == (5 if lbfgs else 1) and det.ensemble == 1
     else:
+        assert all(cfg.method_detector(m).cross_fit == 1 for m in cfg.methods)  # the paper's protocol
         # The paper's benchmarks keep the reference band (FAIL-Detect / SAFE: Tfunc, 30 % for μ_t, σ_t, split).
         assert (cfg.modulation, cfg.split_fraction, cfg.band_scheme) == ("tfunc", 0.3, "split")
     if cfg.predictor.mode == "per_fold":
@@ -69,6 +72,8 @@ def test_few_hundred_rollouts_overlay_changes_only_what_it_says():
     # the rest of cpu_small is untouched
     # the band: cpu_small's std / 0.5, with the split again (the jackknife helps only with ~10 successes)
     assert (base.band_scheme, cfg.band_scheme) == ("jackknife", "split")
+    # with ~50 calibration successes per round the band is not the limit: no cross-fitting (its 5x cost)
+    assert all(cfg.method_detector(m).cross_fit == 1 for m in cfg.methods)
     assert (cfg.modulation, cfg.split_fraction, cfg.detector.rollout_score) == ("std", 0.5, "calibrated")
     assert cfg.detector.max_epochs == base.detector.max_epochs and cfg.detector.lr == base.detector.lr
 

@@ -521,3 +521,41 @@ def test_replay_cli_missing_episode_exits_2(pipeline):
     assert result.returncode == 2
     assert "foresight: error: episode 'ep99999' is not in" in result.stderr
     assert "lists 6 episodes: ep00000" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_several_detectors_are_averaged_per_call_with_the_given_band(pipeline, tmp_path):
+    import json
+
+    from foresight_pl.detectors.mean_head import MeanOfHeads
+
+    dets = [pipeline["detectors"][h] for h in HEADS]
+    payload = dict(load_bands(dets[0]).payload)
+    bands_file = tmp_path / "bands.json"
+    bands_file.write_text(json.dumps(payload))
+    monitor = FailureMonitor.from_checkpoints(pipeline["predictor"], dets, alpha=0.5, bands=bands_file)
+    assert isinstance(monitor.head, MeanOfHeads) and len(monitor.head.heads) == 3
+    xs = [pipeline["records"][e]["predicted"] for e in EPISODES]
+    per_member = [_offline_scores(d, xs) for d in dets]
+    band = load_bands(bands_file).for_alpha(0.5)
+    for j, ep_id in enumerate(EPISODES):
+        expected = np.mean([m[j] for m in per_member], axis=0)  # the evaluation's mean_curves
+        steps = _replay(monitor, pipeline["episodes"][ep_id])
+        scores = np.array([s.score for s in steps])
+        np.testing.assert_allclose(scores, expected, atol=1e-5, rtol=0)
+        assert not np.allclose(scores, per_member[0][j], atol=1e-3)  # not one member's curve
+        assert monitor.first_alarm_call == first_alarm(expected, band)
+    # the whole-sequence forward of the mean head equals its incremental steps
+    x = torch.from_numpy(np.asarray(xs[0], np.float32))[None]
+    state, stepped = monitor.head.init_state(1), []
+    for t in range(x.shape[1]):
+        logit, state = monitor.head.step(x[:, t], state)
+        stepped.append(logit)
+    np.testing.assert_allclose(torch.stack(stepped, 1).detach().numpy(), monitor.head(x).detach().numpy(), atol=1e-5)
+
+    with pytest.raises(ConfigError, match="pass bands="):
+        FailureMonitor.from_checkpoints(pipeline["predictor"], dets, alpha=0.5)
+    smoothed = _fit_detector(pipeline["features"], "mlp", tmp_path / "smoothed", score_smoothing=0.3)
+    with pytest.raises(ConfigError, match="smooth their scores differently"):
+        FailureMonitor.from_checkpoints(pipeline["predictor"], [dets[0], smoothed], alpha=0.5, bands=bands_file)
+    with pytest.raises(ConfigError, match="empty list"):
+        FailureMonitor.from_checkpoints(pipeline["predictor"], [], alpha=None)

@@ -13,15 +13,16 @@ methods:
   - {head: lstm, features: hidden, head_kwargs: {hidden_dim: 64}}
   - {head: transformer, features: hidden, head_kwargs: {hidden_dim: 64, ff_dim: 256}}
   # one linear read-out per 1/8 rollout, fitted by full-batch L-BFGS and refitted on train + val, its per-call
-  # score smoothed causally with a = 0.3 (as cpu_small)
+  # score smoothed causally with a = 0.3, cross-fitted in 5 parts so the band rests on every non-test success
+  # (as cpu_small)
   - head: binned_linear
     features: predicted
     head_kwargs: {num_bins: 8}
-    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
+    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, cross_fit: 5, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
   - head: binned_linear
     features: hidden
     head_kwargs: {num_bins: 8}
-    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
+    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, cross_fit: 5, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
 detector:
   max_epochs: 40                   # epochs per fit at most (cpu_small: 60); the best val/auroc epoch is kept
   patience: 10                     # stop after 10 epochs without a better val/auroc (cpu_small: 15)

@@ -25,33 +25,36 @@ methods:                            # heads × feature kinds ("a+b": concatenate
   # optimum of its convex loss by full-batch L-BFGS (all training episodes in one batch, L2 λ 1e-4), then refitted
   # on train + val for the selected epoch count; its score is the causal average s̃_t = 0.3·s_t + 0.7·s̃_{t−1} of
   # the per-call probability (score_smoothing; docs/quality.md round 5: BalAcc up on every 150-rollout set; with a
-  # few hundred rollouts configs/eval/overlays/few_hundred_rollouts.yaml turns it off). The `detector:` keys override
-  # the shared ones below for it only.
+  # few hundred rollouts configs/eval/overlays/few_hundred_rollouts.yaml turns it off). It is cross-fitted in 5
+  # parts (cross_fit: 5; docs/evaluation.md): every non-test rollout calibrates the band once, scored by the one
+  # member that never saw it, so the band rests on ~50 successes instead of the calib part's ~12 (docs/quality.md
+  # round 8: BalAcc up on 13 of 15 cells at 150 rollouts). The `detector:` keys override the shared ones below
+  # for it only.
   - head: binned_linear
     features: predicted
     head_args: {num_bins: 8}
-    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
+    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, cross_fit: 5, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
   - head: binned_linear
     features: hidden
     head_args: {num_bins: 8}
-    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
+    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, cross_fit: 5, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
   # the same head on the 8 x 8 pooled frame alone (features from configs/extract/cpu_small.yaml, which writes
   # `pixels`): a reference input, not the world model; docs/quality.md round 7: the best ROC-AUC at 150 sim
   # rollouts on two of three tasks (on the third z is better)
   - head: binned_linear
     features: pixels
     head_args: {num_bins: 8}
-    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
+    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, cross_fit: 5, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
   # ... and on z_p / z_h beside the pooled frame (docs/quality.md round 6: BalAcc ≥ 0.85 on every sim task from
   # ~600 rollouts, level with z alone at 150)
   - head: binned_linear
     features: predicted+pixels
     head_args: {num_bins: 8}
-    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
+    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, cross_fit: 5, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
   - head: binned_linear
     features: hidden+pixels
     head_args: {num_bins: 8}
-    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
+    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, cross_fit: 5, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
 detector:                           # training of every detector (FailureDetectorModule + FeatureDataModule)
   max_epochs: 60                    # upper bound; patience below ends most fits earlier
   patience: 15                      # stop after 15 epochs without a better val/auroc (the best epoch is kept)
@@ -61,7 +64,8 @@ detector:                           # training of every detector (FailureDetecto
   module_args:                      # more FailureDetectorModule arguments
     standardize: true               # features standardised with the training calls' mean/std (z_h: small spread, large offsets)
     max_loss_weight: 0.0            # no max-score loss term: λ = 0.5 and 1.0 scored lower (docs/quality.md)
-  ensemble: 1                       # K > 1: cross-validated ensemble of K heads on train + val parts (evaluation only; docs/evaluation.md)
+  ensemble: 1                       # K > 1: cross-validated ensemble of K heads on train + val parts (docs/evaluation.md)
+  cross_fit: 1                      # K >= 3: cross-fitted calibration over train + val + calib (binned_linear rows: 5; docs/evaluation.md)
   refit_on_val: false               # true: retrain on train + val for the selected epoch count (Adam heads: helps from ~100 val rollouts; docs/quality.md)
   rollout_score: calibrated         # (s_t − μ_t)/σ_t by the calib successes before the max (ROC only; alarms unchanged) | raw: s_t (paper)
   accelerator: cpu                  # cpu | gpu | auto (one device per detector run)

@@ -91,6 +91,11 @@ class DetectorTrainingConfig:
     """K > 1: a cross-validated ensemble of K heads per fold: the round's train + val rollouts are dealt into K
     label-stratified parts, member j is selected on part j and trained on the rest, the detector's score is
     the members' mean per call, and its bands are fitted on that mean (evaluation/ensemble.py). 1: one head."""
+    cross_fit: int = 1
+    """K >= 3: cross-fitted calibration: the round's train + val + calib rollouts are dealt into K label-stratified
+    parts; member j calibrates on part j, selects on part j + 1 and trains on the rest; the test score is the
+    members' mean per call and the bands are fitted on every pool success, each scored by the member that never
+    saw it (evaluation/ensemble.py; docs/evaluation.md). 1: off (the split file's own calib part)."""
     rollout_score: Literal["raw", "calibrated"] = "raw"
     """raw: scores s_t as the head gives them (paper); calibrated: z_t = (s_t − μ_t)/σ_t over the calibration
     successes at call t, bands transformed alike (alarms unchanged, ROC-AUC of max_t z_t); see
@@ -270,6 +275,16 @@ def check_detector(det: DetectorTrainingConfig, where: str) -> None:
         raise ConfigError(
             f"evaluate config: {where}.ensemble > 1 and {where}.refit_on_val both set; the ensemble already "
             "trains on the val rollouts (each member on the parts it does not validate on): choose one"
+        )
+    if det.cross_fit < 1 or det.cross_fit == 2:
+        raise ConfigError(
+            f"evaluate config: {where}.cross_fit must be 1 (off) or >= 3 (one calib, one val and at least one "
+            f"train part per member), found {det.cross_fit}"
+        )
+    if det.cross_fit > 1 and det.ensemble > 1:
+        raise ConfigError(
+            f"evaluate config: {where}.cross_fit > 1 and {where}.ensemble > 1 both set; cross-fitting is already an "
+            "ensemble of its K members: choose one"
         )
     if det.max_epochs < 1:
         raise ConfigError(f"evaluate config: {where}.max_epochs must be >= 1, found {det.max_epochs}")

@@ -6,6 +6,11 @@ the round's train + val pool into K label-stratified parts and letting member j 
 on the rest uses every pool rollout for training (in K − 1 members) and averages K noisy selections. The
 calibration and test parts are untouched: the bands are fitted on the ensemble's own calibration-success
 curves, so the conformal guarantee is the one of a single head.
+
+Cross-fitted calibration (`detector.cross_fit: K`) goes one step further for small data: the round's whole
+non-test pool (train + val + calib) is dealt into K parts and every rollout of it is scored by the one member
+that never saw it, so the band is fitted on all the pool's successes (~50 of 100 rollouts instead of the calib
+part's ~12) and every rollout also trains K − 1 of the members (K − 2 without refit_on_val; docs/evaluation.md).
 """
 
 from __future__ import annotations
@@ -61,4 +66,25 @@ def mean_curves(member_curves: Sequence[Sequence[np.ndarray]]) -> list[np.ndarra
         if len(lengths) != 1:
             raise DataError(f"detector ensemble: episode {j} has curves of lengths {sorted(lengths)} across members")
         out.append(np.mean(np.stack([np.asarray(c, dtype=np.float64) for c in curves]), axis=0))
+    return out
+
+
+def cross_fit_parts(ids: Sequence[str], labels: Sequence[int], k: int, seed: int = 0) -> list[dict[str, list[str]]]:
+    """K train/val/calib splits of a round's non-test pool: N ids -> K × {"train", "val", "calib"}.
+
+    The pool is dealt into K label-stratified parts P_0..P_{K−1} (as member_splits deals them); member j
+    calibrates on P_j (its out-of-fold part), selects its epoch on P_{j+1 mod K} and trains on the rest, so
+    the K calib parts cover the pool once and no member has seen the rollouts its calib part holds.
+    """
+    if k < 3:
+        raise ConfigError(
+            f"detector cross_fit: expected K >= 3 parts (one calib, one val, at least one train), found {k}"
+        )
+    parts = [pair["val"] for pair in member_splits(ids, labels, k, seed=seed)]
+    order = {e: i for i, e in enumerate(ids)}
+    out = []
+    for j in range(k):
+        v = (j + 1) % k
+        train = sorted((e for q, p in enumerate(parts) if q not in (j, v) for e in p), key=order.__getitem__)
+        out.append({"train": train, "val": list(parts[v]), "calib": list(parts[j])})
     return out

@@ -99,19 +99,25 @@ def run_fold(
         shutil.rmtree(run_dir)  # a re-run must not pick up "best-v1.ckpt" beside an old best.ckpt
     run_dir.mkdir(parents=True)
     start = time.perf_counter()
-    k = cfg.detector.ensemble
+    cross_fit = cfg.detector.cross_fit > 1
+    k = cfg.detector.cross_fit if cross_fit else cfg.detector.ensemble
     with quiet_lightning(), torch_threads(cfg.detector.num_threads):
         if k == 1:
             members = [_trained_member(cfg, method, fold, features_dir, splits_file, run_dir)]
         else:
+            make_parts = _cross_fit_parts if cross_fit else _ensemble_parts
             members = [
                 _trained_member(cfg, method, fold, features_dir, splits_file, run_dir / f"member{j}", parts)
-                for j, parts in enumerate(_ensemble_parts(cfg, method, fold, features_dir, splits_file))
+                for j, parts in enumerate(make_parts(cfg, method, fold, features_dir, splits_file))
             ]
         fit = members[0].fit
         test = fit.dm.episodes("test")
         calib = fit.dm.episodes("calib")
-        if k == 1:
+        if cross_fit:
+            scores, calib_scores, band_list = _cross_fit_scores(cfg, members, test)
+            n_successes = len(calib_scores)
+            calib = [it for m in members for it in m.fit.dm.episodes("calib")]  # the whole pool, out of fold
+        elif k == 1:
             scores = fit.module.score_episodes(test)
             bandset = load_bands(fit.calib.bands_path)
             band_list, n_successes = bandset.bands, bandset.payload.get("n_calib_successes")
@@ -145,9 +151,11 @@ def run_fold(
         "best_val_auroc": float(sum(val_scores) / len(val_scores)) if val_scores else None,
         "selected_epochs": members[0].selected_epochs,
         "refit_on_val": bool(cfg.detector.refit_on_val),
-        "ensemble": k,
+        "ensemble": 1 if cross_fit else k,
+        "cross_fit": k if cross_fit else 1,
         "checkpoint": str(members[0].checkpoint),
-        "bands": str(fit.calib.bands_path) if k == 1 else None,  # an ensemble's bands are only in scores.jsonl
+        # a multi-member detector's bands (for the monitor, with its member checkpoints): written below
+        "bands": str(fit.calib.bands_path if k == 1 else _write_member_bands(run_dir, cfg, members, band_list, calib)),
         "n_train": len(fit.dm.episodes("train")),
         "n_val": len(fit.dm.episodes("val")),
         "n_calib": len(calib),
@@ -158,7 +166,7 @@ def run_fold(
     if k > 1:
         info["members"] = [
             {"checkpoint": str(m.checkpoint), "selected_epochs": m.selected_epochs, "best_val_auroc": m.best_val_auroc,
-             "val_ids": m.val_ids}
+             "val_ids": m.val_ids, **({"calib_ids": m.fit.dm.split_ids()["calib"]} if cross_fit else {})}
             for m in members
         ]  # fmt: skip
     return FoldRun(episodes, bands, info)
@@ -185,6 +193,59 @@ def _ensemble_scores(cfg: EvalConfig, members: list[_Member], test: list, calib:
     return scores, calib_scores, bands
 
 
+def _cross_fit_scores(cfg: EvalConfig, members: list[_Member], test: list) -> tuple[list, list, list]:
+    """Cross-fitted test curves, out-of-fold calibration-success curves and bands.
+
+    The test curve is the members' per-call mean; each pool success is scored by the one member whose calib
+    part it is (the member that never trained or selected on it), and the bands are fitted on all of them
+    with the settings of the members' ConformalCalibration callback. -> (M × (T,), S × (T,), one Band per α)
+    """
+    from foresight_pl.conformal.functional import fit_bands, successes_only
+    from foresight_pl.evaluation.ensemble import mean_curves
+
+    scores = mean_curves([m.fit.module.score_episodes(test) for m in members])
+    oof, labels = [], []
+    for m in members:
+        part = m.fit.dm.episodes("calib")
+        oof.extend(m.fit.module.score_episodes(part))
+        labels.extend(int(it["label"]) for it in part)
+    calib_scores = successes_only(oof, labels, "cross-fitted calibration pool")
+    bands = fit_bands(
+        calib_scores, cfg.alphas, quantile=cfg.quantile, modulation=cfg.modulation,
+        split_fraction=cfg.split_fraction, seed=cfg.detector.seed, scheme=cfg.band_scheme,
+    )  # fmt: skip
+    return scores, calib_scores, bands
+
+
+def _write_member_bands(run_dir: Path, cfg: EvalConfig, members: list[_Member], bands: list, calib: list) -> Path:
+    """run_dir/bands.json of a cross-fitted or ensembled fold: its bands, in the callback's format, with the
+    member checkpoints they belong to (FailureMonitor.from_checkpoints(pred, members, bands=...))."""
+    from foresight_pl.conformal.callback import BANDS_FORMAT
+
+    hp = dict(members[0].fit.module.hparams)
+    payload = {
+        "format": BANDS_FORMAT,
+        "version": 1,
+        "checkpoint": None,
+        "members": [str(m.checkpoint) for m in members],
+        "combination": "cross_fit" if cfg.detector.cross_fit > 1 else "ensemble",
+        "head": hp.get("head"),
+        "score_smoothing": hp.get("score_smoothing"),
+        "feature_kind": members[0].fit.dm.kind,
+        "round": members[0].fit.dm.round,
+        "quantile": cfg.quantile,
+        "modulation": cfg.modulation,
+        "split_fraction": cfg.split_fraction,
+        "scheme": cfg.band_scheme,
+        "seed": cfg.detector.seed,
+        "n_calib_episodes": len(calib),
+        "n_calib_successes": sum(int(it["label"]) == 0 for it in calib),
+        "calib_episode_ids": [it["episode_id"] for it in calib if int(it["label"]) == 0],
+        "bands": [b.to_dict() for b in bands],
+    }
+    return write_json_atomic(run_dir / "bands.json", payload)
+
+
 @dataclass
 class _Member:
     """One trained head of a fold, its chosen weights loaded: the fit, its checkpoint, and how it was selected."""
@@ -208,7 +269,10 @@ def _trained_member(
     """Fit one head (train/val from `parts` if given), select its epoch on val/auroc, refit if configured."""
     from foresight_pl.io.checkpoints import safe_load
 
-    fit = _fit_detector(cfg, method, fold, features_dir, splits_file, run_dir, parts=parts)
+    # A cross-fit member's calib part alone is not calibrated on (the fold's bands pool every member's part),
+    # and it may hold too few successes for a band: no ConformalCalibration for it.
+    calibrate = cfg.detector.cross_fit == 1
+    fit = _fit_detector(cfg, method, fold, features_dir, splits_file, run_dir, parts=parts, calibrate=calibrate)
     best = Path(fit.ckpt.best_model_path)
     if not best.is_file():
         raise DataError(f"method {method.label!r}, fold {fold}: training wrote no checkpoint in {run_dir}")
@@ -220,8 +284,9 @@ def _trained_member(
         # The selected epoch count, now on train + val; its last epoch is the head (bands fitted on it).
         refit_parts = {**ids, "train": ids["train"] + ids["val"]}
         member.fit = _fit_detector(
-            cfg, method, fold, features_dir, splits_file, run_dir / "refit", refit_parts, member.selected_epochs
-        )
+            cfg, method, fold, features_dir, splits_file, run_dir / "refit", refit_parts, member.selected_epochs,
+            calibrate=calibrate,
+        )  # fmt: skip
         member.checkpoint = Path(member.fit.ckpt.best_model_path)
         state = safe_load(member.checkpoint, "refit checkpoint")
     # Test with the epoch that val/auroc selected (or the refit head), not the last one.
@@ -244,13 +309,27 @@ def _ensemble_parts(
     return [{**ids, **pair} for pair in pairs]
 
 
+def _cross_fit_parts(
+    cfg: EvalConfig, method: MethodConfig, fold: int, features_dir: Path, splits_file: Path
+) -> list[dict[str, list[str]]]:
+    """The cross-fit members' parts: the round's train + val + calib pool dealt into K (ensemble.py)."""
+    from foresight_pl.detectors.datamodule import FeatureDataModule
+    from foresight_pl.evaluation.ensemble import cross_fit_parts
+
+    dm = FeatureDataModule(str(features_dir), str(splits_file), round=fold, kind=method.features)
+    ids = dm.split_ids()
+    pool = ids["train"] + ids["val"] + ids["calib"]
+    labels = [int(dm.index.episode(e).label) for e in pool]  # from index.json: no features loaded here
+    return [{**ids, **p} for p in cross_fit_parts(pool, labels, cfg.detector.cross_fit, seed=cfg.detector.seed)]
+
+
 @dataclass
 class _DetectorFit:
     """What one detector fit leaves behind: the trainer, its checkpoint and calibration callbacks, data, model."""
 
     trainer: Any
     ckpt: Any
-    calib: Any
+    calib: Any  # the ConformalCalibration callback, None for an uncalibrated fit (a cross-fit member)
     dm: Any
     module: Any
 
@@ -264,11 +343,13 @@ def _fit_detector(
     run_dir: Path,
     parts: dict[str, list[str]] | None = None,
     refit_epochs: int | None = None,
+    calibrate: bool = True,
 ) -> _DetectorFit:
     """Seed, build the data, head and Trainer of one (method, fold), and fit (the bands are written at fit end).
 
     parts: the episode ids of every split part (an ensemble member's, a refit's); None: the split file's round.
     refit_epochs: train for exactly this many epochs, no validation, keep the last epoch (a refit).
+    calibrate: fit bands on the calib part at fit end (ConformalCalibration); False: no bands (a cross-fit member).
     """
     import lightning.pytorch as pl
     from lightning.pytorch.callbacks import ModelCheckpoint
@@ -298,11 +379,14 @@ def _fit_detector(
     )
     monitor = "val/auroc" if refit_epochs is None else None  # None: the checkpoint is the last epoch
     ckpt = ModelCheckpoint(dirpath=run_dir, filename="best", monitor=monitor, mode="max", save_top_k=1)
-    calib = ConformalCalibration(
-        alphas=cfg.alphas, quantile=cfg.quantile, modulation=cfg.modulation, split_fraction=cfg.split_fraction,
-        seed=det.seed, scheme=cfg.band_scheme,
-    )  # fmt: skip
-    callbacks: list[Any] = [ckpt, calib]
+    calib = None
+    callbacks: list[Any] = [ckpt]
+    if calibrate:
+        calib = ConformalCalibration(
+            alphas=cfg.alphas, quantile=cfg.quantile, modulation=cfg.modulation, split_fraction=cfg.split_fraction,
+            seed=det.seed, scheme=cfg.band_scheme,
+        )  # fmt: skip
+        callbacks.append(calib)
     if det.patience is not None and refit_epochs is None:
         from lightning.pytorch.callbacks import EarlyStopping
 

@@ -23,7 +23,11 @@ def _parser() -> ArgumentParser:
         "threshold delta_t and the latched alarm per call (or only a summary), and can draw the score figure.",
     )
     rp.add_argument("--predictor", required=True, help="AC predictor checkpoint (ACPredictorModule, `foresight fit`)")
-    rp.add_argument("--detector", required=True, help="detector checkpoint with bands (FailureDetectorModule)")
+    rp.add_argument(
+        "--detector", required=True, nargs="+",
+        help="detector checkpoint with bands (FailureDetectorModule); several: the member checkpoints of a "
+        "cross-fitted / ensembled evaluation fold, scores averaged (needs --bands: that fold's bands.json)",
+    )  # fmt: skip
     rp.add_argument("--shards", required=True, help="rollout-shard directory or URL (index.json + *.tar)")
     rp.add_argument("--episode", required=True, help="episode id to replay (see `foresight data inspect`)")
     rp.add_argument("--alpha", type=float, default=0.1, help="significance level of the band (default 0.1)")
@@ -92,7 +96,7 @@ def replay_main(args: Namespace) -> int:
         raise ConfigError(f"--alpha: expected a significance level strictly between 0 and 1, found {args.alpha}")
     monitor = FailureMonitor.from_checkpoints(
         args.predictor,
-        args.detector,
+        args.detector[0] if len(args.detector) == 1 else args.detector,
         alpha=args.alpha,
         backbone=args.backbone_config,
         bands=args.bands,

@@ -219,7 +219,7 @@ class FailureMonitor:
     def from_checkpoints(
         cls,
         predictor_ckpt: str | Path | None,
-        detector_ckpt: str | Path,
+        detector_ckpt: str | Path | Sequence[str | Path],
         alpha: float | None = 0.1,
         *,
         backbone: Backbone | Mapping[str, Any] | str | Path | None = None,
@@ -237,7 +237,10 @@ class FailureMonitor:
         Args:
             predictor_ckpt: Lightning checkpoint of ``foresight fit`` on a predictor config; None uses
                 ``backbone`` as given (e.g. a backbone already pointing at official weight files).
-            detector_ckpt: Lightning checkpoint of ``foresight fit`` on a detector config (bands inside).
+            detector_ckpt: Lightning checkpoint of ``foresight fit`` on a detector config (bands inside), or
+                several (the member checkpoints of a cross-fitted or ensembled evaluation fold, listed in its
+                run.json): their per-call probabilities are averaged (MeanOfHeads), and ``bands`` must name
+                the band fitted for that mean (the fold's ``bands.json``).
             alpha: significance level of the band to use (one of the calibrated grid); None: no band.
             backbone: how to build the backbone when the checkpoint does not say (it does when it was
                 trained through ``foresight fit``): a Backbone, a {class_path, init_args} dict, or a
@@ -249,9 +252,13 @@ class FailureMonitor:
             device, dtype, frame_size, record_timings, on_nonfinite, pixel_size: see :class:`FailureMonitor`.
         """
         bb = load_backbone(predictor_ckpt, backbone)
-        module = load_detector_module(detector_ckpt)
-        head, payload = module.head.eval(), module.bands
-        trained_smoothing = module.hparams.get("score_smoothing")
+        if isinstance(detector_ckpt, (str, Path)):
+            module = load_detector_module(detector_ckpt)
+            head, payload = module.head.eval(), module.bands
+            trained_smoothing = module.hparams.get("score_smoothing")
+        else:
+            head, trained_smoothing = _mean_of_members(detector_ckpt, bands, alpha)
+            payload, detector_ckpt = None, ", ".join(str(p) for p in detector_ckpt)
         from foresight_pl.conformal.callback import BandSet, load_bands
 
         band: Band | None = None
@@ -612,6 +619,31 @@ def _refuse_nonfinite(state: Mapping[str, Any], path: Path, what: str) -> None:
             f"{what} {str(path)!r}: {len(bad)} weight tensor(s) hold non-finite values ({', '.join(bad[:5])}); "
             "a monitor built from it would score NaN and never alarm (retrain: the run diverged)"
         )
+
+
+def _mean_of_members(
+    paths: Sequence[str | Path], bands: str | Path | None, alpha: float | None
+) -> tuple[DetectorHead, float | None]:
+    """The member heads of several detector checkpoints as one MeanOfHeads, and their shared score smoothing."""
+    from foresight_pl.detectors.mean_head import MeanOfHeads
+
+    paths = list(paths)
+    if not paths:
+        raise ConfigError("FailureMonitor: expected one or more detector checkpoints, found an empty list")
+    if bands is None and alpha is not None:
+        raise ConfigError(
+            f"FailureMonitor: {len(paths)} detector checkpoints are averaged, and each holds only its own band; "
+            "pass bands=<the fold's bands.json> (fitted on the averaged scores by `foresight evaluate`) or "
+            "alpha=None for scores only"
+        )
+    modules = [load_detector_module(p) for p in paths]
+    smoothing = {m.hparams.get("score_smoothing") for m in modules}
+    if len(smoothing) != 1:
+        raise ConfigError(
+            f"FailureMonitor: the detector checkpoints {[str(p) for p in paths]} smooth their scores differently "
+            f"({sorted(smoothing, key=str)}); the members of one evaluation share one setting"
+        )
+    return MeanOfHeads([m.head.eval() for m in modules]), smoothing.pop()
 
 
 def load_detector(detector_ckpt: str | Path) -> tuple[DetectorHead, dict[str, Any] | None]:

@@ -6,7 +6,9 @@
 # Adam heads: 31 of 36 cells up with ~100 val rollouts; with ~25 it did not help them). The band stays std / 0.5.
 # For z_p / z_h (384 dims): on 768-dim pooled pixels 16 bins lowered ROC-AUC by 0.01-0.03 (keep 8 there).
 # The band goes back to the split (its finite-sample guarantee): with ~50 calibration successes per round the
-# jackknife no longer helps (600 sim rollouts: BalAcc -0.014 ... +0.003, docs/quality.md round 7).
+# jackknife no longer helps (600 sim rollouts: BalAcc -0.014 ... +0.003, docs/quality.md round 7). For the same
+# reason binned_linear is not cross-fitted here (cpu_small's cross_fit: 5 is dropped with its method list): the
+# calib part already holds ~50 successes, and cross-fitting costs 5 fits per fold (not measured at 600).
 methods:                            # the whole list is replaced (YAML lists do not merge): cpu_small's eleven methods
   - {head: mlp, features: predicted, head_args: {hidden_dim: 64}}
   - {head: lstm, features: predicted, head_args: {hidden_dim: 64}}
