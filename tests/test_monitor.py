@@ -385,7 +385,8 @@ def test_frame_size_and_configuration_errors(pipeline):
     with pytest.raises(DataError, match=r"\(48, 48\) \(frame_size\), found \(64, 64\)"):
         monitor.step(ep.frames[0], ep.chunks[0], ep.states[0])
     assert monitor.t == 0
-    with pytest.raises(ConfigError, match=r"width 32, but 'predicted' has width 96 \(backbone feature_dim 96\)"):
+    wrong_width = r"width 32, but 'predicted' has width 96 \(backbone latents 96 wide: feature_dim 96\)"
+    with pytest.raises(ConfigError, match=wrong_width):
         FailureMonitor(backbone, MLPHead(32))
     with pytest.raises(ConfigError, match=r"feature_kind.*found 'policy'"):
         FailureMonitor(backbone, MLPHead(96), feature_kind="policy")
@@ -559,3 +560,48 @@ def test_several_detectors_are_averaged_per_call_with_the_given_band(pipeline, t
         FailureMonitor.from_checkpoints(pipeline["predictor"], [dets[0], smoothed], alpha=0.5, bands=bands_file)
     with pytest.raises(ConfigError, match="empty list"):
         FailureMonitor.from_checkpoints(pipeline["predictor"], [], alpha=None)
+
+
+def test_replay_with_several_detectors_prints_their_mean_and_needs_bands(pipeline, tmp_path, capsys):
+    import json
+
+    ep = pipeline["episodes"]["ep00002"]
+    dets = [pipeline["detectors"][h] for h in ("mlp", "lstm")]
+    bands_file = tmp_path / "bands.json"
+    bands_file.write_text(json.dumps(load_bands(dets[0]).payload))
+    base = ["monitor", "replay", "--predictor", str(pipeline["predictor"]), "--detector", *map(str, dets),
+            "--shards", str(pipeline["rollouts"]), "--episode", ep.episode_id, "--alpha", "0.5"]  # fmt: skip
+    assert cli_main([*base, "--bands", str(bands_file)]) == 0
+    out = capsys.readouterr().out
+    assert "detector MeanOfHeads on predicted features" in out
+    rows = [ln.split() for ln in out.splitlines() if ln[:5].strip().isdigit()]
+    xs = [pipeline["records"][ep.episode_id]["predicted"]]
+    expected = np.mean([_offline_scores(d, xs)[0] for d in dets], axis=0)
+    np.testing.assert_allclose([float(r[1]) for r in rows], expected, atol=1e-4)  # printed to 4 decimals
+    assert cli_main(base) == 2  # without --bands: a clear error, not one member's band
+    assert "pass bands=" in capsys.readouterr().err
+
+
+def test_two_by_two_pooled_latents_stream_like_the_extraction(pipeline):
+    """cpu_small pools z over 2 x 2 patch cells (pool_grid 2: 4·D wide): the monitor scores them as offline."""
+    import copy
+
+    from foresight_pl.features.latents import extract_episode_features
+
+    backbone = copy.deepcopy(pipeline["backbone"])
+    backbone.pool_grid = 2
+    assert backbone.pooled_dim == 4 * backbone.feature_dim
+    ep = pipeline["episodes"]["ep00002"]
+    with torch.no_grad():
+        offline = extract_episode_features(backbone, ep.frames, ep.chunks, ep.states)
+    assert offline["predicted"].shape == (ep.num_calls, backbone.pooled_dim)
+    torch.manual_seed(2)
+    head = LSTMHead(backbone.pooled_dim, hidden_dim=16).eval()
+    for kind in ("predicted", "hidden"):
+        with torch.no_grad():
+            ref = torch.sigmoid(head(offline[kind][None].float()))[0].numpy()
+        steps = _replay(FailureMonitor(backbone, head, None, feature_kind=kind), ep)
+        np.testing.assert_allclose([s.score for s in steps], ref, atol=1e-5, rtol=0)
+    narrow = LSTMHead(backbone.feature_dim, hidden_dim=16)
+    with pytest.raises(ConfigError, match=r"backbone latents 384 wide: feature_dim 96, pool_grid 2"):
+        FailureMonitor(backbone, narrow, None)

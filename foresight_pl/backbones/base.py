@@ -70,6 +70,11 @@ class Backbone(nn.Module, ABC):
         """Mean over patches: (B, K, N, D) -> (B, K, D)."""
         return tokens.mean(dim=-2)
 
+    @property
+    def pooled_dim(self) -> int:
+        """Width of :meth:`pool`'s output (z_h, z_p): feature_dim for the mean over patches."""
+        return int(self.feature_dim)
+
     def encode_frame(self, frame: torch.Tensor) -> torch.Tensor:
         """Encode one new frame per batch item (ring buffers): (B, 3, H, W) or uint8 (B, H, W, 3) -> (B, N, D)."""
         return self.encode(self.model_input(frame[:, None]))[:, 0]

@@ -98,14 +98,14 @@ class _Ring:
         self.count = min(self.count + 1, self.capacity)
 
 
-def _pixel_size_of(input_dim: int | None, parts: Sequence[str], feature_dim: int) -> int:
+def _pixel_size_of(input_dim: int | None, parts: Sequence[str], latent_dim: int) -> int:
     """Side of the pooled frame a head on z + pixels was trained with, from its input width."""
-    rest = (input_dim or 0) - feature_dim * sum(k != "pixels" for k in parts)
+    rest = (input_dim or 0) - latent_dim * sum(k != "pixels" for k in parts)
     size = math.isqrt(max(rest, 0) // 3)
     if rest <= 0 or 3 * size * size != rest:
         raise ConfigError(
             f"the detector head takes features of width {input_dim}: after {'+'.join(parts)}'s latents "
-            f"({feature_dim} each) {rest} values are left, not 3 · size² for a pooled frame; "
+            f"({latent_dim} each) {rest} values are left, not 3 · size² for a pooled frame; "
             "pass the extraction's pixel_size"
         )
     return size
@@ -166,20 +166,24 @@ class FailureMonitor:
         # The monitor computes world-model latents and pooled frames; policy embeddings come from the policy.
         self.kind_parts = kind_parts(feature_kind, "FailureMonitor feature_kind", FEATURE_KINDS)
         if pixel_size is None and "pixels" in self.kind_parts:
-            pixel_size = _pixel_size_of(getattr(head, "input_dim", None), self.kind_parts, backbone.feature_dim)
+            pixel_size = _pixel_size_of(getattr(head, "input_dim", None), self.kind_parts, backbone.pooled_dim)
         bad_size = not isinstance(pixel_size, int) or isinstance(pixel_size, bool) or pixel_size < 1
         if pixel_size is not None and bad_size:
             raise ConfigError(f"FailureMonitor pixel_size: expected a positive integer, found {pixel_size!r}")
         self.pixel_size = None if pixel_size is None else int(pixel_size)
         pixel_width = 3 * (pixel_size or 0) ** 2
-        widths = {"predicted": backbone.feature_dim, "hidden": backbone.feature_dim, "pixels": pixel_width}
+        # z_h / z_p are as wide as the backbone's pooling makes them (2 x 2 cells: 4 · feature_dim, cpu_small)
+        latent = backbone.pooled_dim
+        widths = {"predicted": latent, "hidden": latent, "pixels": pixel_width}
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
             raise ConfigError(f"FailureMonitor dtype: expected a floating torch dtype, found {dtype!r}")
         width = sum(widths[k] for k in self.kind_parts)
         if getattr(head, "input_dim", None) != width:
             raise ConfigError(
                 f"the detector head takes features of width {getattr(head, 'input_dim', None)}, but "
-                f"{feature_kind!r} has width {width} (backbone feature_dim {backbone.feature_dim}"
+                f"{feature_kind!r} has width {width} (backbone latents {latent} wide: "
+                f"feature_dim {backbone.feature_dim}"
+                + (f", pool_grid {backbone.pool_grid}" if getattr(backbone, "pool_grid", 1) != 1 else "")
                 + (f", pixels {pixel_size}² x 3" if "pixels" in self.kind_parts else "")
                 + "): the detector was trained on other features"
             )

@@ -421,6 +421,11 @@ class VJEPA2Backbone(Backbone):
         predicted = self.predict(tokens, chunks, states, extrinsics)
         return {"hidden": self.pool(tokens[:, -1]), "predicted": self.pool(predicted[:, -1])}
 
+    @property
+    def pooled_dim(self) -> int:
+        """Width of z_h / z_p: g²·D (D for the paper's global mean, g = 1)."""
+        return int(self.pool_grid) ** 2 * int(self.feature_dim)
+
     def pool(self, tokens: torch.Tensor) -> torch.Tensor:
         """Mean over patches (..., N, D) -> (..., D), or over each cell of a g x g grid -> (..., g²·D)."""
         g = self.pool_grid
