@@ -18,6 +18,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "cache-tokens": ("foresight_pl.predictor.cli:cache_tokens_main", "precompute encoder tokens for AC training"),
     "extract": ("foresight_pl.features.cli:extract_main", "extract world-model features z_h / z_p to feature shards"),
     "evaluate": ("foresight_pl.evaluation.cli:main", "3-fold protocol: train, calibrate, test, α sweep, report"),
+    "deploy": ("foresight_pl.evaluation.deploy:main", "cross-fit one detector on every rollout for the monitor"),
     "monitor": ("foresight_pl.monitor.cli:main", "replay an episode through the online FailureMonitor"),
     "validate": ("foresight_pl.trainer.cli:validate_main", "run the validation loop of a trained model"),
     "test": ("foresight_pl.trainer.cli:test_main", "run the test loop of a trained model"),

@@ -47,6 +47,7 @@ HELP_SHOWS = {
     "cache-tokens": "--batch-frames",
     "extract": "--trainer.callbacks",
     "evaluate": "--methods",
+    "deploy": "--method",
     "monitor": "replay",
     "validate": "--ckpt_path",
     "test": "--ckpt_path",

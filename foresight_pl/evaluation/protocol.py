@@ -217,7 +217,9 @@ def _cross_fit_scores(cfg: EvalConfig, members: list[_Member], test: list) -> tu
     return scores, calib_scores, bands
 
 
-def _write_member_bands(run_dir: Path, cfg: EvalConfig, members: list[_Member], bands: list, calib: list) -> Path:
+def _write_member_bands(
+    run_dir: Path, cfg: EvalConfig, members: list[_Member], bands: list, calib: list, fold: int | None = -1
+) -> Path:
     """run_dir/bands.json of a cross-fitted or ensembled fold: its bands, in the callback's format, with the
     member checkpoints they belong to (FailureMonitor.from_checkpoints(pred, members, bands=...))."""
     from foresight_pl.conformal.callback import BANDS_FORMAT
@@ -232,7 +234,7 @@ def _write_member_bands(run_dir: Path, cfg: EvalConfig, members: list[_Member], 
         "head": hp.get("head"),
         "score_smoothing": hp.get("score_smoothing"),
         "feature_kind": members[0].fit.dm.kind,
-        "round": members[0].fit.dm.round,
+        "round": members[0].fit.dm.round if fold == -1 else fold,  # None: every rollout (foresight deploy)
         "quantile": cfg.quantile,
         "modulation": cfg.modulation,
         "split_fraction": cfg.split_fraction,
@@ -262,7 +264,7 @@ def _trained_member(
     method: MethodConfig,
     fold: int,
     features_dir: Path,
-    splits_file: Path,
+    splits_file: Path | None,
     run_dir: Path,
     parts: dict[str, list[str]] | None = None,
 ) -> _Member:
@@ -339,7 +341,7 @@ def _fit_detector(
     method: MethodConfig,
     fold: int,
     features_dir: Path,
-    splits_file: Path,
+    splits_file: Path | None,
     run_dir: Path,
     parts: dict[str, list[str]] | None = None,
     refit_epochs: int | None = None,
@@ -363,7 +365,7 @@ def _fit_detector(
     pl.seed_everything(det.seed, workers=True, verbose=False)
     dm = FeatureDataModule(
         str(features_dir),
-        str(splits_file),
+        None if splits_file is None else str(splits_file),  # None: `parts` names every episode (deploy)
         round=fold,
         kind=method.features,
         batch_size=det.batch_size,

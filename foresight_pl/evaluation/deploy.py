@@ -1,0 +1,111 @@
+"""`foresight deploy`: cross-fit one configured detector on every rollout, for the online monitor.
+
+`foresight evaluate` measures a method on 3 folds, so each fold's detector has seen 2/3 of the rollouts.
+To run the method beside a robot, the same cross-fitting (`detector.cross_fit: K`, evaluation/ensemble.py)
+is done once on *all* rollouts of a feature directory: K members, each trained and selected on K − 1 parts,
+and the band fitted on every success scored by the member that never saw it. What it writes is what the
+monitor reads: the member checkpoints and ``bands.json`` naming them
+(``FailureMonitor.from_checkpoints(pred, members, bands=OUT/bands.json)``).
+"""
+
+from __future__ import annotations
+
+import shutil
+import time
+from collections.abc import Sequence
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from foresight_pl.data.io import write_json_atomic
+from foresight_pl.errors import ConfigError
+from foresight_pl.evaluation.config import EvalConfig, MethodConfig, parse_eval_config
+
+USAGE = (
+    "foresight deploy --config configs/eval/cpu_small.yaml --method binned_linear/pixels --features DIR "
+    "--output_dir OUT [--key value ...]"
+)
+
+
+def find_method(cfg: EvalConfig, label: str) -> MethodConfig:
+    """The configured method with this label (e.g. "binned_linear/pixels"); ConfigError listing the labels."""
+    for m in cfg.methods:
+        if m.label == label:
+            return m
+    labels = [m.label for m in cfg.methods]
+    raise ConfigError(f"foresight deploy: method {label!r} is not in the config, which lists {labels}")
+
+
+def deploy_detector(cfg: EvalConfig, label: str) -> dict[str, Any]:
+    """Cross-fit the method `label` on every episode of cfg.features; -> {"bands", "members", "n_*"} (paths)."""
+    from foresight_pl.evaluation.ensemble import cross_fit_parts
+    from foresight_pl.evaluation.protocol import (
+        _cross_fit_scores,
+        _trained_member,
+        _write_member_bands,
+        quiet_lightning,
+        torch_threads,
+    )
+    from foresight_pl.features.shards import read_feature_index
+
+    method = find_method(cfg, label)
+    det = cfg.method_detector(method)
+    if det.cross_fit < 3:
+        raise ConfigError(
+            f"foresight deploy: method {label!r} has detector.cross_fit {det.cross_fit}; deploy cross-fits, so it "
+            "needs K >= 3 (cpu_small's binned_linear rows: 5; or pass --detector.cross_fit 5). One head on a split "
+            "is `foresight fit --config configs/detector/<head>.yaml`"
+        )
+    cfg = replace(cfg, detector=det)
+    index = read_feature_index(cfg.features)
+    ids = [e.episode_id for e in index.episodes]
+    labels = [int(e.label) for e in index.episodes]
+    out = Path(cfg.output_dir)
+    if out.exists():
+        shutil.rmtree(out)  # no stale member beside a new bands.json
+    out.mkdir(parents=True)
+    start = time.perf_counter()
+    parts = [{**p, "test": []} for p in cross_fit_parts(ids, labels, det.cross_fit, seed=det.seed)]
+    features = Path(cfg.features)
+    with quiet_lightning(), torch_threads(det.num_threads):
+        members = [_trained_member(cfg, method, 0, features, None, out / f"member{j}", p) for j, p in enumerate(parts)]
+        _, calib_scores, bands = _cross_fit_scores(cfg, members, [])
+    pool = [it for m in members for it in m.fit.dm.episodes("calib")]
+    bands_file = _write_member_bands(out, cfg, members, bands, pool, fold=None)
+    summary = {
+        "method": label,
+        "bands": str(bands_file),
+        "members": [str(m.checkpoint) for m in members],
+        "selected_epochs": [m.selected_epochs for m in members],
+        "n_episodes": len(ids),
+        "n_calib_successes": len(calib_scores),
+        "alphas": [b.alpha for b in bands],
+        "seconds": round(time.perf_counter() - start, 2),
+    }
+    write_json_atomic(out / "deploy.json", summary)
+    return summary
+
+
+def main(argv: Sequence[str] = ()) -> int:
+    """Parse `--method LABEL` and the eval config, cross-fit the method on every rollout, print what was written."""
+    argv = list(argv)
+    if "-h" in argv or "--help" in argv:
+        print(f"usage: {USAGE}\n\n{__doc__.splitlines()[0]}\n")
+        print("--method LABEL: the method to deploy, by its results label (head/features, e.g. binned_linear/pixels);")
+        print("every other option is `foresight evaluate`'s:\n")
+        parse_eval_config(["--help"])  # the eval config's own help (exits)
+        return 0
+    if "--method" not in argv or argv.index("--method") + 1 >= len(argv):
+        raise ConfigError(f"foresight deploy: expected --method LABEL (a method of the config); usage: {USAGE}")
+    i = argv.index("--method")
+    label, rest = argv[i + 1], argv[:i] + argv[i + 2 :]
+    summary = deploy_detector(parse_eval_config(rest), label)
+    print(
+        f"deployed {summary['method']}: {len(summary['members'])} cross-fitted members on {summary['n_episodes']} "
+        f"rollouts, band on {summary['n_calib_successes']} out-of-fold successes, α {summary['alphas']} "
+        f"({summary['seconds']:.1f} s)"
+    )
+    print(f"  bands   {summary['bands']}")
+    for path in summary["members"]:
+        print(f"  member  {path}")
+    return 0

@@ -1,0 +1,78 @@
+"""`foresight deploy`: one method cross-fitted on every rollout, its members and bands.json, through the CLI."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from foresight_pl.cli import main as foresight
+from foresight_pl.errors import ConfigError
+
+CONFIG = """
+alphas: [0.2, 0.5]
+band_scheme: jackknife
+methods:
+  - head: binned_linear
+    features: predicted
+    head_args: {num_bins: 4}
+    detector: {batch_size: 4096, weight_decay: 1.0e-4, max_epochs: 3, patience: 2, refit_on_val: true,
+               cross_fit: 4, module_args: {optimizer: lbfgs}}
+  - {head: mlp, features: predicted, head_args: {hidden_dim: 8}}
+detector: {num_threads: 1}
+"""
+
+
+def test_deploy_cross_fits_on_every_rollout_and_writes_what_the_monitor_reads(tmp_path, feature_set, capsys):
+    from foresight_pl.conformal.callback import load_bands
+    from foresight_pl.conformal.functional import fit_bands
+    from foresight_pl.detectors.datamodule import FeatureDataModule
+    from foresight_pl.detectors.module import FailureDetectorModule
+    from foresight_pl.evaluation.ensemble import cross_fit_parts
+    from foresight_pl.features.shards import read_feature_index
+
+    features, _ = feature_set("deploy", num_episodes=40, dim=6, seed=0)
+    config = tmp_path / "deploy.yaml"
+    config.write_text(CONFIG)
+    out = tmp_path / "out"
+    argv = ["deploy", "--config", str(config), "--features", str(features), "--output_dir", str(out)]
+    assert foresight([*argv, "--method", "binned_linear/predicted"]) == 0
+    printed = capsys.readouterr().out
+    assert "deployed binned_linear/predicted: 4 cross-fitted members on 40 rollouts" in printed
+
+    bands = load_bands(out / "bands.json")
+    members = bands.payload["members"]
+    assert len(members) == 4 and all(p.endswith("refit/best.ckpt") for p in members)
+    assert bands.payload["round"] is None and bands.payload["combination"] == "cross_fit"
+    assert bands.payload["n_calib_episodes"] == 40  # every rollout calibrates once, out of fold
+    # Independent recomputation: the same parts, each member scoring the successes of its own calib part.
+    index = read_feature_index(features)
+    ids, labels = [e.episode_id for e in index.episodes], [int(e.label) for e in index.episodes]
+    parts = cross_fit_parts(ids, labels, 4, seed=0)
+    every = {p: list(ids) for p in ("train", "val", "calib", "test")}
+    items = {it["episode_id"]: it for it in FeatureDataModule(str(features), split_episodes=every).episodes("calib")}
+    oof = []
+    for path, part in zip(members, parts):
+        module = FailureDetectorModule.load_from_checkpoint(path, map_location="cpu")
+        oof += module.score_episodes([items[e] for e in part["calib"] if int(items[e]["label"]) == 0])
+    assert bands.payload["n_calib_successes"] == len(oof) == labels.count(0)
+    for got, want in zip(bands.bands, fit_bands(oof, [0.2, 0.5], seed=0, scheme="jackknife")):
+        assert got.alpha == want.alpha and np.allclose(got.delta, want.delta, atol=1e-12)
+    summary = json.loads((out / "deploy.json").read_text())
+    assert summary["members"] == members and summary["n_episodes"] == 40
+
+    with pytest.raises(ConfigError, match=r"'nope/predicted' is not in the config, which lists"):
+        foresight_raises([*argv, "--method", "nope/predicted"])
+    with pytest.raises(ConfigError, match=r"has detector\.cross_fit 1; deploy cross-fits"):
+        foresight_raises([*argv, "--method", "mlp/predicted"])
+    with pytest.raises(ConfigError, match="expected --method LABEL"):
+        foresight_raises(argv)
+    assert foresight([*argv, "--method", "mlp/predicted"]) == 2  # the CLI prints the message, no traceback
+    assert "foresight: error: foresight deploy: method 'mlp/predicted'" in capsys.readouterr().err
+
+
+def foresight_raises(argv):
+    from foresight_pl.evaluation.deploy import main
+
+    main(argv[1:])
