@@ -198,7 +198,7 @@ def _cross_fit_scores(cfg: EvalConfig, members: list[_Member], test: list) -> tu
 
     The test curve is the members' per-call mean; each pool success is scored by the one member whose calib
     part it is (the member that never trained or selected on it), and the bands are fitted on all of them
-    with the settings of the members' ConformalCalibration callback. -> (M × (T,), S × (T,), one Band per α)
+    with the eval config's band settings (members fit no bands). -> (M × (T,), S × (T,), one Band per α)
     """
     from foresight_pl.conformal.functional import fit_bands, successes_only
     from foresight_pl.evaluation.ensemble import mean_curves
