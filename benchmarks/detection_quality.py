@@ -10,8 +10,9 @@ default 16; written once as feature shards under OUT/pixels-16-rgb), on the same
 
 * the probes of foresight_pl.baselines.probes (early/mid/last-call logistic regression, per-call max,
   per-call standardised max), trained on the train + val parts of each round (the data a head learns and
-  selects on), their bands fitted on the calib successes exactly as the heads' (ConformalCalibration's
-  fit_bands settings), tested on the test fold;
+  selects on; plus the calib part when a head is cross-fitted, as its members learn from it too), their
+  bands fitted on the calib successes exactly as the heads' (ConformalCalibration's fit_bands settings),
+  tested on the test fold;
 * every head on every kind through the evaluation protocol itself (run_evaluation, so the numbers are
   what `foresight evaluate` gives with the same configs);
 * one table: ROC-AUC (rollout max score) mean ± std over folds, BalAcc at the α selected over folds,
@@ -144,6 +145,16 @@ def method_template(cfg, head: str, kind: str) -> Any:
     return head_templates(cfg).get(head, MethodConfig(head=head))
 
 
+def default_probe_parts(cfg, heads: list[str], kinds: list[str]) -> str:
+    """The parts the probes learn from: what the heads learn from (train + val, and calib when cross-fitted).
+
+    A cross-fitted head (`detector.cross_fit` > 1) trains its members on the calib rollouts too, so its probes
+    get them as well (their bands are then fitted on successes they saw: their BalAcc is optimistic).
+    """
+    cross_fit = any(cfg.method_detector(method_template(cfg, h, k)).cross_fit > 1 for h in heads for k in kinds)
+    return "train,val,calib" if cross_fit else "train,val"
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run probes and heads, print and write the side-by-side table."""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -160,7 +171,10 @@ def main(argv: list[str] | None = None) -> int:
     )  # fmt: skip
     parser.add_argument("--gray", action="store_true", help="grayscale pooled pixels (default RGB)")
     parser.add_argument("--probe-C", type=float, default=1.0, help="inverse L2 strength of the probes")
-    parser.add_argument("--probe-parts", default="train,val", help="parts the probes train on")
+    parser.add_argument(
+        "--probe-parts", default=None,
+        help="parts the probes train on (default: train,val, plus calib when a head is cross-fitted)",
+    )  # fmt: skip
     parser.add_argument("--no-heads", action="store_true", help="probes only")
     parser.add_argument("--no-probes", action="store_true", help="heads only")
     parser.add_argument("--name", default="", help="title of this run in the table")
@@ -186,6 +200,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg_args = [a for c in configs for a in ("--config", c)] + base + overrides
     cfg = parse_eval_config(cfg_args)
     heads = heads or list(head_templates(cfg))
+    args.probe_parts = args.probe_parts or default_probe_parts(cfg, heads, kinds)
     with_pixels = [k for k in kinds if "pixels" in k.split("+")]
     if with_pixels and not args.rollouts:
         parser.error("the pixels kind needs --rollouts")

@@ -160,3 +160,8 @@ def test_detection_quality_benchmark_runs_each_kind_with_the_configs_own_setting
     unlisted = bench.method_template(cfg, "binned_linear", "predicted+hidden")
     assert unlisted.features == "predicted" and unlisted.head_args == {"num_bins": 16}  # the head's first row
     assert bench.method_template(cfg, "my_head", "hidden").head == "my_head"  # a head the config lacks: plain
+    # the probes learn from what the heads learn from: calib too once a head is cross-fitted (cpu_small)
+    small = parse_eval_config(["--config", str(ROOT / "configs/eval/cpu_small.yaml")])
+    assert bench.default_probe_parts(small, ["binned_linear"], ["pixels"]) == "train,val,calib"
+    assert bench.default_probe_parts(small, ["mlp", "transformer"], ["hidden"]) == "train,val"
+    assert bench.default_probe_parts(cfg, ["binned_linear"], ["hidden"]) == "train,val"  # the overlay: no cross-fit
