@@ -8,7 +8,8 @@
 # The band goes back to the split (its finite-sample guarantee): with ~50 calibration successes per round the
 # jackknife no longer helps (600 sim rollouts: BalAcc -0.014 ... +0.003, docs/quality.md round 7). For the same
 # reason binned_linear is not cross-fitted here (cpu_small's cross_fit: 5 is dropped with its method list): the
-# calib part already holds ~50 successes, and cross-fitting costs 5 fits per fold (not measured at 600).
+# calib part already holds ~50 successes; measured at 600 (stack, bins; 8 x 8 kinds) cross-fitting was level on
+# average (BalAcc +0.003, each task's best row +0.01-0.02) at 5x the fits (docs/quality.md round 8).
 methods:                            # the whole list is replaced (YAML lists do not merge): cpu_small's eleven methods
   - {head: mlp, features: predicted, head_args: {hidden_dim: 64}}
   - {head: lstm, features: predicted, head_args: {hidden_dim: 64}}
