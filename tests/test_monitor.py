@@ -605,3 +605,15 @@ def test_two_by_two_pooled_latents_stream_like_the_extraction(pipeline):
     narrow = LSTMHead(backbone.feature_dim, hidden_dim=16)
     with pytest.raises(ConfigError, match=r"backbone latents 384 wide: feature_dim 96, pool_grid 2"):
         FailureMonitor(backbone, narrow, None)
+
+
+def test_mean_of_heads_refuses_no_heads_and_heads_of_different_widths():
+    from foresight_pl.detectors.mean_head import MeanOfHeads
+
+    with pytest.raises(ConfigError, match="expected at least one detector head, found none"):
+        MeanOfHeads([])
+    with pytest.raises(ConfigError, match=r"features of one width, found widths \[8, 16\]"):
+        MeanOfHeads([MLPHead(8, hidden_dim=4), MLPHead(16, hidden_dim=4)])
+    with pytest.raises(DataError, match=r"step expects features of shape \(B, 8\)"):
+        head = MeanOfHeads([MLPHead(8, hidden_dim=4), LSTMHead(8, hidden_dim=4)])
+        head.step(torch.zeros(1, 9), head.init_state(1))

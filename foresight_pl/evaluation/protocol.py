@@ -105,10 +105,9 @@ def run_fold(
         if k == 1:
             members = [_trained_member(cfg, method, fold, features_dir, splits_file, run_dir)]
         else:
-            make_parts = _cross_fit_parts if cross_fit else _ensemble_parts
             members = [
                 _trained_member(cfg, method, fold, features_dir, splits_file, run_dir / f"member{j}", parts)
-                for j, parts in enumerate(make_parts(cfg, method, fold, features_dir, splits_file))
+                for j, parts in enumerate(_member_parts(cfg, method, fold, features_dir, splits_file))
             ]
         fit = members[0].fit
         test = fit.dm.episodes("test")
@@ -140,6 +139,8 @@ def run_fold(
     if deltas is not None:  # calibrated rollout scores: the bands in the same z units (alarms unchanged)
         bands = [FoldBand.of(method.label, fold, fb.alpha, d, fb.extra) for fb, d in zip(bands, deltas)]
     val_scores = [m.best_val_auroc for m in members if m.best_val_auroc is not None]
+    # a multi-member detector's bands go beside its members (what the monitor reads with their checkpoints)
+    bands_path = fit.calib.bands_path if k == 1 else _write_member_bands(run_dir, cfg, members, band_list, calib, fold)
     info = {
         "method": method.label,
         "head": method.head,
@@ -154,8 +155,7 @@ def run_fold(
         "ensemble": 1 if cross_fit else k,
         "cross_fit": k if cross_fit else 1,
         "checkpoint": str(members[0].checkpoint),
-        # a multi-member detector's bands (for the monitor, with its member checkpoints): written below
-        "bands": str(fit.calib.bands_path if k == 1 else _write_member_bands(run_dir, cfg, members, band_list, calib)),
+        "bands": str(bands_path),
         "n_train": len(fit.dm.episodes("train")),
         "n_val": len(fit.dm.episodes("val")),
         "n_calib": len(calib),
@@ -176,21 +176,16 @@ def _ensemble_scores(cfg: EvalConfig, members: list[_Member], test: list, calib:
     """An ensemble's test curves, calibration-success curves and bands: the members' per-call means.
 
     The ensemble is the detector: its bands are fitted on its own calibration-success curves, with the
-    settings of the members' ConformalCalibration callback. -> (M × (T,), S × (T,), one Band per α)
+    run's band settings (_fold_bands). -> (M × (T,), S × (T,), one Band per α)
     """
-    from foresight_pl.conformal.functional import fit_bands, successes_only
+    from foresight_pl.conformal.functional import successes_only
     from foresight_pl.evaluation.ensemble import mean_curves
 
     scores = mean_curves([m.fit.module.score_episodes(test) for m in members])
     labels = [int(it["label"]) for it in calib]
     calib_mean = mean_curves([m.fit.module.score_episodes(calib) for m in members])
     calib_scores = successes_only(calib_mean, labels, "ensemble calibration part")
-    c = members[0].fit.calib
-    bands = fit_bands(
-        calib_scores, cfg.alphas, quantile=c.quantile, modulation=c.modulation, split_fraction=c.split_fraction,
-        seed=c.seed, scheme=c.scheme,
-    )  # fmt: skip
-    return scores, calib_scores, bands
+    return scores, calib_scores, _fold_bands(cfg, calib_scores)
 
 
 def _cross_fit_scores(cfg: EvalConfig, members: list[_Member], test: list) -> tuple[list, list, list]:
@@ -200,7 +195,7 @@ def _cross_fit_scores(cfg: EvalConfig, members: list[_Member], test: list) -> tu
     part it is (the member that never trained or selected on it), and the bands are fitted on all of them
     with the eval config's band settings (members fit no bands). -> (M × (T,), S × (T,), one Band per α)
     """
-    from foresight_pl.conformal.functional import fit_bands, successes_only
+    from foresight_pl.conformal.functional import successes_only
     from foresight_pl.evaluation.ensemble import mean_curves
 
     scores = mean_curves([m.fit.module.score_episodes(test) for m in members])
@@ -210,18 +205,25 @@ def _cross_fit_scores(cfg: EvalConfig, members: list[_Member], test: list) -> tu
         oof.extend(m.fit.module.score_episodes(part))
         labels.extend(int(it["label"]) for it in part)
     calib_scores = successes_only(oof, labels, "cross-fitted calibration pool")
-    bands = fit_bands(
+    return scores, calib_scores, _fold_bands(cfg, calib_scores)
+
+
+def _fold_bands(cfg: EvalConfig, calib_scores: list) -> list:
+    """One band per α on calibration-success curves, with the settings every ConformalCalibration of the run
+    gets (quantile, modulation, split fraction, scheme, seed): S × (T,) -> bands."""
+    from foresight_pl.conformal.functional import fit_bands
+
+    return fit_bands(
         calib_scores, cfg.alphas, quantile=cfg.quantile, modulation=cfg.modulation,
         split_fraction=cfg.split_fraction, seed=cfg.detector.seed, scheme=cfg.band_scheme,
     )  # fmt: skip
-    return scores, calib_scores, bands
 
 
 def _write_member_bands(
-    run_dir: Path, cfg: EvalConfig, members: list[_Member], bands: list, calib: list, fold: int | None = -1
+    run_dir: Path, cfg: EvalConfig, members: list[_Member], bands: list, calib: list, fold: int | None
 ) -> Path:
-    """run_dir/bands.json of a cross-fitted or ensembled fold: its bands, in the callback's format, with the
-    member checkpoints they belong to (FailureMonitor.from_checkpoints(pred, members, bands=...))."""
+    """run_dir/bands.json of a cross-fitted or ensembled fold (fold None: every rollout, `foresight deploy`): its
+    bands, in the callback's format, with the member checkpoints they belong to (FailureMonitor.from_checkpoints)."""
     from foresight_pl.conformal.callback import BANDS_FORMAT
 
     hp = dict(members[0].fit.module.hparams)
@@ -234,7 +236,7 @@ def _write_member_bands(
         "head": hp.get("head"),
         "score_smoothing": hp.get("score_smoothing"),
         "feature_kind": members[0].fit.dm.kind,
-        "round": members[0].fit.dm.round if fold == -1 else fold,  # None: every rollout (foresight deploy)
+        "round": fold,
         "quantile": cfg.quantile,
         "modulation": cfg.modulation,
         "split_fraction": cfg.split_fraction,
@@ -296,33 +298,24 @@ def _trained_member(
     return member
 
 
-def _ensemble_parts(
+def _member_parts(
     cfg: EvalConfig, method: MethodConfig, fold: int, features_dir: Path, splits_file: Path
 ) -> list[dict[str, list[str]]]:
-    """The members' split parts: the round's train + val pool dealt into K train/val pairs (ensemble.py)."""
+    """The members' split parts (ensemble.py): an ensemble deals the round's train + val pool into K train/val
+    pairs; cross-fitting deals train + val + calib into K train/val/calib triples. The test part is the round's."""
     from foresight_pl.detectors.datamodule import FeatureDataModule
-    from foresight_pl.evaluation.ensemble import member_splits
+    from foresight_pl.evaluation.ensemble import cross_fit_parts, member_splits
 
+    det = cfg.detector
     dm = FeatureDataModule(str(features_dir), str(splits_file), round=fold, kind=method.features)
     ids = dm.split_ids()
-    pool = ids["train"] + ids["val"]
+    pool = ids["train"] + ids["val"] + (ids["calib"] if det.cross_fit > 1 else [])
     labels = [int(dm.index.episode(e).label) for e in pool]  # from index.json: no features loaded here
-    pairs = member_splits(pool, labels, cfg.detector.ensemble, seed=cfg.detector.seed)
-    return [{**ids, **pair} for pair in pairs]
-
-
-def _cross_fit_parts(
-    cfg: EvalConfig, method: MethodConfig, fold: int, features_dir: Path, splits_file: Path
-) -> list[dict[str, list[str]]]:
-    """The cross-fit members' parts: the round's train + val + calib pool dealt into K (ensemble.py)."""
-    from foresight_pl.detectors.datamodule import FeatureDataModule
-    from foresight_pl.evaluation.ensemble import cross_fit_parts
-
-    dm = FeatureDataModule(str(features_dir), str(splits_file), round=fold, kind=method.features)
-    ids = dm.split_ids()
-    pool = ids["train"] + ids["val"] + ids["calib"]
-    labels = [int(dm.index.episode(e).label) for e in pool]  # from index.json: no features loaded here
-    return [{**ids, **p} for p in cross_fit_parts(pool, labels, cfg.detector.cross_fit, seed=cfg.detector.seed)]
+    if det.cross_fit > 1:
+        parts = cross_fit_parts(pool, labels, det.cross_fit, seed=det.seed)
+    else:
+        parts = member_splits(pool, labels, det.ensemble, seed=det.seed)
+    return [{**ids, **p} for p in parts]
 
 
 @dataclass
