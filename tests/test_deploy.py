@@ -76,3 +76,27 @@ def foresight_raises(argv):
     from foresight_pl.evaluation.deploy import main
 
     main(argv[1:])
+
+
+def test_deploy_train_only_tasks_train_every_member_and_calibrate_on_the_rest(tmp_path, feature_set, capsys):
+    from foresight_pl.conformal.callback import load_bands
+    from foresight_pl.features.shards import read_feature_index
+
+    features, _ = feature_set("deploy_pooled", num_episodes=40, dim=6, seed=1)
+    config = tmp_path / "deploy.yaml"
+    config.write_text(CONFIG)
+    out = tmp_path / "out"
+    argv = ["deploy", "--config", str(config), "--features", str(features), "--output_dir", str(out),
+            "--method", "binned_linear/predicted"]  # fmt: skip
+    assert foresight([*argv, "--train_only_tasks", "task0"]) == 0
+    index = read_feature_index(features)
+    task0 = {e.episode_id for e in index.episodes if e.task == "task0"}
+    summary = json.loads((out / "deploy.json").read_text())
+    assert summary["n_train_only"] == len(task0) > 0 and summary["n_episodes"] == 40 - len(task0)
+    bands = load_bands(out / "bands.json")
+    assert bands.payload["n_calib_episodes"] == 40 - len(task0)  # the band rests on task1's rollouts alone
+    n_succ = sum(int(e.label) == 0 for e in index.episodes if e.task == "task1")
+    assert bands.payload["n_calib_successes"] == n_succ
+    for bad in ("nope", "task0,task1"):
+        assert foresight([*argv, "--train_only_tasks", bad]) == 2
+        assert "expected some, not all, of the features' tasks ['task0', 'task1']" in capsys.readouterr().err

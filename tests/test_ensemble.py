@@ -205,3 +205,44 @@ def test_cross_fit_settings_are_checked(settings, message):
 
     with pytest.raises(ConfigError, match=message):
         EvalConfig(features="x", detector=DetectorTrainingConfig(**settings)).validate()
+
+
+def test_train_only_episodes_train_every_member_and_never_select_or_calibrate(tmp_path, one_thread):
+    from types import SimpleNamespace
+
+    from foresight_pl.data.splits import make_splits
+    from foresight_pl.detectors.synthetic import write_synthetic_features
+    from foresight_pl.evaluation.config import DetectorTrainingConfig, EvalConfig, MethodConfig
+    from foresight_pl.evaluation.protocol import run_evaluation
+    from foresight_pl.evaluation.records import read_scores
+
+    index = write_synthetic_features(tmp_path / "f", num_episodes=60, dim=6, seed=0)
+    splits = make_splits(SimpleNamespace(episodes=index.episodes, dataset="toy"), seed=0, ratios=(4, 2, 2),
+                         train_only_tasks=["task0"])  # fmt: skip
+    splits_path = splits.to_path(tmp_path / "splits.json")
+    extra = set(splits.train_only())
+    assert extra == {e.episode_id for e in index.episodes if e.task == "task0"}
+    cfg = EvalConfig(
+        features=str(tmp_path / "f"), splits=str(splits_path), output_dir=str(tmp_path / "eval"), folds=[0],
+        alphas=[0.2], band_scheme="jackknife",
+        methods=[MethodConfig(head="mlp", features="predicted", head_args={"hidden_dim": 8})],
+        detector=DetectorTrainingConfig(max_epochs=2, batch_size=8, lr=1e-2, num_threads=1, cross_fit=3),
+        figures=False, progress=False,
+    )  # fmt: skip
+    info = run_evaluation(cfg).run["runs"][0]
+    tested_pool = {e for p in ("train", "val", "calib") for e in splits.episodes(0, p)} - extra
+    calibs = [set(m["calib_ids"]) for m in info["members"]]
+    assert set().union(*calibs) == tested_pool and info["n_calib"] == len(tested_pool)
+    for m in info["members"]:
+        assert not set(m["val_ids"]) & extra and not set(m["calib_ids"]) & extra
+    # every member's train part: the tested pool outside its val and calib parts, plus every train-only episode
+    from foresight_pl.evaluation.protocol import _member_parts
+
+    parts = _member_parts(cfg, cfg.methods[0], 0, tmp_path / "f", splits_path)
+    for part, m in zip(parts, info["members"]):
+        assert part["val"] == m["val_ids"] and part["calib"] == m["calib_ids"]
+        assert set(part["train"]) == (tested_pool - set(m["val_ids"]) - set(m["calib_ids"])) | extra
+    episodes, _ = read_scores(tmp_path / "eval" / "scores.jsonl")
+    assert {e.episode_id for e in episodes} == set(splits.episodes(0, "test")) and not extra & {
+        e.episode_id for e in episodes
+    }

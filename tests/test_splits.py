@@ -135,3 +135,48 @@ def test_split_cli(tmp_path, capsys):
     assert s.seed == 2 and s.num_rounds == 3 and "round 2 (test = fold 2)" in capsys.readouterr().out
     assert foresight_main(["data", "split", str(out), "--by", "policy", "--out", str(tmp_path / "p.json")]) == 0
     assert Splits.from_path(tmp_path / "p.json").by == "policy"
+
+
+def test_train_only_tasks_train_every_round_and_are_never_tested(index):
+    extra_task = "sort-3-row"
+    s = make_splits(index, train_only_tasks=[extra_task])
+    extra = sorted(r.episode_id for r in index.episodes if r.task == extra_task)
+    tested = [r for r in index.episodes if r.task != extra_task]
+    assert s.train_only() == extra and len(extra) == 40
+    for r in range(s.num_rounds):
+        assert set(extra) <= set(s.episodes(r, "train"))
+        for part in ("val", "calib", "test"):
+            assert not set(extra) & set(s.episodes(r, part))
+    # the tested tasks are dealt exactly as a split of them alone would deal them
+    alone = make_splits(ShardIndex(**{**index.__dict__, "episodes": tested}))
+    for r in range(s.num_rounds):
+        for part in PARTS:
+            mine = [e for e in s.episodes(r, part) if e not in set(extra)]
+            assert mine == alone.episodes(r, part)
+    back = Splits.from_text(json.dumps(s.to_dict()))
+    assert back.train_only() == extra
+
+
+def test_train_only_tasks_errors(tmp_path, index):
+    with pytest.raises(DataError, match=r"tasks \['pick'\] have no episodes"):
+        make_splits(index, train_only_tasks=["pick"])
+    with pytest.raises(DataError, match="all the data's tasks"):
+        make_splits(index, train_only_tasks=["sort-3-row", "sort-3-sides", "sort-4-row"])
+    raw = make_splits(index, train_only_tasks=["sort-3-row"]).to_dict()
+    moved = next(e for e, f in raw["folds"].items() if f == -1)
+    raw["rounds"][1]["train"].remove(moved)
+    raw["rounds"][1]["calib"].append(moved)
+    with pytest.raises(DataError, match="round 1: 1 train-only episode"):
+        Splits.from_text(json.dumps(raw))
+
+
+def test_split_cli_train_only_tasks(tmp_path, capsys):
+    out = tmp_path / "d"
+    write_synthetic(out, 12, seed=0, size=16)
+    tasks = Counter(json.loads((out / "index.json").read_text())["episodes"][i]["task"] for i in range(12))
+    extra = sorted(tasks)[0]
+    assert foresight_main(["data", "split", str(out), "--train-only-tasks", extra]) == 0
+    s = Splits.from_path(out)
+    assert len(s.train_only()) == tasks[extra] and f"train-only tasks {extra}" in capsys.readouterr().out
+    assert foresight_main(["data", "split", str(out), "--train-only-tasks", "nope"]) == 2
+    assert "tasks ['nope'] have no episodes" in capsys.readouterr().err

@@ -1,4 +1,4 @@
-"""`foresight data ...`: synth, sim, convert, validate, inspect and split rollout shards."""
+"""`foresight data ...`: synth, sim, convert, validate, inspect, merge and split rollout shards."""
 
 from __future__ import annotations
 
@@ -115,15 +115,34 @@ def _split(args: Namespace) -> int:
 
     if is_url(args.out or args.dir):  # shards may be read from a URL, but splits.json is written locally
         raise DataError(f"split: cannot write splits.json to {args.out or args.dir}; pass --out FILE (a local path)")
+    train_only = [t for t in (args.train_only_tasks or "").split(",") if t]
     splits = make_splits(
-        read_index(args.dir), n_folds=args.folds, seed=args.seed, by=args.by, ratios=_ratios(args.ratios)
-    )
+        read_index(args.dir), n_folds=args.folds, seed=args.seed, by=args.by, ratios=_ratios(args.ratios),
+        train_only_tasks=train_only,
+    )  # fmt: skip
     file = splits.to_path(args.out or args.dir)
+    if train_only:
+        print(f"train-only tasks {','.join(train_only)}: {len(splits.train_only())} episodes in every round's train")
     for r in range(splits.num_rounds):
         sizes = ", ".join(f"{p} {len(splits.episodes(r, p))}" for p in PARTS)
         test = f"policy {splits.fold_names[r]}" if splits.by == "policy" else f"fold {r}"
         print(f"round {r} (test = {test}): {sizes}")
     print(f"wrote {file}")
+    return 0
+
+
+def _merge(args: Namespace) -> int:
+    from foresight_pl.data.merge import merge_rollout_dirs
+
+    start = time.perf_counter()
+    index = merge_rollout_dirs(
+        args.sources, args.out, dataset=args.dataset, prefix_ids=args.prefix_ids, overwrite=args.overwrite
+    )
+    tasks = sorted({e.task for e in index.episodes})
+    print(
+        f"wrote {len(index.episodes)} episodes of tasks {', '.join(tasks)} from {len(args.sources)} directories "
+        f"to {args.out} ({time.perf_counter() - start:.1f} s)"
+    )
     return 0
 
 
@@ -186,6 +205,14 @@ def build_parser() -> ArgumentParser:
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
     sub.add_subcommand("inspect", p, help="print what a shard directory holds")
 
+    p = _parser("Merge rollout shard directories of one robot setup (e.g. one per task) into one.")
+    p.add_argument("sources", nargs="+", help="two or more shard directories")
+    p.add_argument("--out", required=True, help="output shard directory")
+    p.add_argument("--dataset", default="merged", help="data set name in the merged index.json")
+    p.add_argument("--prefix-ids", action="store_true", help="rename every episode to <source dir name>-<id>")
+    p.add_argument("--overwrite", action="store_true", help="replace the shards and index of an existing OUT")
+    sub.add_subcommand("merge", p, help="merge rollout shard directories of one robot setup into one")
+
     p = _parser("Write deterministic train/val/calib/test splits (splits.json).")
     p.add_argument("dir", help="shard directory")
     p.add_argument("--seed", type=int, default=0, help="split seed")
@@ -195,6 +222,11 @@ def build_parser() -> ArgumentParser:
     p.add_argument(
         "--ratios", default="6:1:1", help="train:val:calib inside the non-test folds (default 6:1:1, the paper's)"
     )
+    p.add_argument(
+        "--train-only-tasks", default=None,
+        help="comma-separated tasks whose episodes join every round's train part and are never tested "
+        "(rollouts of other tasks that help the detector learn; docs/evaluation.md)",
+    )  # fmt: skip
     sub.add_subcommand("split", p, help="write deterministic train/val/calib/test splits (splits.json)")
     return parser
 
@@ -205,6 +237,7 @@ ACTIONS: dict[str, Callable[[Namespace], int]] = {
     "convert": _convert,
     "validate": _validate,
     "inspect": _inspect,
+    "merge": _merge,
     "split": _split,
 }
 

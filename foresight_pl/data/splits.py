@@ -4,6 +4,11 @@ In round r of the default split (`by="label_task"`), fold r is the test set and 
 folds are split 6:1:1 into train / val / calib, again stratified by (label, task). With `by="policy"`
 (cross-policy transfer) there is one round per policy: round r tests on every episode of the r-th policy
 (sorted by name) and trains / validates / calibrates on the episodes of all other policies (6:1:1).
+
+Train-only tasks (`train_only_tasks`): the episodes of those tasks are in the train part of every round and
+never in val, calib or test (their `folds` value is TRAIN_ONLY): rollouts of other tasks on the same robot
+that help a detector learn what failure looks like, while every reported number and every band rests on the
+tasks under test alone (docs/evaluation.md, "Pooling rollouts of other tasks").
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ PARTS = ("train", "val", "calib", "test")
 SPLITS_FILE = "splits.json"
 SPLITS_FORMAT = "foresight-splits"
 BY = ("label_task", "policy")
+TRAIN_ONLY = -1  # the `folds` value of a train-only episode: in every round's train part, never tested
 
 
 @dataclass
@@ -35,7 +41,7 @@ class Splits:
     seed: int
     ratios: tuple[int, int, int]  # train : val : calib inside the non-test episodes
     fold_names: list[str]  # label_task: "0".."n-1"; policy: the policy tested in each round
-    folds: dict[str, int]  # episode id -> the round in which it is a test episode
+    folds: dict[str, int]  # episode id -> the round in which it is a test episode (TRAIN_ONLY: none)
     rounds: list[dict[str, list[str]]] = field(default_factory=list)  # round -> part -> sorted ids
     dataset: str | None = None
 
@@ -51,6 +57,10 @@ class Splits:
         if not 0 <= round < self.num_rounds:
             raise ConfigError(f"split round: expected 0..{self.num_rounds - 1}, found {round}")
         return list(self.rounds[round][part])
+
+    def train_only(self) -> list[str]:
+        """Sorted ids of the train-only episodes (other tasks' rollouts that every round trains on)."""
+        return sorted(e for e, f in self.folds.items() if f == TRAIN_ONLY)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict in the on-disk layout."""
@@ -128,6 +138,12 @@ class Splits:
                 )
             if set(parts["test"]) != {e for e, f in self.folds.items() if f == r}:
                 raise DataError(f"{where}: round {r}: test episodes differ from the fold assignment")
+            misplaced = sorted(set(self.train_only()) - set(parts["train"]))
+            if misplaced:
+                raise DataError(
+                    f"{where}: round {r}: {len(misplaced)} train-only episode(s) (fold {TRAIN_ONLY}) outside "
+                    f"the train part, e.g. {misplaced[0]!r}"
+                )
 
     def check_against(self, index: ShardIndex) -> None:
         """The splits must be of exactly the episodes of this index; DataError otherwise."""
@@ -186,13 +202,14 @@ def make_splits(
     seed: int = 0,
     by: str = "label_task",
     ratios: tuple[int, int, int] = (6, 1, 1),
+    train_only_tasks: Sequence[str] = (),
 ) -> Splits:
     """Deterministic splits from (episode ids, labels, tasks, policies, seed); see the module docstring."""
     if by not in BY:
         raise ConfigError(f"split by: expected one of {BY}, found {by!r}")
     if len(ratios) != 3 or min(ratios) <= 0:
         raise ConfigError(f"split ratios: expected three positive numbers train:val:calib, found {ratios}")
-    records = list(index.episodes)
+    records, extra = _without_train_only(list(index.episodes), train_only_tasks)
     rng = np.random.default_rng(seed)
     order = _stratified_order(records, rng)
     if by == "label_task":
@@ -214,7 +231,9 @@ def make_splits(
         for rec, p in zip(rest, deal(len(rest), ratios)):
             parts[PARTS[p]].append(rec.episode_id)
         parts["test"] = [rec.episode_id for rec in order if fold_of[rec.episode_id] == r]
+        parts["train"] += extra  # the other tasks' rollouts: trained on in every round, never tested
         rounds.append({p: sorted(ids) for p, ids in parts.items()})
+    fold_of.update({e: TRAIN_ONLY for e in extra})
     splits = Splits(
         by=by,
         seed=seed,
@@ -226,3 +245,19 @@ def make_splits(
     )
     splits.check()
     return splits
+
+
+def _without_train_only(records: list[EpisodeRecord], tasks: Sequence[str]) -> tuple[list[EpisodeRecord], list[str]]:
+    """Split the episodes into those to deal into folds and the ids of the train-only tasks' episodes."""
+    if not tasks:
+        return records, []
+    present = sorted({rec.task for rec in records})
+    unknown = sorted(set(tasks) - set(present))
+    if unknown:
+        raise DataError(f"split --train-only-tasks: tasks {unknown} have no episodes; the data's tasks are {present}")
+    kept = [rec for rec in records if rec.task not in set(tasks)]
+    if not kept:
+        raise DataError(
+            f"split --train-only-tasks: {sorted(tasks)} are all the data's tasks; at least one task must be tested"
+        )
+    return kept, sorted(rec.episode_id for rec in records if rec.task in set(tasks))

@@ -5,7 +5,9 @@ To run the method beside a robot, the same cross-fitting (`detector.cross_fit: K
 is done once on *all* rollouts of a feature directory: K members, each trained and selected on K − 1 parts,
 and the band fitted on every success scored by the member that never saw it. What it writes is what the
 monitor reads: the member checkpoints and ``bands.json`` naming them
-(``FailureMonitor.from_checkpoints(pred, members, bands=OUT/bands.json)``).
+(``FailureMonitor.from_checkpoints(pred, members, bands=OUT/bands.json)``). With ``--train_only_tasks``
+the episodes of those tasks (rollouts of other tasks on the same robot) join every member's training and
+are never selected or calibrated on, as `foresight data split --train-only-tasks` does for an evaluation.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from foresight_pl.evaluation.config import EvalConfig, MethodConfig, parse_eval_
 
 USAGE = (
     "foresight deploy --config configs/eval/cpu_small.yaml --method binned_linear/pixels --features DIR "
-    "--output_dir OUT [--key value ...]"
+    "--output_dir OUT [--train_only_tasks TASK,...] [--key value ...]"
 )
 
 
@@ -36,8 +38,10 @@ def find_method(cfg: EvalConfig, label: str) -> MethodConfig:
     raise ConfigError(f"foresight deploy: method {label!r} is not in the config, which lists {labels}")
 
 
-def deploy_detector(cfg: EvalConfig, label: str) -> dict[str, Any]:
-    """Cross-fit the method `label` on every episode of cfg.features; -> {"bands", "members", "n_*"} (paths)."""
+def deploy_detector(cfg: EvalConfig, label: str, train_only_tasks: Sequence[str] = ()) -> dict[str, Any]:
+    """Cross-fit the method `label` on every episode of cfg.features; -> {"bands", "members", "n_*"} (paths).
+
+    train_only_tasks: tasks whose episodes every member trains on, outside the cross-fitted pool."""
     from foresight_pl.evaluation.ensemble import cross_fit_parts
     from foresight_pl.evaluation.protocol import (
         _cross_fit_scores,
@@ -58,14 +62,26 @@ def deploy_detector(cfg: EvalConfig, label: str) -> dict[str, Any]:
         )
     cfg = replace(cfg, detector=det)
     index = read_feature_index(cfg.features)
-    ids = [e.episode_id for e in index.episodes]
-    labels = [int(e.label) for e in index.episodes]
+    tasks = sorted({e.task for e in index.episodes})
+    unknown = sorted(set(train_only_tasks) - set(tasks))
+    if unknown or set(train_only_tasks) >= set(tasks):
+        raise ConfigError(
+            f"foresight deploy --train_only_tasks {sorted(train_only_tasks)}: expected some, not all, of the "
+            f"features' tasks {tasks}"
+        )
+    tested = [e for e in index.episodes if e.task not in set(train_only_tasks)]
+    extra = [e.episode_id for e in index.episodes if e.task in set(train_only_tasks)]
+    ids = [e.episode_id for e in tested]
+    labels = [int(e.label) for e in tested]
     out = Path(cfg.output_dir)
     if out.exists():
         shutil.rmtree(out)  # no stale member beside a new bands.json
     out.mkdir(parents=True)
     start = time.perf_counter()
-    parts = [{**p, "test": []} for p in cross_fit_parts(ids, labels, det.cross_fit, seed=det.seed)]
+    parts = [
+        {**p, "train": p["train"] + extra, "test": []}
+        for p in cross_fit_parts(ids, labels, det.cross_fit, seed=det.seed)
+    ]
     features = Path(cfg.features)
     with quiet_lightning(), torch_threads(det.num_threads):
         members = [_trained_member(cfg, method, 0, features, None, out / f"member{j}", p) for j, p in enumerate(parts)]
@@ -78,6 +94,7 @@ def deploy_detector(cfg: EvalConfig, label: str) -> dict[str, Any]:
         "members": [str(m.checkpoint) for m in members],
         "selected_epochs": [m.selected_epochs for m in members],
         "n_episodes": len(ids),
+        "n_train_only": len(extra),  # other tasks' episodes every member trained on
         "n_calib_successes": len(calib_scores),
         "alphas": [b.alpha for b in bands],
         "seconds": round(time.perf_counter() - start, 2),
@@ -92,6 +109,7 @@ def main(argv: Sequence[str] = ()) -> int:
     if "-h" in argv or "--help" in argv:
         print(f"usage: {USAGE}\n\n{__doc__.splitlines()[0]}\n")
         print("--method LABEL: the method to deploy, by its results label (head/features, e.g. binned_linear/pixels);")
+        print("--train_only_tasks TASK,...: tasks whose rollouts every member trains on, never calibrated on;")
         print("every other option is `foresight evaluate`'s:\n")
         parse_eval_config(["--help"])  # the eval config's own help (exits)
         return 0
@@ -99,7 +117,13 @@ def main(argv: Sequence[str] = ()) -> int:
         raise ConfigError(f"foresight deploy: expected --method LABEL (a method of the config); usage: {USAGE}")
     i = argv.index("--method")
     label, rest = argv[i + 1], argv[:i] + argv[i + 2 :]
-    summary = deploy_detector(parse_eval_config(rest), label)
+    train_only: list[str] = []
+    if "--train_only_tasks" in rest:
+        j = rest.index("--train_only_tasks")
+        if j + 1 >= len(rest):
+            raise ConfigError(f"foresight deploy: expected --train_only_tasks TASK,...; usage: {USAGE}")
+        train_only, rest = [t for t in rest[j + 1].split(",") if t], rest[:j] + rest[j + 2 :]
+    summary = deploy_detector(parse_eval_config(rest), label, train_only)
     print(
         f"deployed {summary['method']}: {len(summary['members'])} cross-fitted members on {summary['n_episodes']} "
         f"rollouts, band on {summary['n_calib_successes']} out-of-fold successes, α {summary['alphas']} "

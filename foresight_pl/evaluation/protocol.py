@@ -303,19 +303,23 @@ def _member_parts(
 ) -> list[dict[str, list[str]]]:
     """The members' split parts (ensemble.py): an ensemble deals the round's train + val pool into K train/val
     pairs; cross-fitting deals train + val + calib into K train/val/calib triples. The test part is the round's."""
+    from foresight_pl.data.splits import Splits
     from foresight_pl.detectors.datamodule import FeatureDataModule
     from foresight_pl.evaluation.ensemble import cross_fit_parts, member_splits
 
     det = cfg.detector
     dm = FeatureDataModule(str(features_dir), str(splits_file), round=fold, kind=method.features)
     ids = dm.split_ids()
-    pool = ids["train"] + ids["val"] + (ids["calib"] if det.cross_fit > 1 else [])
+    # Train-only episodes (other tasks' rollouts) join every member's train part, never a val or calib part:
+    # selection and the band rest on the tested tasks alone.
+    extra = Splits.from_path(splits_file).train_only()
+    pool = [e for e in ids["train"] if e not in set(extra)] + ids["val"] + (ids["calib"] if det.cross_fit > 1 else [])
     labels = [int(dm.index.episode(e).label) for e in pool]  # from index.json: no features loaded here
     if det.cross_fit > 1:
         parts = cross_fit_parts(pool, labels, det.cross_fit, seed=det.seed)
     else:
         parts = member_splits(pool, labels, det.ensemble, seed=det.seed)
-    return [{**ids, **p} for p in parts]
+    return [{**ids, **p, "train": p["train"] + extra} for p in parts]
 
 
 @dataclass
