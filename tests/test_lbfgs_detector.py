@@ -61,6 +61,42 @@ def test_lbfgs_binned_linear_reaches_the_l2_logistic_optimum_of_sklearn(tmp_path
         assert module.head.bias[b].item() == pytest.approx(float(ref.intercept_[0]), abs=2e-3)
 
 
+def test_episode_weights_give_sklearns_sample_weighted_optimum(tmp_path, feats, one_thread):
+    """With per-episode weights v_i (train-only episodes of other tasks), the loss is Σ v_i·c_i·ℓ_i / Σ v_i with
+    class weights from the weighted counts: sklearn's L2 logistic regression with C = 1 / (λ·Σv) and row
+    weights v_i·c_i / T_i."""
+    features, splits = feats
+    lam = 0.05
+    probe = FeatureDataModule(str(features), str(splits), round=0, kind="hidden")
+    ids = [e["episode_id"] for e in probe.episodes("train")]
+    weights = {e: 0.3 for e in ids[::2]}  # every other training episode counts 0.3
+    dm = FeatureDataModule(str(features), str(splits), round=0, kind="hidden", batch_size=1000, episode_weights=weights)
+    module = FailureDetectorModule(
+        head="binned_linear", head_kwargs={"num_bins": 1}, weight_decay=lam, early_weight="none",
+        optimizer="lbfgs", lbfgs_iterations=100,
+    )  # fmt: skip
+    _fit(tmp_path, dm, module, epochs=4)
+    train = dm.episodes("train")
+    labels = np.array([int(e["label"]) for e in train])
+    v = np.array([weights.get(e["episode_id"], 1.0) for e in train])
+    total, fail = v.sum(), v[labels == 1].sum()
+    class_w = np.where(labels == 1, total / (2.0 * fail), total / (2.0 * (total - fail)))
+    assert np.allclose(module.class_weights.numpy(), [total / (2.0 * (total - fail)), total / (2.0 * fail)])
+    rows = np.concatenate([e["x"].numpy().astype(np.float64) for e in train])
+    y = np.concatenate([[int(e["label"])] * len(e["x"]) for e in train])
+    w = np.concatenate([[vi * cw / len(e["x"])] * len(e["x"]) for e, vi, cw in zip(train, v, class_w)])
+    ref = LogisticRegression(C=1.0 / (lam * total), tol=1e-10, max_iter=10_000).fit(rows, y, sample_weight=w)
+    np.testing.assert_allclose(module.head.weight[0].detach().numpy(), ref.coef_[0], atol=2e-3, rtol=2e-3)
+    # ... and it is not the unweighted optimum
+    n, n_fail = len(labels), labels.sum()
+    plain_cw = np.where(labels == 1, n / (2.0 * n_fail), n / (2.0 * (n - n_fail)))
+    plain_w = np.concatenate([[cw / len(e["x"])] * len(e["x"]) for e, cw in zip(train, plain_cw)])
+    plain = LogisticRegression(C=1.0 / (lam * n), tol=1e-10, max_iter=10_000).fit(rows, y, sample_weight=plain_w)
+    assert np.abs(ref.coef_[0] - plain.coef_[0]).max() > 1e-2
+    with pytest.raises(ConfigError, match="finite positive weights"):
+        FeatureDataModule(str(features), str(splits), episode_weights={ids[0]: 0.0})
+
+
 def test_lbfgs_needs_the_whole_training_split_in_one_batch(tmp_path, feats, one_thread):
     features, splits = feats
     dm = FeatureDataModule(str(features), str(splits), round=0, kind="hidden", batch_size=4)

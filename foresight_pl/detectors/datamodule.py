@@ -48,6 +48,8 @@ def pad_collate(items: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         "episode_id": [it.get("episode_id") for it in items],
         "task": [it.get("task") for it in items],
         "failure_onset": [it.get("failure_onset") for it in items],
+        # each rollout's loss weight (1 unless the data module was given episode_weights)
+        "weight": torch.tensor([float(it.get("weight", 1.0)) for it in items]),
     }
 
 
@@ -79,6 +81,8 @@ class FeatureDataModule(pl.LightningDataModule):
         eval_batch_size: episodes per val / calib / test batch (default: batch_size).
         num_workers: DataLoader workers (0 is fastest for in-memory tensors).
         split_episodes: instead of a split file, the episode ids per part {"train": [...], ...}.
+        episode_weights: loss weight per episode id (others 1), e.g. the train-only episodes of other tasks;
+            carried as each item's and batch's ``weight``.
     """
 
     def __init__(
@@ -91,6 +95,7 @@ class FeatureDataModule(pl.LightningDataModule):
         eval_batch_size: int | None = None,
         num_workers: int = 0,
         split_episodes: dict[str, list[str]] | None = None,
+        episode_weights: Mapping[str, float] | None = None,
     ) -> None:
         super().__init__()
         self.kind_parts = kind_parts(kind, "data.kind")
@@ -111,6 +116,10 @@ class FeatureDataModule(pl.LightningDataModule):
         self.eval_batch_size = eval_batch_size or batch_size
         self.num_workers = num_workers
         self._split_episodes = split_episodes
+        self.episode_weights = dict(episode_weights or {})
+        bad = {e: w for e, w in self.episode_weights.items() if not (w > 0 and w == w and w != float("inf"))}
+        if bad:
+            raise ConfigError(f"data.episode_weights: expected finite positive weights, found {bad}")
         self.index = read_feature_index(self.features_dir)
         absent = [k for k in self.kind_parts if k not in self.index.feature_dims]
         if absent:
@@ -157,6 +166,7 @@ class FeatureDataModule(pl.LightningDataModule):
                 "policy": ep["policy"],
                 "failure_onset": ep["failure_onset"],
                 "num_calls": ep["num_calls"],
+                "weight": float(self.episode_weights.get(ep["episode_id"], 1.0)),
             }
         self._parts = {part: [loaded[e] for e in ids[part]] for part in PARTS}
         where = f"split {self.splits_path if self._split_episodes is None else 'split_episodes'} round {self.round}"
@@ -180,6 +190,11 @@ class FeatureDataModule(pl.LightningDataModule):
         """(successes, failures) in one part."""
         labels = [int(it["label"]) for it in self.episodes(part)]
         return labels.count(0), labels.count(1)
+
+    def class_weight_sums(self, part: str = "train") -> tuple[float, float]:
+        """(successes, failures) in one part, each episode counted by its weight (= class_counts when all are 1)."""
+        items = self.episodes(part)
+        return tuple(float(sum(it["weight"] for it in items if int(it["label"]) == y)) for y in (0, 1))  # type: ignore[return-value]
 
     # -- loaders --------------------------------------------------------------------------------------
 

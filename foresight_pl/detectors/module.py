@@ -193,7 +193,8 @@ class FailureDetectorModule(pl.LightningModule):
                     f"data.batch_size >= {len(train)} training episodes, found {batch_size}"
                 )
         if stage == "fit" and self.hparams.class_balance and hasattr(dm, "class_counts"):
-            n_succ, n_fail = dm.class_counts("train")
+            # weighted counts: a down-weighted episode counts as that fraction of one (1 each by default)
+            n_succ, n_fail = dm.class_weight_sums("train") if hasattr(dm, "class_weight_sums") else dm.class_counts()
             n = n_succ + n_fail
             self.class_weights.copy_(torch.tensor([n / (2.0 * n_succ), n / (2.0 * n_fail)]))
 
@@ -252,7 +253,9 @@ class FailureDetectorModule(pl.LightningModule):
         return smooth_scores(torch.sigmoid(logits), self.hparams.get("score_smoothing"))
 
     def loss(self, logits: torch.Tensor, batch: dict[str, Any]) -> torch.Tensor:
-        """Class-weighted mean over rollouts of the (early-weighted) masked mean BCE: (B, T) -> ()."""
+        """Class-weighted mean over rollouts of the (early-weighted) masked mean BCE: (B, T) -> ().
+
+        A batch ``weight`` (B,) (per-episode loss weights) makes it the weighted mean; absent, all are 1."""
         mask, label = batch["mask"], batch["label"].to(logits.dtype)
         hp = self.hparams
         w = early_detection_weights(
@@ -272,7 +275,11 @@ class FailureDetectorModule(pl.LightningModule):
             per_rollout = (1.0 - lam) * per_rollout + lam * F.binary_cross_entropy_with_logits(
                 top, label, reduction="none"
             )
-        return (self.class_weights[label.long()] * per_rollout).mean()
+        weight = batch.get("weight")
+        if weight is None:
+            return (self.class_weights[label.long()] * per_rollout).mean()
+        weight = weight.to(per_rollout)
+        return (weight * self.class_weights[label.long()] * per_rollout).sum() / weight.sum()
 
     # -- loops -------------------------------------------------------------------------------------------
 

@@ -96,6 +96,11 @@ class DetectorTrainingConfig:
     parts; member j calibrates on part j, selects on part j + 1 and trains on the rest; the test score is the
     members' mean per call and the bands are fitted on every pool success, each scored by the member that never
     saw it (evaluation/ensemble.py; docs/evaluation.md). 1: off (the split file's own calib part)."""
+    train_only_weight: float = 1.0
+    """Loss weight of each train-only episode (another task's rollout, `foresight data split --train-only-tasks`)
+    relative to 1 for a rollout of the tested tasks; class weights count episodes by these weights. 1: pooled
+    as they are; between 0 and 1: the other tasks inform the fit without outvoting the tested task's own
+    rollouts (docs/quality.md, round 9). No effect without train-only episodes."""
     rollout_score: Literal["raw", "calibrated"] = "raw"
     """raw: scores s_t as the head gives them (paper); calibrated: z_t = (s_t − μ_t)/σ_t over the calibration
     successes at call t, bands transformed alike (alarms unchanged, ROC-AUC of max_t z_t); see
@@ -285,6 +290,11 @@ def check_detector(det: DetectorTrainingConfig, where: str) -> None:
         raise ConfigError(
             f"evaluate config: {where}.cross_fit > 1 and {where}.ensemble > 1 both set; cross-fitting is already an "
             "ensemble of its K members: choose one"
+        )
+    if not 0.0 < det.train_only_weight <= 1.0:
+        raise ConfigError(
+            f"evaluate config: {where}.train_only_weight must be in (0, 1] (0 would be leaving the train-only "
+            f"episodes out of the split), found {det.train_only_weight}"
         )
     if det.max_epochs < 1:
         raise ConfigError(f"evaluate config: {where}.max_epochs must be >= 1, found {det.max_epochs}")

@@ -84,7 +84,10 @@ def deploy_detector(cfg: EvalConfig, label: str, train_only_tasks: Sequence[str]
     ]
     features = Path(cfg.features)
     with quiet_lightning(), torch_threads(det.num_threads):
-        members = [_trained_member(cfg, method, 0, features, None, out / f"member{j}", p) for j, p in enumerate(parts)]
+        members = [
+            _trained_member(cfg, method, 0, features, None, out / f"member{j}", p, train_only=extra)
+            for j, p in enumerate(parts)
+        ]
         _, calib_scores, bands = _cross_fit_scores(cfg, members, [])
     pool = [it for m in members for it in m.fit.dm.episodes("calib")]
     bands_file = _write_member_bands(out, cfg, members, bands, pool, fold=None)

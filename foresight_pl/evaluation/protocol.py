@@ -21,7 +21,7 @@ import math
 import shutil
 import time
 import warnings
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -101,12 +101,15 @@ def run_fold(
     start = time.perf_counter()
     cross_fit = cfg.detector.cross_fit > 1
     k = cfg.detector.cross_fit if cross_fit else cfg.detector.ensemble
+    extra = train_only_ids(splits_file)
     with quiet_lightning(), torch_threads(cfg.detector.num_threads):
         if k == 1:
-            members = [_trained_member(cfg, method, fold, features_dir, splits_file, run_dir)]
+            members = [_trained_member(cfg, method, fold, features_dir, splits_file, run_dir, train_only=extra)]
         else:
             members = [
-                _trained_member(cfg, method, fold, features_dir, splits_file, run_dir / f"member{j}", parts)
+                _trained_member(
+                    cfg, method, fold, features_dir, splits_file, run_dir / f"member{j}", parts, train_only=extra
+                )
                 for j, parts in enumerate(_member_parts(cfg, method, fold, features_dir, splits_file))
             ]
         fit = members[0].fit
@@ -157,6 +160,7 @@ def run_fold(
         "checkpoint": str(members[0].checkpoint),
         "bands": str(bands_path),
         "n_train": len(fit.dm.episodes("train")),
+        "n_train_only": len(extra),  # other tasks' episodes in every train part (`data split --train-only-tasks`)
         "n_val": len(fit.dm.episodes("val")),
         "n_calib": len(calib),
         "n_calib_successes": n_successes,
@@ -269,14 +273,19 @@ def _trained_member(
     splits_file: Path | None,
     run_dir: Path,
     parts: dict[str, list[str]] | None = None,
+    train_only: Sequence[str] = (),
 ) -> _Member:
-    """Fit one head (train/val from `parts` if given), select its epoch on val/auroc, refit if configured."""
+    """Fit one head (train/val from `parts` if given), select its epoch on val/auroc, refit if configured.
+
+    train_only: ids of the train-only episodes among the train part (weighted by detector.train_only_weight)."""
     from foresight_pl.io.checkpoints import safe_load
 
     # A cross-fit member's calib part alone is not calibrated on (the fold's bands pool every member's part),
     # and it may hold too few successes for a band: no ConformalCalibration for it.
     calibrate = cfg.detector.cross_fit == 1
-    fit = _fit_detector(cfg, method, fold, features_dir, splits_file, run_dir, parts=parts, calibrate=calibrate)
+    fit = _fit_detector(
+        cfg, method, fold, features_dir, splits_file, run_dir, parts=parts, calibrate=calibrate, train_only=train_only
+    )
     best = Path(fit.ckpt.best_model_path)
     if not best.is_file():
         raise DataError(f"method {method.label!r}, fold {fold}: training wrote no checkpoint in {run_dir}")
@@ -289,7 +298,7 @@ def _trained_member(
         refit_parts = {**ids, "train": ids["train"] + ids["val"]}
         member.fit = _fit_detector(
             cfg, method, fold, features_dir, splits_file, run_dir / "refit", refit_parts, member.selected_epochs,
-            calibrate=calibrate,
+            calibrate=calibrate, train_only=train_only,
         )  # fmt: skip
         member.checkpoint = Path(member.fit.ckpt.best_model_path)
         state = safe_load(member.checkpoint, "refit checkpoint")
@@ -303,7 +312,6 @@ def _member_parts(
 ) -> list[dict[str, list[str]]]:
     """The members' split parts (ensemble.py): an ensemble deals the round's train + val pool into K train/val
     pairs; cross-fitting deals train + val + calib into K train/val/calib triples. The test part is the round's."""
-    from foresight_pl.data.splits import Splits
     from foresight_pl.detectors.datamodule import FeatureDataModule
     from foresight_pl.evaluation.ensemble import cross_fit_parts, member_splits
 
@@ -312,7 +320,7 @@ def _member_parts(
     ids = dm.split_ids()
     # Train-only episodes (other tasks' rollouts) join every member's train part, never a val or calib part:
     # selection and the band rest on the tested tasks alone.
-    extra = Splits.from_path(splits_file).train_only()
+    extra = train_only_ids(splits_file)
     pool = [e for e in ids["train"] if e not in set(extra)] + ids["val"] + (ids["calib"] if det.cross_fit > 1 else [])
     labels = [int(dm.index.episode(e).label) for e in pool]  # from index.json: no features loaded here
     if det.cross_fit > 1:
@@ -343,12 +351,14 @@ def _fit_detector(
     parts: dict[str, list[str]] | None = None,
     refit_epochs: int | None = None,
     calibrate: bool = True,
+    train_only: Sequence[str] = (),
 ) -> _DetectorFit:
     """Seed, build the data, head and Trainer of one (method, fold), and fit (the bands are written at fit end).
 
     parts: the episode ids of every split part (an ensemble member's, a refit's); None: the split file's round.
     refit_epochs: train for exactly this many epochs, no validation, keep the last epoch (a refit).
     calibrate: fit bands on the calib part at fit end (ConformalCalibration); False: no bands (a cross-fit member).
+    train_only: other tasks' episodes in the train part; their loss weight is detector.train_only_weight.
     """
     import lightning.pytorch as pl
     from lightning.pytorch.callbacks import ModelCheckpoint
@@ -368,6 +378,7 @@ def _fit_detector(
         batch_size=det.batch_size,
         num_workers=det.num_workers,
         split_episodes=parts,
+        episode_weights={e: det.train_only_weight for e in train_only} if det.train_only_weight != 1.0 else None,
     )
     module = FailureDetectorModule(
         head=method.head,
@@ -406,6 +417,13 @@ def _fit_detector(
     )
     trainer.fit(module, datamodule=dm)
     return _DetectorFit(trainer, ckpt, calib, dm, module)
+
+
+def train_only_ids(splits_file: Path | None) -> list[str]:
+    """The split file's train-only episodes (`foresight data split --train-only-tasks`); none without a file."""
+    from foresight_pl.data.splits import Splits
+
+    return [] if splits_file is None else Splits.from_path(splits_file).train_only()
 
 
 def _episode_scores(method: MethodConfig, fold: int, dm: Any, test: list, scores: list) -> list[EpisodeScores]:
