@@ -198,7 +198,9 @@ def test_cross_fit_evaluation_calibrates_on_every_pool_success_out_of_fold(tmp_p
 @pytest.mark.parametrize(
     ("settings", "message"),
     [({"cross_fit": 2}, "cross_fit must be 1"), ({"cross_fit": 0}, "cross_fit must be 1"),
-     ({"cross_fit": 3, "ensemble": 3}, "choose one")],
+     ({"cross_fit": 3, "ensemble": 3}, "choose one"),
+     ({"train_only_weight": 0.0}, r"train_only_weight must be in \(0, 1\]"),
+     ({"train_only_weight": 1.5}, r"train_only_weight must be in \(0, 1\]")],
 )  # fmt: skip
 def test_cross_fit_settings_are_checked(settings, message):
     from foresight_pl.evaluation.config import DetectorTrainingConfig, EvalConfig
@@ -246,3 +248,35 @@ def test_train_only_episodes_train_every_member_and_never_select_or_calibrate(tm
     assert {e.episode_id for e in episodes} == set(splits.episodes(0, "test")) and not extra & {
         e.episode_id for e in episodes
     }
+
+
+def test_train_only_weight_reaches_the_fit(tmp_path, one_thread):
+    from types import SimpleNamespace
+
+    import torch
+
+    from foresight_pl.data.splits import make_splits
+    from foresight_pl.detectors.synthetic import write_synthetic_features
+    from foresight_pl.evaluation.config import DetectorTrainingConfig, EvalConfig, MethodConfig
+    from foresight_pl.evaluation.protocol import run_evaluation
+
+    index = write_synthetic_features(tmp_path / "f", num_episodes=48, dim=4, seed=2)
+    splits = make_splits(SimpleNamespace(episodes=index.episodes, dataset="toy"), seed=0, ratios=(4, 2, 2),
+                         train_only_tasks=["task1"])  # fmt: skip
+    splits_path = splits.to_path(tmp_path / "splits.json")
+    cfg = EvalConfig(
+        features=str(tmp_path / "f"), splits=str(splits_path), output_dir=str(tmp_path / "eval"), folds=[1],
+        alphas=[0.2], methods=[MethodConfig(head="mlp", features="predicted", head_args={"hidden_dim": 4})],
+        detector=DetectorTrainingConfig(max_epochs=1, batch_size=8, num_threads=1, train_only_weight=0.25),
+        figures=False, progress=False,
+    )  # fmt: skip
+    info = run_evaluation(cfg).run["runs"][0]
+    label = {e.episode_id: int(e.label) for e in index.episodes}
+    extra = set(splits.train_only())
+    v = {e: (0.25 if e in extra else 1.0) for e in splits.episodes(1, "train")}
+    succ = sum(w for e, w in v.items() if label[e] == 0)
+    fail = sum(w for e, w in v.items() if label[e] == 1)
+    total = succ + fail
+    state = torch.load(info["checkpoint"], map_location="cpu", weights_only=False)["state_dict"]
+    assert info["n_train_only"] == len(extra) > 0
+    assert torch.allclose(state["class_weights"], torch.tensor([total / (2 * succ), total / (2 * fail)]))
