@@ -66,7 +66,7 @@ detector:                           # training of every detector (FailureDetecto
     max_loss_weight: 0.0            # no max-score loss term: λ = 0.5 and 1.0 scored lower (docs/quality.md)
   ensemble: 1                       # K > 1: cross-validated ensemble of K heads on train + val parts (docs/evaluation.md)
   cross_fit: 1                      # K >= 3: cross-fitted calibration over train + val + calib (binned_linear rows: 5; docs/evaluation.md)
-  train_only_weight: 0.3            # loss weight of a train-only rollout (another task: `data split --train-only-tasks`; tested tasks 1): 0.3 >= 1.0 on bins, stack, upright (docs/quality.md round 9)
+  train_only_weight: 0.1            # loss weight of a train-only rollout (another task: `data split --train-only-tasks`; tested tasks 1): 0.1 >= alone on bins, stack, upright; 1.0 costs stack 0.12 ROC-AUC (docs/quality.md round 9)
   refit_on_val: false               # true: retrain on train + val for the selected epoch count (Adam heads: helps from ~100 val rollouts; docs/quality.md)
   rollout_score: calibrated         # (s_t − μ_t)/σ_t by the calib successes before the max (ROC only; alarms unchanged) | raw: s_t (paper)
   accelerator: cpu                  # cpu | gpu | auto (one device per detector run)
