@@ -238,9 +238,9 @@ def test_train_only_episodes_train_every_member_and_never_select_or_calibrate(tm
     for m in info["members"]:
         assert not set(m["val_ids"]) & extra and not set(m["calib_ids"]) & extra
     # every member's train part: the tested pool outside its val and calib parts, plus every train-only episode
-    from foresight_pl.evaluation.protocol import _member_parts
+    from foresight_pl.evaluation.protocol import _member_parts, train_only_ids
 
-    parts = _member_parts(cfg, cfg.methods[0], 0, tmp_path / "f", splits_path)
+    parts = _member_parts(cfg, cfg.methods[0], 0, tmp_path / "f", splits_path, train_only_ids(splits_path))
     for part, m in zip(parts, info["members"]):
         assert part["val"] == m["val_ids"] and part["calib"] == m["calib_ids"]
         assert set(part["train"]) == (tested_pool - set(m["val_ids"]) - set(m["calib_ids"])) | extra

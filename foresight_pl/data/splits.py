@@ -117,7 +117,7 @@ class Splits:
 
     def check(self, where: str = SPLITS_FILE) -> None:
         """Parts of a round are disjoint and cover every episode; test episodes match `folds`."""
-        everyone = set(self.folds)
+        everyone, train_only = set(self.folds), set(self.train_only())
         for r, parts in enumerate(self.rounds):
             ids = [i for p in PARTS for i in parts[p]]
             if len(ids) != len(set(ids)):
@@ -138,7 +138,7 @@ class Splits:
                 )
             if set(parts["test"]) != {e for e, f in self.folds.items() if f == r}:
                 raise DataError(f"{where}: round {r}: test episodes differ from the fold assignment")
-            misplaced = sorted(set(self.train_only()) - set(parts["train"]))
+            misplaced = sorted(train_only - set(parts["train"]))
             if misplaced:
                 raise DataError(
                     f"{where}: round {r}: {len(misplaced)} train-only episode(s) (fold {TRAIN_ONLY}) outside "
@@ -251,13 +251,13 @@ def _without_train_only(records: list[EpisodeRecord], tasks: Sequence[str]) -> t
     """Split the episodes into those to deal into folds and the ids of the train-only tasks' episodes."""
     if not tasks:
         return records, []
-    present = sorted({rec.task for rec in records})
-    unknown = sorted(set(tasks) - set(present))
+    present, wanted = sorted({rec.task for rec in records}), set(tasks)
+    unknown = sorted(wanted - set(present))
     if unknown:
         raise DataError(f"split --train-only-tasks: tasks {unknown} have no episodes; the data's tasks are {present}")
-    kept = [rec for rec in records if rec.task not in set(tasks)]
+    kept = [rec for rec in records if rec.task not in wanted]
     if not kept:
         raise DataError(
             f"split --train-only-tasks: {sorted(tasks)} are all the data's tasks; at least one task must be tested"
         )
-    return kept, sorted(rec.episode_id for rec in records if rec.task in set(tasks))
+    return kept, sorted(rec.episode_id for rec in records if rec.task in wanted)

@@ -63,14 +63,15 @@ def deploy_detector(cfg: EvalConfig, label: str, train_only_tasks: Sequence[str]
     cfg = replace(cfg, detector=det)
     index = read_feature_index(cfg.features)
     tasks = sorted({e.task for e in index.episodes})
-    unknown = sorted(set(train_only_tasks) - set(tasks))
-    if unknown or set(train_only_tasks) >= set(tasks):
+    other = set(train_only_tasks)
+    unknown = sorted(other - set(tasks))
+    if unknown or other >= set(tasks):
         raise ConfigError(
             f"foresight deploy --train_only_tasks {sorted(train_only_tasks)}: expected some, not all, of the "
             f"features' tasks {tasks}"
         )
-    tested = [e for e in index.episodes if e.task not in set(train_only_tasks)]
-    extra = [e.episode_id for e in index.episodes if e.task in set(train_only_tasks)]
+    tested = [e for e in index.episodes if e.task not in other]
+    extra = [e.episode_id for e in index.episodes if e.task in other]
     ids = [e.episode_id for e in tested]
     labels = [int(e.label) for e in tested]
     out = Path(cfg.output_dir)

@@ -110,7 +110,7 @@ def run_fold(
                 _trained_member(
                     cfg, method, fold, features_dir, splits_file, run_dir / f"member{j}", parts, train_only=extra
                 )
-                for j, parts in enumerate(_member_parts(cfg, method, fold, features_dir, splits_file))
+                for j, parts in enumerate(_member_parts(cfg, method, fold, features_dir, splits_file, extra))
             ]
         fit = members[0].fit
         test = fit.dm.episodes("test")
@@ -308,10 +308,11 @@ def _trained_member(
 
 
 def _member_parts(
-    cfg: EvalConfig, method: MethodConfig, fold: int, features_dir: Path, splits_file: Path
+    cfg: EvalConfig, method: MethodConfig, fold: int, features_dir: Path, splits_file: Path, train_only: Sequence[str]
 ) -> list[dict[str, list[str]]]:
     """The members' split parts (ensemble.py): an ensemble deals the round's train + val pool into K train/val
-    pairs; cross-fitting deals train + val + calib into K train/val/calib triples. The test part is the round's."""
+    pairs; cross-fitting deals train + val + calib into K train/val/calib triples. The test part is the round's.
+    train_only: the split file's train-only episodes (train_only_ids), added to every member's train part."""
     from foresight_pl.detectors.datamodule import FeatureDataModule
     from foresight_pl.evaluation.ensemble import cross_fit_parts, member_splits
 
@@ -320,14 +321,14 @@ def _member_parts(
     ids = dm.split_ids()
     # Train-only episodes (other tasks' rollouts) join every member's train part, never a val or calib part:
     # selection and the band rest on the tested tasks alone.
-    extra = train_only_ids(splits_file)
-    pool = [e for e in ids["train"] if e not in set(extra)] + ids["val"] + (ids["calib"] if det.cross_fit > 1 else [])
+    extra = set(train_only)
+    pool = [e for e in ids["train"] if e not in extra] + ids["val"] + (ids["calib"] if det.cross_fit > 1 else [])
     labels = [int(dm.index.episode(e).label) for e in pool]  # from index.json: no features loaded here
     if det.cross_fit > 1:
         parts = cross_fit_parts(pool, labels, det.cross_fit, seed=det.seed)
     else:
         parts = member_splits(pool, labels, det.ensemble, seed=det.seed)
-    return [{**ids, **p, "train": p["train"] + extra} for p in parts]
+    return [{**ids, **p, "train": p["train"] + list(train_only)} for p in parts]
 
 
 @dataclass
