@@ -16,7 +16,9 @@ default 16; written once as feature shards under OUT/pixels-16-rgb), on the same
 * every head on every kind through the evaluation protocol itself (run_evaluation, so the numbers are
   what `foresight evaluate` gives with the same configs);
 * one table: ROC-AUC (rollout max score) mean ± std over folds, BalAcc at the α selected over folds,
-  whether the method could run online, and per kind the ratio best head / mid-call probe.
+  whether the method could run online, and per kind the ratio best head / mid-call probe; with two or more
+  cross-fitted rows in one protocol run, a "selected (out of fold)" row: per fold the row with the best
+  out-of-fold ROC-AUC (foresight_pl.evaluation.selection), chosen without the test fold.
 
 Writes OUT/quality.md and OUT/quality.json; each protocol run keeps its own report under OUT/heads-<group>.
 """
@@ -256,6 +258,11 @@ def main(argv: list[str] | None = None) -> int:
                 kind = m["method"].partition("/")[2]
                 rows.append({"method": m["method"], "kind": kind, "type": "head", "online": True,
                              "summary": m["summary"], "alpha": m["chosen_alpha"]})  # fmt: skip
+            sel = res.results.get("selected")  # per fold the row with the best out-of-fold ROC-AUC (selection.py)
+            if sel is not None:
+                picks = ",".join(f["method"].partition("/")[2] for f in sel["folds"])
+                rows.append({"method": "selected (out of fold)", "kind": f"per fold: {picks}", "type": "selected",
+                             "online": True, "summary": sel["summary"], "alpha": sel["chosen_alpha"]})  # fmt: skip
     seconds = time.perf_counter() - t_start
     report = {"name": args.name, "features": args.features, "rollouts": args.rollouts, "splits": splits,
               "configs": configs, "overrides": overrides, "probe_C": args.probe_C, "probe_parts": args.probe_parts,
@@ -291,7 +298,8 @@ def table_markdown(report: dict[str, Any]) -> str:
     header = "| method | features | online | ROC-AUC (mean ± std, folds) | BalAcc at α | α |"
     lines = [title, "", header, "|---|---|---|---|---|---|"]
     for r in report["rows"]:
-        name = r["method"].rsplit("/", 1)[0] if r["type"] == "probe" else r["method"].split("/")[0]
+        name = r["method"].rsplit("/", 1)[0] if r["type"] == "probe" else r["method"]
+        name = name if r["type"] == "selected" else name.split("/")[0]
         lines.append(
             f"| {name} | {r['kind']} | {'yes' if r['online'] else 'no (end)'} | "
             f"{_fmt(*_stat(r['summary'], 'auroc'))} | {_fmt(*_stat(r['summary'], 'bal_acc'))} | {r['alpha']} |"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -61,6 +62,15 @@ def test_deploy_cross_fits_on_every_rollout_and_writes_what_the_monitor_reads(tm
         assert got.alpha == want.alpha and np.allclose(got.delta, want.delta, atol=1e-12)
     summary = json.loads((out / "deploy.json").read_text())
     assert summary["members"] == members and summary["n_episodes"] == 40
+    # its out-of-fold ROC-AUC: every rollout, failures too, scored by its own member (raw max), against sklearn
+    from sklearn.metrics import roc_auc_score
+
+    pool = [(path, e) for path, part in zip(members, parts) for e in part["calib"]]
+    modules = {path: FailureDetectorModule.load_from_checkpoint(path, map_location="cpu") for path in members}
+    maxima = [float(np.max(modules[p].score_episodes([items[e]])[0])) for p, e in pool]
+    want = roc_auc_score([int(items[e]["label"]) for _, e in pool], maxima)
+    assert summary["oof_auroc"] == pytest.approx(want, abs=1e-9)
+    assert f"out-of-fold ROC-AUC {want:.3f}" in printed
 
     with pytest.raises(ConfigError, match=r"'nope/predicted' is not in the config, which lists"):
         foresight_raises([*argv, "--method", "nope/predicted"])
@@ -100,3 +110,53 @@ def test_deploy_train_only_tasks_train_every_member_and_calibrate_on_the_rest(tm
     for bad in ("nope", "task0,task1"):
         assert foresight([*argv, "--train_only_tasks", bad]) == 2
         assert "expected some, not all, of the features' tasks ['task0', 'task1']" in capsys.readouterr().err
+
+
+AUTO_CONFIG = """
+alphas: [0.2, 0.5]
+band_scheme: jackknife
+methods:
+  - head: binned_linear
+    features: predicted
+    head_args: {num_bins: 4}
+    detector: {batch_size: 4096, weight_decay: 1.0e-4, max_epochs: 3, patience: 2, cross_fit: 3,
+               module_args: {optimizer: lbfgs}}
+  - head: binned_linear
+    features: hidden
+    head_args: {num_bins: 4}
+    detector: {batch_size: 4096, weight_decay: 1.0e-4, max_epochs: 3, patience: 2, cross_fit: 3,
+               module_args: {optimizer: lbfgs}}
+  - {head: mlp, features: predicted, head_args: {hidden_dim: 8}}
+detector: {num_threads: 1}
+"""
+
+
+def test_deploy_auto_deploys_every_cross_fitted_method_and_names_the_best_out_of_fold(tmp_path, feature_set, capsys):
+    from foresight_pl.conformal.callback import load_bands
+
+    # the synthetic predicted latent carries the whole failure drift, the hidden one half of it
+    features, _ = feature_set("deploy_auto", num_episodes=36, dim=6, seed=1)
+    config = tmp_path / "auto.yaml"
+    config.write_text(AUTO_CONFIG)
+    out = tmp_path / "out"
+    argv = ["deploy", "--config", str(config), "--features", str(features), "--output_dir", str(out)]
+    assert foresight([*argv, "--method", "auto"]) == 0
+    printed = capsys.readouterr().out
+    summary = json.loads((out / "deploy.json").read_text())
+    cands = {c["method"]: c for c in summary["candidates"]}
+    assert sorted(cands) == ["binned_linear/hidden", "binned_linear/predicted"]  # the mlp row is not cross-fitted
+    for label, c in cands.items():
+        own = json.loads((Path(c["dir"]) / "deploy.json").read_text())
+        assert own["method"] == label and own["oof_auroc"] == c["oof_auroc"]  # each deployed on its own
+        assert load_bands(own["bands"]).payload["members"] == own["members"]
+        assert f"candidate {label}" in printed
+    best = max(cands, key=lambda k: (cands[k]["oof_auroc"], k == "binned_linear/hidden"))  # a tie: the first name
+    assert summary["selected"] == summary["method"] == best
+    assert summary["bands"] == json.loads((Path(cands[best]["dir"]) / "deploy.json").read_text())["bands"]
+    assert f"deployed {best}" in printed
+
+    one = tmp_path / "one.yaml"
+    one.write_text(CONFIG)  # one cross-fitted method: nothing to choose between
+    with pytest.raises(ConfigError, match=r"expected two or more methods with detector\.cross_fit >= 3"):
+        foresight_raises(["deploy", "--config", str(one), "--features", str(features), "--output_dir",
+                          str(tmp_path / "o2"), "--method", "auto"])  # fmt: skip

@@ -189,10 +189,42 @@ def test_cross_fit_evaluation_calibrates_on_every_pool_success_out_of_fold(tmp_p
     assert written.payload["combination"] == "cross_fit" and written.payload["n_calib_successes"] == len(oof)
     for wb, eb in zip(written.bands, expected_bands):
         assert wb.alpha == eb.alpha and np.allclose(wb.delta, eb.delta, atol=1e-12)
+    # the out-of-fold ROC-AUC (the report's selection): every pool rollout, failures too, scored by its own member,
+    # the raw rollout score; sklearn as the reference, on every band line of the fold
+    from sklearn.metrics import roc_auc_score
+
+    pool_ids = [e for m in members for e in m["calib_ids"]]
+    owner = {e: mod for mod, m in zip(modules, members) for e in m["calib_ids"]}
+    maxima = [float(np.max(owner[e].score_episodes([pool_items[e]])[0])) for e in pool_ids]
+    want = roc_auc_score([int(pool_items[e]["label"]) for e in pool_ids], maxima)
+    assert info["oof_auroc"] == pytest.approx(want, abs=1e-9)
+    assert all(b.extra["oof_auroc"] == pytest.approx(want, abs=1e-9) for b in bands)
     # a success scored by a member that trained on it is not what calibrated the band
     trained_on = next(mod for mod, m in zip(modules, members) if m["calib_ids"] != members[0]["calib_ids"])
     first = next(e for e in members[0]["calib_ids"] if int(pool_items[e]["label"]) == 0)
     assert not np.allclose(trained_on.score_episodes([pool_items[first]])[0], oof[0])
+
+
+def test_pool_auroc_with_the_calibrated_rollout_score_standardises_by_the_pool_successes():
+    from sklearn.metrics import roc_auc_score
+
+    from foresight_pl.evaluation.config import DetectorTrainingConfig, EvalConfig
+    from foresight_pl.evaluation.protocol import _pool_auroc
+
+    rng = np.random.default_rng(0)
+    # successes are unsure at the first calls (high, spread scores there): raw and calibrated maxima rank differently
+    spread = np.linspace(2.0, 0.1, 12)
+    curves = [rng.normal(0.0, 1.0, 12) * spread for _ in range(30)] + [rng.normal(0.8, 0.3, 12) for _ in range(10)]
+    labels = [0] * 30 + [1] * 10
+    cfg = EvalConfig(features="x", detector=DetectorTrainingConfig(rollout_score="calibrated"))
+    succ = np.stack(curves[:30])
+    mu, sigma = succ.mean(0), np.maximum(succ.std(0), 1e-8)  # ddof 0, as the band's moments
+    want = roc_auc_score(labels, [float(np.max((c - mu) / sigma)) for c in curves])
+    got = _pool_auroc(cfg, curves, labels, curves[:30])
+    assert got == pytest.approx(want, abs=1e-12)
+    raw = roc_auc_score(labels, [float(np.max(c)) for c in curves])
+    assert abs(raw - want) > 0.05  # the calibrated branch is what was tested, not the raw one
+    assert _pool_auroc(cfg, curves[:30], labels[:30], curves[:30]) is None  # one class: no ROC-AUC
 
 
 @pytest.mark.parametrize(

@@ -238,3 +238,50 @@ def test_undefined_folds_and_bad_input():
     dup = [*eps, EpisodeScores("m", 1, "a", 1, np.array([0.9]))]
     with pytest.raises(DataError, match="episode 'a' is scored in fold 0 and fold 1"):
         compute_results(dup, bands)
+
+
+def _with_oof(bands: list[FoldBand], oof: dict[tuple[str, int], float]) -> list[FoldBand]:
+    return [FoldBand(b.method, b.fold, b.band, {**b.extra, "oof_auroc": oof[(b.method, b.fold)]}) for b in bands]
+
+
+def test_selected_row_takes_each_folds_best_out_of_fold_method_and_its_test_metrics(hand_made, tmp_path):
+    episodes, bands = hand_made
+    # fold 0 and 2: mlp ranks first out of fold; fold 1: the transformer (whatever their test ROC-AUCs are)
+    oof = {("mlp/hidden", 0): 0.8, ("transformer/predicted", 0): 0.7, ("mlp/hidden", 1): 0.6,
+           ("transformer/predicted", 1): 0.9, ("mlp/hidden", 2): 0.75, ("transformer/predicted", 2): 0.75}  # fmt: skip
+    results = compute_results(episodes, _with_oof(bands, oof))
+    sel = results["selected"]
+    picks = {f["fold"]: f["method"] for f in sel["folds"]}
+    assert picks == {0: "mlp/hidden", 1: "transformer/predicted", 2: "mlp/hidden"}  # a tie goes to the first name
+    assert sel["candidates"] == ["mlp/hidden", "transformer/predicted"]
+    # each fold's test ROC-AUC recomputed with sklearn from the picked method's episodes; the row is their mean
+    aucs = []
+    for fold, method in picks.items():
+        eps = [e for e in episodes if e.method == method and e.fold == fold]
+        aucs.append(roc_auc_score([e.label for e in eps], [float(np.max(e.scores)) for e in eps]))
+    assert sel["summary"]["auroc"]["values"] == pytest.approx(aucs)
+    assert sel["summary"]["auroc"]["mean"] == pytest.approx(np.mean(aucs))
+    # its α is chosen over folds from the picked rows' balanced accuracies, as for any row
+    by_method = {m["method"]: m for m in results["methods"]}
+    per_alpha = {a: [next(r for r in next(f for f in by_method[m]["folds"] if f["fold"] == fold)["per_alpha"]
+                          if r["alpha"] == a)["bal_acc"] for fold, m in picks.items()] for a in ALPHAS}  # fmt: skip
+    best = max(ALPHAS, key=lambda a: (np.mean(per_alpha[a]), -a))
+    assert sel["chosen_alpha"] == best
+    assert sel["summary"]["bal_acc"]["mean"] == pytest.approx(np.mean(per_alpha[best]))
+    # the file round trip keeps it, and results.md shows the picks
+    path = write_scores(tmp_path / "scores.jsonl", episodes, _with_oof(bands, oof))
+    assert recompute_results(path)["selected"] == sel
+    md = write_results(results, tmp_path)["md"].read_text()
+    assert "## Selected without the test fold" in md and "fold 1 transformer/predicted (0.900)" in md
+
+
+def test_no_selected_row_without_two_methods_carrying_an_out_of_fold_auroc(hand_made):
+    episodes, bands = hand_made
+    assert "selected" not in compute_results(episodes, bands)
+    one = {"oof_auroc": 0.7}
+    only_mlp = [FoldBand(b.method, b.fold, b.band, one) if b.method == "mlp/hidden" else b for b in bands]
+    assert "selected" not in compute_results(episodes, only_mlp)
+    # band lines of one (method, fold) that disagree on it are refused
+    bad = [FoldBand(b.method, b.fold, b.band, {"oof_auroc": b.alpha}) for b in bands]
+    with pytest.raises(DataError, match="disagree on oof_auroc"):
+        compute_results(episodes, bad)

@@ -8,6 +8,9 @@ monitor reads: the member checkpoints and ``bands.json`` naming them
 (``FailureMonitor.from_checkpoints(pred, members, bands=OUT/bands.json)``). With ``--train_only_tasks``
 the episodes of those tasks (rollouts of other tasks on the same robot) join every member's training and
 are never selected or calibrated on, as `foresight data split --train-only-tasks` does for an evaluation.
+``--method auto`` deploys every cross-fitted method of the config, each under OUT/<method>/, and names the
+one with the highest out-of-fold ROC-AUC (every rollout scored by the member that never saw it) in
+OUT/deploy.json: the input chosen on the user's own rollouts, without a test fold (selection.py).
 """
 
 from __future__ import annotations
@@ -24,9 +27,10 @@ from foresight_pl.errors import ConfigError
 from foresight_pl.evaluation.config import EvalConfig, MethodConfig, parse_eval_config
 
 USAGE = (
-    "foresight deploy --config configs/eval/cpu_small.yaml --method binned_linear/pixels --features DIR "
+    "foresight deploy --config configs/eval/cpu_small.yaml --method binned_linear/pixels|auto --features DIR "
     "--output_dir OUT [--train_only_tasks TASK,...] [--key value ...]"
 )
+AUTO = "auto"  # --method auto: every cross-fitted method, the best out-of-fold ROC-AUC named
 
 
 def find_method(cfg: EvalConfig, label: str) -> MethodConfig:
@@ -89,7 +93,7 @@ def deploy_detector(cfg: EvalConfig, label: str, train_only_tasks: Sequence[str]
             _trained_member(cfg, method, 0, features, None, out / f"member{j}", p, train_only=extra)
             for j, p in enumerate(parts)
         ]
-        _, calib_scores, bands = _cross_fit_scores(cfg, members, [])
+        _, calib_scores, bands, oof_auroc = _cross_fit_scores(cfg, members, [])
     pool = [it for m in members for it in m.fit.dm.episodes("calib")]
     bands_file = _write_member_bands(out, cfg, members, bands, pool, fold=None)
     summary = {
@@ -100,9 +104,44 @@ def deploy_detector(cfg: EvalConfig, label: str, train_only_tasks: Sequence[str]
         "n_episodes": len(ids),
         "n_train_only": len(extra),  # other tasks' episodes every member trained on
         "n_calib_successes": len(calib_scores),
+        "oof_auroc": oof_auroc,  # rollout ROC-AUC over every rollout, each scored by the member that never saw it
         "alphas": [b.alpha for b in bands],
         "seconds": round(time.perf_counter() - start, 2),
     }
+    write_json_atomic(out / "deploy.json", summary)
+    return summary
+
+
+def deploy_auto(cfg: EvalConfig, train_only_tasks: Sequence[str] = ()) -> dict[str, Any]:
+    """Deploy every method with cross_fit >= 3 under OUT/<method>/ and select the highest out-of-fold ROC-AUC.
+
+    -> the selected method's summary plus "selected" (its label) and "candidates" [{method, oof_auroc, dir}];
+    also written to OUT/deploy.json. Ties go to the label that sorts first (selection.pick_per_fold)."""
+    from foresight_pl.evaluation.protocol import _safe
+    from foresight_pl.evaluation.selection import pick_per_fold
+
+    labels = [m.label for m in cfg.methods if cfg.method_detector(m).cross_fit >= 3]
+    if len(labels) < 2:
+        raise ConfigError(
+            f"foresight deploy --method auto: expected two or more methods with detector.cross_fit >= 3 to choose "
+            f"from, found {labels} among {[m.label for m in cfg.methods]}"
+        )
+    out = Path(cfg.output_dir)
+    if out.exists():
+        shutil.rmtree(out)  # no candidate of an earlier run beside the new ones
+    summaries = {
+        label: deploy_detector(replace(cfg, output_dir=str(out / _safe(label))), label, train_only_tasks)
+        for label in labels
+    }
+    picks = pick_per_fold({label: {0: s["oof_auroc"]} for label, s in summaries.items()})
+    if not picks:
+        raise ConfigError(
+            "foresight deploy --method auto: an out-of-fold ROC-AUC is undefined (the rollouts hold one class); "
+            f"found { ({k: s['oof_auroc'] for k, s in summaries.items()}) }"
+        )
+    selected = picks[0]
+    candidates = [{"method": k, "oof_auroc": s["oof_auroc"], "dir": str(out / _safe(k))} for k, s in summaries.items()]
+    summary = {**summaries[selected], "selected": selected, "candidates": candidates}
     write_json_atomic(out / "deploy.json", summary)
     return summary
 
@@ -113,6 +152,7 @@ def main(argv: Sequence[str] = ()) -> int:
     if "-h" in argv or "--help" in argv:
         print(f"usage: {USAGE}\n\n{__doc__.splitlines()[0]}\n")
         print("--method LABEL: the method to deploy, by its results label (head/features, e.g. binned_linear/pixels);")
+        print("--method auto: every cross-fitted method, the highest out-of-fold ROC-AUC selected (OUT/deploy.json);")
         print("--train_only_tasks TASK,...: tasks whose rollouts every member trains on, never calibrated on;")
         print("every other option is `foresight evaluate`'s:\n")
         parse_eval_config(["--help"])  # the eval config's own help (exits)
@@ -127,11 +167,16 @@ def main(argv: Sequence[str] = ()) -> int:
         if j + 1 >= len(rest):
             raise ConfigError(f"foresight deploy: expected --train_only_tasks TASK,...; usage: {USAGE}")
         train_only, rest = [t for t in rest[j + 1].split(",") if t], rest[:j] + rest[j + 2 :]
-    summary = deploy_detector(parse_eval_config(rest), label, train_only)
+    cfg = parse_eval_config(rest)
+    summary = deploy_auto(cfg, train_only) if label == AUTO else deploy_detector(cfg, label, train_only)
+    for c in summary.get("candidates", []):
+        auc = "–" if c["oof_auroc"] is None else f"{c['oof_auroc']:.3f}"
+        print(f"  candidate {c['method']:<28} out-of-fold ROC-AUC {auc}  {c['dir']}")
+    auc = "–" if summary["oof_auroc"] is None else f"{summary['oof_auroc']:.3f}"
     print(
         f"deployed {summary['method']}: {len(summary['members'])} cross-fitted members on {summary['n_episodes']} "
-        f"rollouts, band on {summary['n_calib_successes']} out-of-fold successes, α {summary['alphas']} "
-        f"({summary['seconds']:.1f} s)"
+        f"rollouts, band on {summary['n_calib_successes']} out-of-fold successes, out-of-fold ROC-AUC {auc}, "
+        f"α {summary['alphas']} ({summary['seconds']:.1f} s)"
     )
     print(f"  bands   {summary['bands']}")
     for path in summary["members"]:

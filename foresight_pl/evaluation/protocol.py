@@ -115,8 +115,9 @@ def run_fold(
         fit = members[0].fit
         test = fit.dm.episodes("test")
         calib = fit.dm.episodes("calib")
+        oof_auroc = None
         if cross_fit:
-            scores, calib_scores, band_list = _cross_fit_scores(cfg, members, test)
+            scores, calib_scores, band_list, oof_auroc = _cross_fit_scores(cfg, members, test)
             n_successes = len(calib_scores)
             calib = [it for m in members for it in m.fit.dm.episodes("calib")]  # the whole pool, out of fold
         elif k == 1:
@@ -136,8 +137,12 @@ def run_fold(
             scores, deltas = calibrate_curves(calib_scores, scores, [b.delta for b in band_list])
     seconds = time.perf_counter() - start
     episodes = _episode_scores(method, fold, fit.dm, test, scores)
+    # The out-of-fold ROC-AUC rides on the band lines, so the report can select a method per fold without the
+    # test fold from scores.jsonl alone (selection.py).
+    band_extra = {} if oof_auroc is None else {"oof_auroc": oof_auroc}
     bands = [
-        FoldBand(method.label, fold, b, {"q_hat": _finite_or_str(b.q_hat), "n_calib": b.n_calib}) for b in band_list
+        FoldBand(method.label, fold, b, {"q_hat": _finite_or_str(b.q_hat), "n_calib": b.n_calib, **band_extra})
+        for b in band_list
     ]
     if deltas is not None:  # calibrated rollout scores: the bands in the same z units (alarms unchanged)
         bands = [FoldBand.of(method.label, fold, fb.alpha, d, fb.extra) for fb, d in zip(bands, deltas)]
@@ -166,6 +171,7 @@ def run_fold(
         "n_calib_successes": n_successes,
         "n_test": len(test),
         "feature_dim": fit.dm.feature_dim,
+        "oof_auroc": oof_auroc,  # cross-fitted: rollout ROC-AUC of the pool, each rollout scored out of fold
     }
     if k > 1:
         info["members"] = [
@@ -192,12 +198,14 @@ def _ensemble_scores(cfg: EvalConfig, members: list[_Member], test: list, calib:
     return scores, calib_scores, _fold_bands(cfg, calib_scores)
 
 
-def _cross_fit_scores(cfg: EvalConfig, members: list[_Member], test: list) -> tuple[list, list, list]:
-    """Cross-fitted test curves, out-of-fold calibration-success curves and bands.
+def _cross_fit_scores(cfg: EvalConfig, members: list[_Member], test: list) -> tuple[list, list, list, float | None]:
+    """Cross-fitted test curves, out-of-fold calibration-success curves, bands and the out-of-fold ROC-AUC.
 
-    The test curve is the members' per-call mean; each pool success is scored by the one member whose calib
-    part it is (the member that never trained or selected on it), and the bands are fitted on all of them
-    with the eval config's band settings (members fit no bands). -> (M × (T,), S × (T,), one Band per α)
+    The test curve is the members' per-call mean; each pool rollout is scored by the one member whose calib
+    part it is (the member that never trained or selected on it), and the bands are fitted on the successes
+    among them with the eval config's band settings (members fit no bands). The pool's rollout ROC-AUC, with
+    the run's rollout score, is a measure of the method that never touched the test fold.
+    -> (M × (T,), S × (T,), one Band per α, ROC-AUC)
     """
     from foresight_pl.conformal.functional import successes_only
     from foresight_pl.evaluation.ensemble import mean_curves
@@ -209,7 +217,19 @@ def _cross_fit_scores(cfg: EvalConfig, members: list[_Member], test: list) -> tu
         oof.extend(m.fit.module.score_episodes(part))
         labels.extend(int(it["label"]) for it in part)
     calib_scores = successes_only(oof, labels, "cross-fitted calibration pool")
-    return scores, calib_scores, _fold_bands(cfg, calib_scores)
+    return scores, calib_scores, _fold_bands(cfg, calib_scores), _pool_auroc(cfg, oof, labels, calib_scores)
+
+
+def _pool_auroc(cfg: EvalConfig, curves: list, labels: list[int], success_curves: list) -> float | None:
+    """Rollout ROC-AUC of out-of-fold curves with the run's rollout score: N × (T,) -> float (None: one class)."""
+    from foresight_pl.evaluation import metrics
+
+    if cfg.detector.rollout_score == "calibrated":
+        from foresight_pl.evaluation.calibrated_scores import calibrate_curves
+
+        curves, _ = calibrate_curves(success_curves, curves, [])
+    auc = float(metrics.rollout_roc_auc(curves, labels))
+    return None if math.isnan(auc) else auc  # JSON has no NaN; a pool of one class has no ROC-AUC
 
 
 def _fold_bands(cfg: EvalConfig, calib_scores: list) -> list:

@@ -158,40 +158,60 @@ def compute_results(episodes: Sequence[EpisodeScores], bands: Sequence[FoldBand]
             alphas_all.update(fold_bands)
             row = fold_metrics(folds[fold], fold_bands, task_min_step)
             fold_rows.append({"fold": fold, **row})
-        alphas = sorted({r["alpha"] for f in fold_rows for r in f["per_alpha"]})
-        sweep = []
-        for alpha in alphas:
-            per_fold = [_at(f, alpha) for f in fold_rows]
-            sweep.append({"alpha": alpha, **{k: summarize([p.get(k, math.nan) for p in per_fold]) for k in
-                                             (*ALPHA_METRICS, "fpr")}})  # fmt: skip
-        chosen = select_alpha({s["alpha"]: s["bal_acc"]["values"] for s in sweep})
-        at_chosen = next(s for s in sweep if s["alpha"] == chosen)
-        summary = {
-            "auroc": summarize([f["auroc"] for f in fold_rows]),
-            "auroc_early": summarize([f["auroc_early"] for f in fold_rows]),
-            **{k: at_chosen[k] for k in ALPHA_METRICS},
-        }
-        methods.append(
-            {
-                "method": method,
-                "chosen_alpha": chosen,
-                "n_folds": len(fold_rows),
-                "n_episodes": sum(f["n_test"] for f in fold_rows),
-                "n_failures": sum(f["n_failures"] for f in fold_rows),
-                "summary": summary,
-                "sweep": sweep,
-                "folds": fold_rows,
-            }
-        )
-    return _clean(
-        {
-            "format": RESULTS_FORMAT,
-            "alphas": sorted(alphas_all),
-            "std_ddof": 0,
-            "task_min_step": dict(sorted(task_min_step.items())),
-            "methods": methods,
-        }
-    )
+        methods.append({"method": method, **_over_folds(fold_rows)})
+    results = {
+        "format": RESULTS_FORMAT,
+        "alphas": sorted(alphas_all),
+        "std_ddof": 0,
+        "task_min_step": dict(sorted(task_min_step.items())),
+        "methods": methods,
+    }
+    selected = _selected_entry(methods, bands)
+    if selected is not None:
+        results["selected"] = selected
+    return _clean(results)
+
+
+def _over_folds(fold_rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """One row's summary from its per-fold metrics: the α sweep over folds, the chosen α, and the summary there."""
+    alphas = sorted({r["alpha"] for f in fold_rows for r in f["per_alpha"]})
+    sweep = []
+    for alpha in alphas:
+        per_fold = [_at(f, alpha) for f in fold_rows]
+        sweep.append({"alpha": alpha, **{k: summarize([p.get(k, math.nan) for p in per_fold]) for k in
+                                         (*ALPHA_METRICS, "fpr")}})  # fmt: skip
+    chosen = select_alpha({s["alpha"]: s["bal_acc"]["values"] for s in sweep})
+    at_chosen = next(s for s in sweep if s["alpha"] == chosen)
+    summary = {
+        "auroc": summarize([f["auroc"] for f in fold_rows]),
+        "auroc_early": summarize([f["auroc_early"] for f in fold_rows]),
+        **{k: at_chosen[k] for k in ALPHA_METRICS},
+    }
+    return {
+        "chosen_alpha": chosen,
+        "n_folds": len(fold_rows),
+        "n_episodes": sum(f["n_test"] for f in fold_rows),
+        "n_failures": sum(f["n_failures"] for f in fold_rows),
+        "summary": summary,
+        "sweep": sweep,
+        "folds": fold_rows,
+    }
+
+
+def _selected_entry(methods: list[dict[str, Any]], bands: Sequence[FoldBand]) -> dict[str, Any] | None:
+    """The "selected" row (selection.py): per fold the test metrics of the method with the best out-of-fold
+    ROC-AUC, summarised like any row; None unless two or more methods carry one in every fold they ran."""
+    from foresight_pl.evaluation.selection import oof_table, pick_per_fold
+
+    folds_of = {m["method"]: {f["fold"]: f for f in m["folds"]} for m in methods}
+    oof = {m: per for m, per in oof_table(bands).items() if m in folds_of and set(per) == set(folds_of[m])}
+    if len(oof) < 2:
+        return None
+    picks = pick_per_fold(oof)
+    if not picks:
+        return None
+    fold_rows = [{**folds_of[picks[f]][f], "method": picks[f], "oof_auroc": oof[picks[f]][f]} for f in sorted(picks)]
+    return {"method": "selected (out-of-fold ROC-AUC)", "candidates": sorted(oof), **_over_folds(fold_rows)}
 
 
 HEAD_ORDER = ("mlp", "lstm", "transformer")
@@ -265,10 +285,28 @@ def results_markdown(results: dict[str, Any], title: str = "Failure-detection re
         "Onset delay: first alarm − true failure onset in calls, flagged failures with a known onset "
         "(negative = before the onset). Best ROC-AUC and BalAcc in bold. Definitions: docs/evaluation.md.",
     ]
+    selected = results.get("selected")
+    if selected is not None:
+        lines += ["", *_selected_lines(selected)]
     ablation = _ablation_lines(methods)
     if ablation:
         lines += ["", *ablation]
     return "\n".join(lines) + "\n"
+
+
+def _selected_lines(selected: dict[str, Any]) -> list[str]:
+    # The row a user can deploy without having looked at the test folds (selection.py).
+    s = selected["summary"]
+    picks = ", ".join(f"fold {f['fold']} {f['method']} ({f['oof_auroc']:.3f})" for f in selected["folds"])
+    return [
+        "## Selected without the test fold",
+        "",
+        f"Per fold, the method with the highest out-of-fold ROC-AUC (every non-test rollout scored by the "
+        f"cross-fitted member that never saw it; candidates: {', '.join(selected['candidates'])}): {picks}. "
+        f"Its test results: ROC-AUC {_fmt(s['auroc'])}, BalAcc {_fmt(s['bal_acc'])} at α "
+        f"{selected['chosen_alpha']:.2f}, TPR {_fmt(s['tpr'])}, TNR {_fmt(s['tnr'])}. "
+        "To deploy: `foresight deploy --method auto` ranks the same way on every rollout (docs/evaluation.md).",
+    ]
 
 
 def _ablation_lines(methods: list[dict]) -> list[str]:
