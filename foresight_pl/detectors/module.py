@@ -184,8 +184,10 @@ class FailureDetectorModule(pl.LightningModule):
                 f"features have width {dim}"
             )
         if stage == "fit" and hasattr(dm, "episodes"):
-            train = [it["x"] for it in dm.episodes("train")]
+            items = dm.episodes("train")
+            train = [it["x"] for it in items]
             self._fit_training_statistics(train)
+            self._fit_success_statistics(items)
             batch_size = getattr(dm, "batch_size", None)
             if self._lbfgs and batch_size is not None and batch_size < len(train):
                 raise ConfigError(
@@ -210,6 +212,22 @@ class FailureDetectorModule(pl.LightningModule):
         if hasattr(inner, "set_horizon"):
             # Heads that read the call index (binned_linear) size their stages by a typical training rollout.
             inner.set_horizon(median_length)
+
+    def _fit_success_statistics(self, items: list[dict[str, Any]]) -> None:
+        """Per-stage moments of the training successes, for a head that reads its deviation from them
+        (binned_linear's success_deviation), in the inputs it sees (after the input transform), each success
+        weighted by its loss weight (a train-only rollout of another task counts as detector.train_only_weight)."""
+        inner = getattr(self.head, "inner", self.head)
+        if not getattr(inner, "success_deviation", False):
+            return
+        successes = [it for it in items if int(it["label"]) == 0]
+        with torch.no_grad():
+            calls = []
+            for it in successes:
+                x = it["x"].to(torch.float32)
+                t = torch.arange(len(x))
+                calls.append(self.head._transform(x, t) if inner is not self.head else x)
+        inner.set_success_statistics(calls, [float(it.get("weight", 1.0)) for it in successes])
 
     @property
     def _lbfgs(self) -> bool:
