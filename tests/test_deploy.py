@@ -160,3 +160,22 @@ def test_deploy_auto_deploys_every_cross_fitted_method_and_names_the_best_out_of
     with pytest.raises(ConfigError, match=r"expected two or more methods with detector\.cross_fit >= 3"):
         foresight_raises(["deploy", "--config", str(one), "--features", str(features), "--output_dir",
                           str(tmp_path / "o2"), "--method", "auto"])  # fmt: skip
+
+
+def test_deploy_from_a_fresh_process_prints_no_lightning_banners(tmp_path, feature_set):
+    import subprocess
+    import sys
+
+    # Lightning is first imported inside the quieting block here (a fresh process): its per-fit banners
+    # ("GPU available: ...") must not reach the user, as in `foresight evaluate`.
+    features, _ = feature_set("deploy_quiet", num_episodes=30, dim=4, seed=0)
+    config = tmp_path / "deploy.yaml"
+    config.write_text(CONFIG)
+    done = subprocess.run(
+        [sys.executable, "-m", "foresight_pl", "deploy", "--config", str(config), "--features", str(features),
+         "--output_dir", str(tmp_path / "out"), "--method", "binned_linear/predicted"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "deployed binned_linear/predicted: 4 cross-fitted members" in done.stdout
+    assert "GPU available" not in done.stdout + done.stderr

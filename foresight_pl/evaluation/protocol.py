@@ -72,6 +72,8 @@ def torch_threads(n: int | None) -> Iterator[None]:
 @contextlib.contextmanager
 def quiet_lightning() -> Iterator[None]:
     """Silence Lightning's per-fit banners and hints: evaluate runs dozens of small fits."""
+    import lightning.pytorch  # noqa: F401  (its first import sets its loggers' levels: import before overriding them)
+
     names = ("lightning.pytorch", "lightning.fabric", "lightning")
     loggers = [logging.getLogger(n) for n in names]
     levels = [lg.level for lg in loggers]
