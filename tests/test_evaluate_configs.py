@@ -165,3 +165,20 @@ def test_detection_quality_benchmark_runs_each_kind_with_the_configs_own_setting
     assert bench.default_probe_parts(small, ["binned_linear"], ["pixels"]) == "train,val,calib"
     assert bench.default_probe_parts(small, ["mlp", "transformer"], ["hidden"]) == "train,val"
     assert bench.default_probe_parts(cfg, ["binned_linear"], ["hidden"]) == "train,val"  # the overlay: no cross-fit
+
+
+def test_success_deviation_overlay_changes_only_the_binned_linear_read_out():
+    base = parse_eval_config(["--config", str(ROOT / "configs/eval/cpu_small.yaml")])
+    cfg = parse_eval_config(
+        ["--config", str(ROOT / "configs/eval/cpu_small.yaml"),
+         "--config", str(ROOT / "configs/eval/overlays/success_deviation.yaml")]
+    )  # fmt: skip
+    assert [m.label for m in cfg.methods] == [m.label for m in base.methods]
+    for m, b in zip(cfg.methods, base.methods):
+        det, bdet = cfg.method_detector(m), base.method_detector(b)
+        if m.head == "binned_linear":
+            assert m.head_args == {**b.head_args, "success_deviation": True}
+            assert det.weight_decay == 1e-3 and bdet.weight_decay == 1e-4
+            assert {**vars(det), "weight_decay": 0} == {**vars(bdet), "weight_decay": 0}  # cross_fit, refit, lbfgs kept
+        else:
+            assert m == b and det == bdet
