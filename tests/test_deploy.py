@@ -11,18 +11,39 @@ import pytest
 from foresight_pl.cli import main as foresight
 from foresight_pl.errors import ConfigError
 
-CONFIG = """
-alphas: [0.2, 0.5]
-band_scheme: jackknife
-methods:
-  - head: binned_linear
-    features: predicted
-    head_args: {num_bins: 4}
-    detector: {batch_size: 4096, weight_decay: 1.0e-4, max_epochs: 3, patience: 2, refit_on_val: true,
-               cross_fit: 4, module_args: {optimizer: lbfgs}}
-  - {head: mlp, features: predicted, head_args: {hidden_dim: 8}}
-detector: {num_threads: 1}
+
+def _config(*binned_linear: tuple[str, str]) -> str:
+    """An eval config: binned_linear rows (features, extra detector keys), then one MLP row that is not cross-fitted."""
+    rows = "".join(
+        f"""  - head: binned_linear
+    features: {kind}
+    head_args: {{num_bins: 4}}
+    detector: {{batch_size: 4096, weight_decay: 1.0e-4, max_epochs: 3, patience: 2, {extra},
+               module_args: {{optimizer: lbfgs}}}}
 """
+        for kind, extra in binned_linear
+    )
+    return (
+        "alphas: [0.2, 0.5]\nband_scheme: jackknife\nmethods:\n" + rows
+        + "  - {head: mlp, features: predicted, head_args: {hidden_dim: 8}}\ndetector: {num_threads: 1}\n"
+    )  # fmt: skip
+
+
+CONFIG = _config(("predicted", "refit_on_val: true, cross_fit: 4"))
+
+
+def _argv(tmp_path, features, config_text: str) -> list[str]:
+    """`foresight deploy` arguments for a config written under tmp_path; output to tmp_path/out (no --method)."""
+    config = tmp_path / "deploy.yaml"
+    config.write_text(config_text)
+    return ["deploy", "--config", str(config), "--features", str(features), "--output_dir", str(tmp_path / "out")]
+
+
+def _deployed(tmp_path, features, config_text: str, method: str, capsys) -> tuple[list[str], str]:
+    """Run `foresight deploy --method METHOD` (must succeed) -> (its arguments without --method, what it printed)."""
+    argv = _argv(tmp_path, features, config_text)
+    assert foresight([*argv, "--method", method]) == 0
+    return argv, capsys.readouterr().out
 
 
 def test_deploy_cross_fits_on_every_rollout_and_writes_what_the_monitor_reads(tmp_path, feature_set, capsys):
@@ -34,12 +55,8 @@ def test_deploy_cross_fits_on_every_rollout_and_writes_what_the_monitor_reads(tm
     from foresight_pl.features.shards import read_feature_index
 
     features, _ = feature_set("deploy", num_episodes=40, dim=6, seed=0)
-    config = tmp_path / "deploy.yaml"
-    config.write_text(CONFIG)
     out = tmp_path / "out"
-    argv = ["deploy", "--config", str(config), "--features", str(features), "--output_dir", str(out)]
-    assert foresight([*argv, "--method", "binned_linear/predicted"]) == 0
-    printed = capsys.readouterr().out
+    argv, printed = _deployed(tmp_path, features, CONFIG, "binned_linear/predicted", capsys)
     assert "deployed binned_linear/predicted: 4 cross-fitted members on 40 rollouts" in printed
 
     bands = load_bands(out / "bands.json")
@@ -93,11 +110,8 @@ def test_deploy_train_only_tasks_train_every_member_and_calibrate_on_the_rest(tm
     from foresight_pl.features.shards import read_feature_index
 
     features, _ = feature_set("deploy_pooled", num_episodes=40, dim=6, seed=1)
-    config = tmp_path / "deploy.yaml"
-    config.write_text(CONFIG)
     out = tmp_path / "out"
-    argv = ["deploy", "--config", str(config), "--features", str(features), "--output_dir", str(out),
-            "--method", "binned_linear/predicted"]  # fmt: skip
+    argv = [*_argv(tmp_path, features, CONFIG), "--method", "binned_linear/predicted"]
     assert foresight([*argv, "--train_only_tasks", "task0"]) == 0
     index = read_feature_index(features)
     task0 = {e.episode_id for e in index.episodes if e.task == "task0"}
@@ -112,23 +126,7 @@ def test_deploy_train_only_tasks_train_every_member_and_calibrate_on_the_rest(tm
         assert "expected some, not all, of the features' tasks ['task0', 'task1']" in capsys.readouterr().err
 
 
-AUTO_CONFIG = """
-alphas: [0.2, 0.5]
-band_scheme: jackknife
-methods:
-  - head: binned_linear
-    features: predicted
-    head_args: {num_bins: 4}
-    detector: {batch_size: 4096, weight_decay: 1.0e-4, max_epochs: 3, patience: 2, cross_fit: 3,
-               module_args: {optimizer: lbfgs}}
-  - head: binned_linear
-    features: hidden
-    head_args: {num_bins: 4}
-    detector: {batch_size: 4096, weight_decay: 1.0e-4, max_epochs: 3, patience: 2, cross_fit: 3,
-               module_args: {optimizer: lbfgs}}
-  - {head: mlp, features: predicted, head_args: {hidden_dim: 8}}
-detector: {num_threads: 1}
-"""
+AUTO_CONFIG = _config(("predicted", "cross_fit: 3"), ("hidden", "cross_fit: 3"))
 
 
 def test_deploy_auto_deploys_every_cross_fitted_method_and_names_the_best_out_of_fold(tmp_path, feature_set, capsys):
@@ -136,12 +134,8 @@ def test_deploy_auto_deploys_every_cross_fitted_method_and_names_the_best_out_of
 
     # the synthetic predicted latent carries the whole failure drift, the hidden one half of it
     features, _ = feature_set("deploy_auto", num_episodes=36, dim=6, seed=1)
-    config = tmp_path / "auto.yaml"
-    config.write_text(AUTO_CONFIG)
     out = tmp_path / "out"
-    argv = ["deploy", "--config", str(config), "--features", str(features), "--output_dir", str(out)]
-    assert foresight([*argv, "--method", "auto"]) == 0
-    printed = capsys.readouterr().out
+    _, printed = _deployed(tmp_path, features, AUTO_CONFIG, "auto", capsys)
     summary = json.loads((out / "deploy.json").read_text())
     cands = {c["method"]: c for c in summary["candidates"]}
     assert sorted(cands) == ["binned_linear/hidden", "binned_linear/predicted"]  # the mlp row is not cross-fitted
@@ -155,11 +149,10 @@ def test_deploy_auto_deploys_every_cross_fitted_method_and_names_the_best_out_of
     assert summary["bands"] == json.loads((Path(cands[best]["dir"]) / "deploy.json").read_text())["bands"]
     assert f"deployed {best}" in printed
 
-    one = tmp_path / "one.yaml"
-    one.write_text(CONFIG)  # one cross-fitted method: nothing to choose between
+    one = tmp_path / "one"  # one cross-fitted method: nothing to choose between
+    one.mkdir()
     with pytest.raises(ConfigError, match=r"expected two or more methods with detector\.cross_fit >= 3"):
-        foresight_raises(["deploy", "--config", str(one), "--features", str(features), "--output_dir",
-                          str(tmp_path / "o2"), "--method", "auto"])  # fmt: skip
+        foresight_raises([*_argv(one, features, CONFIG), "--method", "auto"])
 
 
 def test_deploy_from_a_fresh_process_prints_no_lightning_banners(tmp_path, feature_set):
@@ -169,13 +162,9 @@ def test_deploy_from_a_fresh_process_prints_no_lightning_banners(tmp_path, featu
     # Lightning is first imported inside the quieting block here (a fresh process): its per-fit banners
     # ("GPU available: ...") must not reach the user, as in `foresight evaluate`.
     features, _ = feature_set("deploy_quiet", num_episodes=30, dim=4, seed=0)
-    config = tmp_path / "deploy.yaml"
-    config.write_text(CONFIG)
-    done = subprocess.run(
-        [sys.executable, "-m", "foresight_pl", "deploy", "--config", str(config), "--features", str(features),
-         "--output_dir", str(tmp_path / "out"), "--method", "binned_linear/predicted"],
-        capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
+    deploy = [*_argv(tmp_path, features, CONFIG), "--method", "binned_linear/predicted"]
+    argv = [sys.executable, "-m", "foresight_pl", *deploy]
+    done = subprocess.run(argv, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     assert "deployed binned_linear/predicted: 4 cross-fitted members" in done.stdout
     assert "GPU available" not in done.stdout + done.stderr

@@ -55,12 +55,15 @@ def test_shipped_eval_configs_parse(path):
         assert cfg.detector.max_epochs == 300 and cfg.detector.batch_size == 512 and cfg.detector.lr == 1e-4
 
 
+def _cpu_small_and_overlay(name: str):
+    """(cpu_small, cpu_small + configs/eval/overlays/<name>.yaml), both parsed by the evaluate parser."""
+    small = ["--config", str(ROOT / "configs/eval/cpu_small.yaml")]
+    overlay = ["--config", str(ROOT / f"configs/eval/overlays/{name}.yaml")]
+    return parse_eval_config(small), parse_eval_config([*small, *overlay])
+
+
 def test_few_hundred_rollouts_overlay_changes_only_what_it_says():
-    base = parse_eval_config(["--config", str(ROOT / "configs/eval/cpu_small.yaml")])
-    cfg = parse_eval_config(
-        ["--config", str(ROOT / "configs/eval/cpu_small.yaml"),
-         "--config", str(ROOT / "configs/eval/overlays/few_hundred_rollouts.yaml")]
-    )  # fmt: skip
+    base, cfg = _cpu_small_and_overlay("few_hundred_rollouts")
     assert [m.label for m in cfg.methods] == [m.label for m in base.methods]
     for m in cfg.methods:
         det = cfg.method_detector(m)
@@ -168,11 +171,7 @@ def test_detection_quality_benchmark_runs_each_kind_with_the_configs_own_setting
 
 
 def test_success_deviation_overlay_changes_only_the_binned_linear_read_out():
-    base = parse_eval_config(["--config", str(ROOT / "configs/eval/cpu_small.yaml")])
-    cfg = parse_eval_config(
-        ["--config", str(ROOT / "configs/eval/cpu_small.yaml"),
-         "--config", str(ROOT / "configs/eval/overlays/success_deviation.yaml")]
-    )  # fmt: skip
+    base, cfg = _cpu_small_and_overlay("success_deviation")
     assert [m.label for m in cfg.methods] == [m.label for m in base.methods]
     for m, b in zip(cfg.methods, base.methods):
         det, bdet = cfg.method_detector(m), base.method_detector(b)
