@@ -298,8 +298,9 @@ def table_markdown(report: dict[str, Any]) -> str:
     header = "| method | features | online | ROC-AUC (mean ± std, folds) | BalAcc at α | α |"
     lines = [title, "", header, "|---|---|---|---|---|---|"]
     for r in report["rows"]:
-        name = r["method"].rsplit("/", 1)[0] if r["type"] == "probe" else r["method"]
-        name = name if r["type"] == "selected" else name.split("/")[0]
+        # probe "name/kind" -> name, head "head/kind" -> head, the selected row keeps its whole label
+        names = {"probe": r["method"].rsplit("/", 1)[0], "selected": r["method"]}
+        name = names.get(r["type"], r["method"].split("/")[0])
         lines.append(
             f"| {name} | {r['kind']} | {'yes' if r['online'] else 'no (end)'} | "
             f"{_fmt(*_stat(r['summary'], 'auroc'))} | {_fmt(*_stat(r['summary'], 'bal_acc'))} | {r['alpha']} |"

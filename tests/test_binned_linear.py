@@ -14,7 +14,7 @@ from foresight_pl.detectors.binned_linear import BinnedLinearHead
 from foresight_pl.detectors.datamodule import FeatureDataModule
 from foresight_pl.detectors.module import FailureDetectorModule
 from foresight_pl.detectors.synthetic import write_synthetic_features
-from foresight_pl.errors import ConfigError
+from foresight_pl.errors import ConfigError, DataError
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 
@@ -220,3 +220,11 @@ def test_module_fits_success_statistics_on_standardised_weighted_training_succes
     test = dm.episodes("test")
     for a, b in zip(module.score_episodes(test), again.score_episodes(test)):
         np.testing.assert_allclose(a, b, atol=1e-6)
+
+
+def test_success_statistics_refuse_no_successes_and_the_wrong_width():
+    head = BinnedLinearHead(3, num_bins=2, success_deviation=True)
+    with pytest.raises(DataError, match="success deviation needs training successes, found none"):
+        head.set_success_statistics([])
+    with pytest.raises(DataError, match=r"success calls of width 3 expected, found \(4, 5\)"):
+        head.set_success_statistics([torch.zeros(4, 5)])

@@ -285,3 +285,10 @@ def test_no_selected_row_without_two_methods_carrying_an_out_of_fold_auroc(hand_
     bad = [FoldBand(b.method, b.fold, b.band, {"oof_auroc": b.alpha}) for b in bands]
     with pytest.raises(DataError, match="disagree on oof_auroc"):
         compute_results(episodes, bad)
+
+
+def test_pick_per_fold_leaves_out_a_fold_where_a_method_has_no_out_of_fold_auroc():
+    from foresight_pl.evaluation.selection import pick_per_fold
+
+    oof = {"a/x": {0: 0.7, 1: None, 2: 0.6}, "b/x": {0: 0.8, 1: 0.9, 2: 0.6}}
+    assert pick_per_fold(oof) == {0: "b/x", 2: "a/x"}  # fold 1: one pool of one class; fold 2: a tie, first name

@@ -92,25 +92,20 @@ class BinnedLinearHead(CallCountHead):
             raise DataError(f"{self.name}: success calls of width {self.input_dim} expected, found {tuple(x.shape)}")
         w = torch.cat([torch.full((len(e),), wt, dtype=torch.float64) for e, wt in zip(episodes, weights)])
         b = torch.cat([self.bins(torch.arange(len(e))) for e in episodes])
-        mean = torch.zeros(self.num_bins, self.input_dim, dtype=torch.float64)
-        std = torch.ones(self.num_bins, self.input_dim, dtype=torch.float64)
-        seen = None
-        for k in range(self.num_bins):
-            wk = w[b == k]
-            if wk.sum() > 0:
-                xk = x[b == k]
-                mean[k] = (wk[:, None] * xk).sum(0) / wk.sum()
-                std[k] = ((wk[:, None] * (xk - mean[k]) ** 2).sum(0) / wk.sum()).sqrt()
-                seen = k
-            elif seen is not None:
-                mean[k], std[k] = mean[seen], std[seen]
-        first = int(b.min())  # bins before every success's first call cannot occur (calls start at 0)
-        mean[:first], std[:first] = mean[first], std[first]
+        # Calls start at 0, so the bins reached are 0 … last with no gap; the ones after hold the last's moments.
+        last = int(b.max())
+        mean = torch.empty(self.num_bins, self.input_dim, dtype=torch.float64)
+        std = torch.empty_like(mean)
+        for k in range(last + 1):
+            wk, xk = w[b == k, None], x[b == k]
+            mean[k] = (wk * xk).sum(0) / wk.sum()
+            std[k] = ((wk * (xk - mean[k]) ** 2).sum(0) / wk.sum()).sqrt()
+        mean[last + 1 :], std[last + 1 :] = mean[last], std[last]
         self.success_mean.copy_(mean.to(torch.float32))
         self.success_std.copy_(std.clamp(min=self.deviation_floor).to(torch.float32))
 
-    def _features(self, x: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-        # x (..., D) with bins b broadcastable to x[..., 0] -> (..., D) or (..., 2D) with the success deviation
+    def _features(self, x: torch.Tensor, b: torch.Tensor | int) -> torch.Tensor:
+        # x (..., D) with bins b (T,) or one int -> (..., D) or (..., 2D) with the success deviation
         if not self.success_deviation:
             return x
         z = (x - self.success_mean[b].to(x.dtype)) / self.success_std[b].to(x.dtype)
@@ -127,4 +122,4 @@ class BinnedLinearHead(CallCountHead):
         """One call: (B, D), calls seen -> logits (B,), calls seen + 1."""
         self.check_step_input(x_t)
         b = min(state // int(self.bin_calls), self.num_bins - 1)  # bins() for one call, without a tensor
-        return self.dropout(self._features(x_t, torch.tensor(b))) @ self.weight[b] + self.bias[b], state + 1
+        return self.dropout(self._features(x_t, b)) @ self.weight[b] + self.bias[b], state + 1
