@@ -47,18 +47,6 @@ def _fmt(mean: float | None, std: float | None) -> str:
     return "–" if mean is None else f"{mean:.3f} ± {std:.3f}"
 
 
-def pixel_dir(out: Path, rollouts: str, size: int, gray: bool) -> Path:
-    """Pooled-pixel feature shards of the rollouts (written once, reused)."""
-    from foresight_pl.baselines.pixels import write_pixel_features
-
-    d = out / f"pixels-{size}-{'gray' if gray else 'rgb'}"
-    if not (d / "index.json").is_file():
-        t0 = time.perf_counter()
-        write_pixel_features(rollouts, d, size=size, gray=gray)
-        print(f"pooled pixels -> {d} ({time.perf_counter() - t0:.1f} s)", flush=True)
-    return d
-
-
 def extracted_pixel_size(features: str) -> int | None:
     """Side of the pooled frames a feature directory already holds (cpu_small's extraction writes 8), or None."""
     from foresight_pl.features.shards import read_feature_index
@@ -67,18 +55,30 @@ def extracted_pixel_size(features: str) -> int | None:
     return None if width is None else math.isqrt(int(width) // 3)
 
 
-def features_with_pixels(out: Path, features: str, rollouts: str, size: int, gray: bool) -> Path:
-    """A feature directory holding z_h, z_p and pooled pixels, for kinds such as "hidden+pixels"."""
-    from foresight_pl.baselines.pixels import add_pixel_features
+def extracted_edge_grid(features: str) -> int | None:
+    """Grid of the edges kind a feature directory already holds, or None."""
     from foresight_pl.features.shards import read_feature_index
 
-    if "pixels" in read_feature_index(features).feature_dims:
-        return Path(features)  # extracted with pixel_size: already there
-    d = out / f"features-with-pixels-{size}-{'gray' if gray else 'rgb'}"
+    width = read_feature_index(features).feature_dims.get("edges")
+    return None if width is None else math.isqrt(int(width) // 6)
+
+
+def features_with_frame_kinds(
+    out: Path, features: str, rollouts: str, size: int | None, edge_grid: int | None, gray: bool
+) -> Path:
+    """A feature directory holding z_h, z_p and the frame kinds the kinds need (pixels, edges), written once."""
+    from foresight_pl.baselines.pixels import add_pixel_features
+
+    if size is None and edge_grid is None:
+        return Path(features)  # the extraction wrote every frame kind needed
+    name = "-".join(
+        ([f"pixels-{size}-{'gray' if gray else 'rgb'}"] if size else []) + ([f"edges-{edge_grid}"] if edge_grid else [])
+    )
+    d = out / f"features-with-{name}"
     if not (d / "index.json").is_file():  # written once, reused
         t0 = time.perf_counter()
-        add_pixel_features(features, rollouts, d, size=size, gray=gray)
-        print(f"features + pooled pixels -> {d} ({time.perf_counter() - t0:.1f} s)", flush=True)
+        add_pixel_features(features, rollouts, d, size=size, gray=gray, edge_grid=edge_grid)
+        print(f"features + {name} -> {d} ({time.perf_counter() - t0:.1f} s)", flush=True)
     return d
 
 
@@ -172,6 +172,10 @@ def main(argv: list[str] | None = None) -> int:
         help="side of the pooled frames (default: the extraction's, if it wrote pixels; else 16)",
     )  # fmt: skip
     parser.add_argument("--gray", action="store_true", help="grayscale pooled pixels (default RGB)")
+    parser.add_argument(
+        "--edge-grid", type=int, default=None,
+        help="grid of the edges kind (default: the extraction's, if it wrote edges; else 8)",
+    )  # fmt: skip
     parser.add_argument("--probe-C", type=float, default=1.0, help="inverse L2 strength of the probes")
     parser.add_argument(
         "--probe-parts", default=None,
@@ -204,20 +208,21 @@ def main(argv: list[str] | None = None) -> int:
     heads = heads or list(head_templates(cfg))
     args.probe_parts = args.probe_parts or default_probe_parts(cfg, heads, kinds)
     with_pixels = [k for k in kinds if "pixels" in k.split("+")]
-    if with_pixels and not args.rollouts:
-        parser.error("the pixels kind needs --rollouts")
+    with_edges = [k for k in kinds if "edges" in k.split("+")]
     extracted = extracted_pixel_size(args.features) if with_pixels else None
     if extracted is not None and args.pixel_size not in (None, extracted):
         parser.error(f"--pixel-size {args.pixel_size}: {args.features} already holds {extracted} x {extracted} pixels")
+    extracted_grid = extracted_edge_grid(args.features) if with_edges else None
+    if extracted_grid is not None and args.edge_grid not in (None, extracted_grid):
+        parser.error(f"--edge-grid {args.edge_grid}: {args.features} already holds edges on a {extracted_grid} grid")
     size = args.pixel_size or extracted or 16
-    dirs = {k: Path(args.features) for k in kinds if k not in with_pixels}
-    for k in with_pixels:  # the extraction's own pooled frames if it wrote them, else pooled here from the rollouts
-        if extracted is not None:
-            dirs[k] = Path(args.features)
-        elif k == "pixels":
-            dirs[k] = pixel_dir(out, args.rollouts, size, args.gray)
-        else:
-            dirs[k] = features_with_pixels(out, args.features, args.rollouts, size, args.gray)
+    grid = args.edge_grid or extracted_grid or 8
+    add_size = size if with_pixels and extracted is None else None  # pooled here from the rollouts' frames
+    add_grid = grid if with_edges and extracted_grid is None else None
+    if (add_size or add_grid) and not args.rollouts:
+        parser.error("the pixels and edges kinds need --rollouts when the extraction did not write them")
+    features_dir = features_with_frame_kinds(out, args.features, args.rollouts, add_size, add_grid, args.gray)
+    dirs = {k: features_dir for k in kinds}
 
     rows: list[dict[str, Any]] = []
     t_start = time.perf_counter()
@@ -266,7 +271,8 @@ def main(argv: list[str] | None = None) -> int:
     seconds = time.perf_counter() - t_start
     report = {"name": args.name, "features": args.features, "rollouts": args.rollouts, "splits": splits,
               "configs": configs, "overrides": overrides, "probe_C": args.probe_C, "probe_parts": args.probe_parts,
-              "pixel_size": size if with_pixels else None, "gray": args.gray, "seconds": round(seconds, 1),
+              "pixel_size": size if with_pixels else None, "edge_grid": grid if with_edges else None,
+              "gray": args.gray, "seconds": round(seconds, 1),
               "rows": rows, "ratios": ratios(rows)}  # fmt: skip
     (out / "quality.json").write_text(json.dumps(report, indent=1) + "\n")
     md = table_markdown(report)

@@ -170,3 +170,48 @@ def test_pixel_kind_is_block_means_and_add_pixel_features_matches_extraction(tin
         add_pixel_features(tmp_path / "short", tiny_rollouts, tmp_path / "short_px", size=8)
     with pytest.raises(DataError, match=r"zpx already holds a feature index"):
         add_pixel_features(tmp_path / "z", tiny_rollouts, tmp_path / "zpx", size=8)
+
+
+def test_edges_kind_from_extraction_equals_the_one_added_afterwards(tiny_rollouts, tmp_path):
+    from foresight_pl.baselines.edges import pooled_edges
+    from foresight_pl.baselines.pixels import add_pixel_features
+    from foresight_pl.detectors.datamodule import FeatureDataModule
+    from foresight_pl.errors import ConfigError, DataError
+    from foresight_pl.features.shards import write_feature_shards
+
+    torch.manual_seed(0)
+    backbone = VJEPA2Backbone(preset="tiny", predictor_preset="tiny", action_dim=4, chunk_len=8, context_len=8)
+    with_edges, with_px = FeatureExtractor(backbone, edge_grid=4), FeatureExtractor(backbone, pixel_size=8)
+    fields = ("episode_id", "label", "task", "policy", "exec_horizon", "failure_onset", "frames", "chunks", "states")
+    records = []
+    for ep in iter_episodes(tiny_rollouts):
+        batch = {k: getattr(ep, k) for k in fields}
+        rec, px = with_edges.predict_step(dict(batch), 0), with_px.predict_step(dict(batch), 0)
+        assert "pixels" not in rec and "edges" not in px
+        np.testing.assert_array_equal(rec["hidden"], px["hidden"])  # the edges option changes nothing else
+        np.testing.assert_array_equal(rec["edges"], pooled_edges(ep.frames, 4))
+        assert rec["edges"].shape == (ep.num_calls, 6 * 4 * 4)
+        records.append((rec, px))
+    assert with_edges.backbone_info()["edges"] == {"grid": 4}
+    with pytest.raises(ConfigError, match="edge_grid: expected a positive integer or null, found 0"):
+        FeatureExtractor(backbone, edge_grid=0)
+
+    # features with pixels, completed with edges from the rollouts: equal to the extraction's edges
+    write_feature_shards([px for _, px in records], tmp_path / "zpx", backbone_info=with_px.backbone_info())
+    index = add_pixel_features(tmp_path / "zpx", tiny_rollouts, tmp_path / "all", size=None, edge_grid=4)
+    assert index.feature_dims == {"hidden": 96, "predicted": 96, "pixels": 192, "edges": 96}
+    assert index.backbone["edges"]["grid"] == 4 and index.backbone["pixels"]["size"] == 8
+    added = {e["episode_id"]: e for e in iter_feature_episodes(tmp_path / "all")}
+    for rec, px in records:
+        got = added[rec["episode_id"]]["features"]
+        np.testing.assert_allclose(got["edges"], rec["edges"], rtol=2e-3, atol=1e-6)  # float16 storage
+        np.testing.assert_allclose(got["pixels"], px["pixels"], atol=2e-3)
+    dm = FeatureDataModule(str(tmp_path / "all"), kind="predicted+pixels+edges", split_episodes={
+        "train": sorted(added), "val": [], "calib": [], "test": []})  # fmt: skip
+    assert dm.feature_dim == 96 + 192 + 96
+    with pytest.raises(DataError, match="already holds the edges kind"):
+        add_pixel_features(tmp_path / "all", tiny_rollouts, tmp_path / "again", size=None, edge_grid=4)
+    with pytest.raises(DataError, match="nothing to add"):
+        add_pixel_features(tmp_path / "zpx", tiny_rollouts, tmp_path / "none", size=None)
+    with pytest.raises(DataError, match=r"'predicted\+edges' needs \['edges'\].*edge_grid 8"):
+        FeatureDataModule(str(tmp_path / "zpx"), kind="predicted+edges")

@@ -289,12 +289,45 @@ def test_hidden_plus_pixels_detector_matches_offline(pipeline):
     with pytest.raises(ConfigError, match=r"'hidden\+pixels' has width .*pixels 16² x 3"):
         FailureMonitor.from_checkpoints(pipeline["predictor"], out / "best.ckpt", alpha=0.5, pixel_size=16)
     z_only = FailureMonitor.from_checkpoints(pipeline["predictor"], pipeline["detectors"]["lstm"])
-    with pytest.raises(ConfigError, match=r"values are left, not 3 · size² for a pooled frame"):
+    with pytest.raises(ConfigError, match=r"values are left, not 3 · grid² for pixels"):
         FailureMonitor(z_only.backbone, z_only.head, None, feature_kind="hidden+pixels")  # nothing left for pixels
-    with pytest.raises(ConfigError, match=r"feature_kind: expected kinds from \['predicted', 'hidden', 'pixels'\]"):
+    kinds = r"\['predicted', 'hidden', 'pixels', 'edges'\]"
+    with pytest.raises(ConfigError, match=rf"feature_kind: expected kinds from {kinds}"):
         FailureMonitor(monitor.backbone, monitor.head, None, feature_kind="hidden+policy")
     with pytest.raises(ConfigError, match=r"FailureMonitor pixel_size: expected a positive integer, found 0"):
         FailureMonitor(monitor.backbone, monitor.head, None, feature_kind="hidden+pixels", pixel_size=0)
+
+
+def test_predicted_plus_edges_detector_matches_offline(pipeline):
+    """A detector on "predicted+edges" scores the same online; with pixels too, one grid must be given."""
+    from foresight_pl.baselines.edges import pooled_edges
+    from foresight_pl.baselines.pixels import add_pixel_features
+
+    root = pipeline["root"]
+    add_pixel_features(pipeline["features"], pipeline["rollouts"], root / "features_edges", size=8, edge_grid=4)
+    out = root / "det_pe"
+    module = FailureDetectorModule(head="mlp", head_kwargs=HEADS["mlp"], lr=1e-3, standardize=True)
+    dm = FeatureDataModule(str(root / "features_edges"), split_episodes=SPLIT, kind="predicted+edges", batch_size=8)
+    trainer = Trainer(
+        max_epochs=2, accelerator="cpu", devices=1, logger=False, enable_progress_bar=False,
+        enable_model_summary=False, num_sanity_val_steps=0, default_root_dir=out,
+        callbacks=[ModelCheckpoint(dirpath=out, filename="best", monitor="val/auroc", mode="max", save_top_k=1),
+                   ConformalCalibration(alphas=ALPHAS, quantile="linear")],
+    )  # fmt: skip
+    trainer.fit(module, datamodule=dm)
+    monitor = FailureMonitor.from_checkpoints(pipeline["predictor"], out / "best.ckpt", alpha=0.5)
+    assert monitor.kind_parts == ["predicted", "edges"] and monitor.edge_grid == 4  # read from the width
+    ep = pipeline["episodes"]["ep00005"]
+    x = np.concatenate([pipeline["records"]["ep00005"]["predicted"], pooled_edges(ep.frames, 4)], axis=1)
+    ref = _offline_scores(out / "best.ckpt", [x])[0]
+    np.testing.assert_allclose([s.score for s in _replay(monitor, ep)], ref, atol=1e-5, rtol=0)
+    with pytest.raises(ConfigError, match=r"'predicted\+edges' has width .*edges 8² x 6"):
+        FailureMonitor.from_checkpoints(pipeline["predictor"], out / "best.ckpt", alpha=0.5, edge_grid=8)
+    head, bb = monitor.head, monitor.backbone
+    with pytest.raises(ConfigError, match="cannot tell the pixels grid from the edges grid"):
+        FailureMonitor(bb, head, None, feature_kind="pixels+edges")
+    with pytest.raises(ConfigError, match="FailureMonitor edge_grid: expected a positive integer, found 0"):
+        FailureMonitor(bb, head, None, feature_kind="predicted+edges", edge_grid=0)
 
 
 def test_dtype_option(pipeline):

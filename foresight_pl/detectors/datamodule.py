@@ -125,9 +125,9 @@ class FeatureDataModule(pl.LightningDataModule):
         if absent:
             what = "is not in the shards" if len(self.kind_parts) == 1 else f"needs {absent}, not in the shards"
             hint = (
-                " (write them with `foresight extract ... --model.init_args.pixel_size 16`, or add them to these "
-                "features with foresight_pl.baselines.pixels.add_pixel_features)"
-                if "pixels" in absent
+                " (write them with `foresight extract ... --model.init_args.pixel_size 16` / `edge_grid 8`, or add "
+                "them to these features with foresight_pl.baselines.pixels.add_pixel_features)"
+                if {"pixels", "edges"} & set(absent)
                 else ""
             )
             raise DataError(

@@ -10,7 +10,7 @@ from foresight_pl.conformal.alphas import PAPER_ALPHAS, check_alphas
 from foresight_pl.conformal.functional import SCHEMES
 from foresight_pl.errors import ConfigError
 
-FEATURE_KINDS = ("predicted", "hidden", "policy", "pixels")
+FEATURE_KINDS = ("predicted", "hidden", "policy", "pixels", "edges")
 
 
 @dataclass
@@ -21,7 +21,8 @@ class MethodConfig:
     """Detector head name in the `foresight_pl.detectors` registry (mlp, lstm, transformer, or a plugin)."""
     features: str = "predicted"
     """Feature kind the head reads: predicted (z_p), hidden (z_h), policy (policy embedding), pixels (pooled
-    frames), or several joined by "+" and concatenated per call (e.g. hidden+pixels; docs/evaluation.md)."""
+    frames), edges (pooled colour structure tensor), or several joined by "+" and concatenated per call (e.g.
+    hidden+pixels, predicted+edges; docs/evaluation.md)."""
     name: str | None = None
     """Row label in the results table; defaults to `<head>/<features>`."""
     head_kwargs: dict[str, Any] = field(default_factory=dict)

@@ -28,7 +28,7 @@ from foresight_pl.evaluation.alpha import mean_over_folds, select_alpha
 from foresight_pl.evaluation.records import EpisodeScores, FoldBand, band_table, read_scores
 
 RESULTS_FORMAT = "foresight-results/1"
-FEATURE_KINDS = ("hidden", "predicted", "policy", "pixels")
+FEATURE_KINDS = ("hidden", "predicted", "policy", "pixels", "edges")
 
 #: Threshold metrics summarised at the chosen α (keys of metrics.band_metrics).
 ALPHA_METRICS = (
@@ -215,7 +215,7 @@ def _selected_entry(methods: list[dict[str, Any]], bands: Sequence[FoldBand]) ->
 
 
 HEAD_ORDER = ("mlp", "lstm", "transformer")
-KIND_ORDER = ("predicted", "hidden", "policy", "pixels")
+KIND_ORDER = ("predicted", "hidden", "policy", "pixels", "edges")
 
 
 def _method_order(method: str, grouped: dict) -> tuple:

@@ -151,6 +151,7 @@ class FeatureExtractor(pl.LightningModule):
         predictor_checkpoint: str | None = None,
         pool_grid: int | None = None,
         pixel_size: int | None = None,
+        edge_grid: int | None = None,
     ) -> None:
         """Args:
         backbone: the world model, e.g. {class_path: foresight_pl.backbones.vjepa2.backbone.VJEPA2Backbone}.
@@ -164,6 +165,9 @@ class FeatureExtractor(pl.LightningModule):
         pixel_size: also write the ``pixels`` kind, every call's frame average-pooled to pixel_size x
             pixel_size RGB in [0, 1] (foresight_pl.baselines.probes.pooled_pixels), so a detector can read
             ``hidden+pixels``; None (default) writes z_h and z_p only.
+        edge_grid: also write the ``edges`` kind, every call's colour structure tensor averaged over
+            edge_grid x edge_grid cells (foresight_pl.baselines.edges, 6·edge_grid² values), so a detector can
+            read ``edges`` or ``predicted+edges``; None (default) writes none.
         """
         super().__init__()
         if backbone is None:
@@ -180,12 +184,14 @@ class FeatureExtractor(pl.LightningModule):
                     f"found {pool_grid}"
                 )
             backbone.pool_grid = int(pool_grid)
-        bad_size = not isinstance(pixel_size, int) or isinstance(pixel_size, bool) or pixel_size < 1
-        if pixel_size is not None and bad_size:
-            raise ConfigError(f"FeatureExtractor pixel_size: expected a positive integer or null, found {pixel_size!r}")
+        for name, value in (("pixel_size", pixel_size), ("edge_grid", edge_grid)):
+            bad = not isinstance(value, int) or isinstance(value, bool) or value < 1
+            if value is not None and bad:
+                raise ConfigError(f"FeatureExtractor {name}: expected a positive integer or null, found {value!r}")
         self.backbone = backbone
         self.predictor_checkpoint = predictor_checkpoint
         self.pixel_size = None if pixel_size is None else int(pixel_size)
+        self.edge_grid = None if edge_grid is None else int(edge_grid)
         self.backbone.requires_grad_(False)
 
     def backbone_info(self) -> dict[str, Any]:
@@ -208,20 +214,22 @@ class FeatureExtractor(pl.LightningModule):
             info[key] = None if path is None else {"path": str(path), "sha256_16": checkpoint_hash(path)}
         if self.pixel_size is not None:
             info["pixels"] = {"size": self.pixel_size, "channels": 3}
+        if self.edge_grid is not None:
+            info["edges"] = {"grid": self.edge_grid}
         return info
 
     def predict_step(self, batch: dict[str, Any], batch_idx: int) -> dict[str, Any]:
-        """One episode -> its record with "hidden" and "predicted" (T, D) float32 arrays (and "pixels" if set)."""
+        """One episode -> its record with "hidden" and "predicted" (T, D) float32 arrays ("pixels", "edges" if set)."""
         self.backbone.eval()
         feats = extract_episode_features(self.backbone, batch["frames"], batch["chunks"], batch["states"])
         record = {k: v for k, v in batch.items() if k not in ("frames", "chunks", "states")}
         record["num_calls"] = int(batch["frames"].shape[0])
         record["hidden"] = feats["hidden"].float().cpu().numpy()
         record["predicted"] = feats["predicted"].float().cpu().numpy()
-        if self.pixel_size is not None:
-            from foresight_pl.baselines.probes import pooled_pixels
+        if self.pixel_size is not None or self.edge_grid is not None:
+            from foresight_pl.baselines.pixels import frame_kind_arrays
 
-            record["pixels"] = pooled_pixels(batch["frames"], size=self.pixel_size)
+            record.update(frame_kind_arrays(batch["frames"], self.pixel_size, self.edge_grid))
         if record.get("policy_features") is None:
             record.pop("policy_features", None)
         return record

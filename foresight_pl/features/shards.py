@@ -42,10 +42,17 @@ INDEX_FILE = "index.json"
 PART_SUFFIX = ".part.json"
 INDEX_FORMAT = "foresight-features"
 INDEX_VERSION = 1
-# "pixels": average-pooled frames (foresight_pl.baselines.pixels), the issue-15 reference features.
-KINDS: tuple[str, ...] = ("hidden", "predicted", "policy", "pixels")
+# "pixels": average-pooled frames (foresight_pl.baselines.pixels), the issue-15 reference features;
+# "edges": cell means of the colour structure tensor (foresight_pl.baselines.edges, quality.md round 11).
+KINDS: tuple[str, ...] = ("hidden", "predicted", "policy", "pixels", "edges")
 #: Record key of each kind's array (the policy embedding is not `policy`, which names the policy).
-RECORD_KEYS = {"hidden": "hidden", "predicted": "predicted", "policy": "policy_features", "pixels": "pixels"}
+RECORD_KEYS = {
+    "hidden": "hidden",
+    "predicted": "predicted",
+    "policy": "policy_features",
+    "pixels": "pixels",
+    "edges": "edges",
+}
 FLOAT16_MAX = float(np.finfo(np.float16).max)
 # Same rule as rollout shards: WebDataset cuts keys at the first "." and "/" would make folders.
 _EPISODE_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_\-]*$")

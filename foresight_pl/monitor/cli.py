@@ -50,6 +50,13 @@ def _parser() -> ArgumentParser:
         help="pooled-pixel grid of a detector on a 'pixels' kind (e.g. hidden+pixels): the extraction's "
         "pixel_size (default: read from the detector's input width)",
     )
+    rp.add_argument(
+        "--edge-grid",
+        type=int,
+        default=None,
+        help="grid of a detector on an 'edges' kind (e.g. predicted+edges): the extraction's edge_grid "
+        "(default: read from the detector's input width)",
+    )
     rp.add_argument("--summary", action="store_true", help="print only the summary, not one line per call")
     rp.add_argument("--figure", help="write the score curve with delta_t over a frame strip to this PNG")
     rp.add_argument("--device", default="cpu", help="torch device (default cpu)")
@@ -106,6 +113,7 @@ def replay_main(args: Namespace) -> int:
         record_timings=True,
         on_nonfinite=args.on_nonfinite,
         pixel_size=args.pixel_size,
+        edge_grid=args.edge_grid,
     )
     episode = next(iter_episodes(args.shards, [args.episode]))
     band = monitor.band

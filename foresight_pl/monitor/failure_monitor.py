@@ -28,13 +28,14 @@ import torch
 
 from foresight_pl.backbones.base import Backbone
 from foresight_pl.backbones.checkpoints import check_state_dict
+from foresight_pl.baselines.edges import pool_edges
 from foresight_pl.baselines.probes import pool_frames
 from foresight_pl.conformal.functional import Band
 from foresight_pl.detectors.base import DetectorHead
 from foresight_pl.detectors.smoothing import check_smoothing, smooth_step
 from foresight_pl.errors import CheckpointError, ConfigError, DataError, ForesightError
 
-FEATURE_KINDS = ("predicted", "hidden", "pixels")  # each alone or joined by "+" (e.g. "hidden+pixels")
+FEATURE_KINDS = ("predicted", "hidden", "pixels", "edges")  # each alone or joined by "+" (e.g. "hidden+pixels")
 ON_NONFINITE = ("raise", "alarm")  # what a NaN / infinite score does (docs/monitor.md#non-finite-scores)
 COMPONENTS = ("encoder", "predictor", "head")
 
@@ -98,15 +99,22 @@ class _Ring:
         self.count = min(self.count + 1, self.capacity)
 
 
-def _pixel_size_of(input_dim: int | None, parts: Sequence[str], latent_dim: int) -> int:
-    """Side of the pooled frame a head on z + pixels was trained with, from its input width."""
-    rest = (input_dim or 0) - latent_dim * sum(k != "pixels" for k in parts)
-    size = math.isqrt(max(rest, 0) // 3)
-    if rest <= 0 or 3 * size * size != rest:
+#: Values per grid cell of each frame kind: pooled RGB (pixels), the colour structure tensor's entries (edges).
+CELL_WIDTH = {"pixels": 3, "edges": 6}
+GRID_OPTION = {"pixels": "pixel_size", "edges": "edge_grid"}
+
+
+def _grid_of(input_dim: int | None, parts: Sequence[str], latent_dim: int, kind: str, known: dict[str, int]) -> int:
+    """Grid side of frame kind `kind` a head was trained with, from its input width less every other part's."""
+    others = sum(latent_dim if k not in CELL_WIDTH else known.get(k, 0) for k in parts if k != kind)
+    rest = (input_dim or 0) - others
+    per = CELL_WIDTH[kind]
+    size = math.isqrt(max(rest, 0) // per)
+    if rest <= 0 or per * size * size != rest:
         raise ConfigError(
-            f"the detector head takes features of width {input_dim}: after {'+'.join(parts)}'s latents "
-            f"({latent_dim} each) {rest} values are left, not 3 · size² for a pooled frame; "
-            "pass the extraction's pixel_size"
+            f"the detector head takes features of width {input_dim}: after {'+'.join(parts)}'s other parts "
+            f"({others} values; latents {latent_dim} each) {rest} values are left, not {per} · grid² for {kind}; "
+            f"pass the extraction's {GRID_OPTION[kind]}"
         )
     return size
 
@@ -124,8 +132,9 @@ class FailureMonitor:
         head: the detector head (a :class:`DetectorHead` with ``init_state`` / ``step``).
         band: the conformal band δ_t (a :class:`Band` or a 1-D array of thresholds); None never alarms.
         feature_kind: detector input, "predicted" (z_p, the paper's), "hidden" (z_h; no predictor call),
-            "pixels" (the frame average-pooled to pixel_size², as the extraction's ``pixel_size``), or several
-            joined by "+" in the order the detector was trained on (e.g. "hidden+pixels").
+            "pixels" (the frame average-pooled to pixel_size², as the extraction's ``pixel_size``), "edges" (its
+            colour structure tensor per cell, as the extraction's ``edge_grid``), or several joined by "+" in the
+            order the detector was trained on (e.g. "hidden+pixels", "predicted+edges").
         device: where the models and the buffers live ("cpu", "cuda", ...).
         dtype: floating dtype of the models and buffers (float32 reproduces the offline pipeline to 1e-5).
         frame_size: expected (H, W) of every frame; None takes it from the first frame after each reset.
@@ -138,6 +147,8 @@ class FailureMonitor:
             fitted on scores smoothed so), None for none. ``from_checkpoints`` reads it from the bands.
         pixel_size: side of the pooled-pixel grid of the ``pixels`` kind (the extraction's ``pixel_size``);
             None: read from the head's input width (what is left after z_p / z_h is 3 · size²).
+        edge_grid: grid of the ``edges`` kind (the extraction's ``edge_grid``; foresight_pl.baselines.edges);
+            None: read from the head's input width (6 · grid²). With both pixels and edges, give at least one.
     """
 
     def __init__(
@@ -154,6 +165,7 @@ class FailureMonitor:
         on_nonfinite: str = "raise",
         score_smoothing: float | None = None,
         pixel_size: int | None = None,
+        edge_grid: int | None = None,
     ) -> None:
         self.score_smoothing = check_smoothing(score_smoothing, "FailureMonitor score_smoothing")
         if on_nonfinite not in ON_NONFINITE:
@@ -165,16 +177,30 @@ class FailureMonitor:
 
         # The monitor computes world-model latents and pooled frames; policy embeddings come from the policy.
         self.kind_parts = kind_parts(feature_kind, "FailureMonitor feature_kind", FEATURE_KINDS)
-        if pixel_size is None and "pixels" in self.kind_parts:
-            pixel_size = _pixel_size_of(getattr(head, "input_dim", None), self.kind_parts, backbone.pooled_dim)
-        bad_size = not isinstance(pixel_size, int) or isinstance(pixel_size, bool) or pixel_size < 1
-        if pixel_size is not None and bad_size:
-            raise ConfigError(f"FailureMonitor pixel_size: expected a positive integer, found {pixel_size!r}")
-        self.pixel_size = None if pixel_size is None else int(pixel_size)
-        pixel_width = 3 * (pixel_size or 0) ** 2
+        grids = {"pixels": pixel_size, "edges": edge_grid}
+        for kind, value in grids.items():
+            bad = not isinstance(value, int) or isinstance(value, bool) or value < 1
+            if value is not None and bad:
+                raise ConfigError(f"FailureMonitor {GRID_OPTION[kind]}: expected a positive integer, found {value!r}")
+        unknown = [k for k in CELL_WIDTH if k in self.kind_parts and grids[k] is None]
+        if len(unknown) > 1:
+            raise ConfigError(
+                f"FailureMonitor feature_kind {feature_kind!r}: the head's width cannot tell the pixels grid from "
+                "the edges grid; pass pixel_size or edge_grid (the extraction's)"
+            )
+        known = {k: CELL_WIDTH[k] * int(v) ** 2 for k, v in grids.items() if v is not None}
+        for kind in unknown:
+            grids[kind] = _grid_of(getattr(head, "input_dim", None), self.kind_parts, backbone.pooled_dim, kind, known)
+        self.pixel_size = None if grids["pixels"] is None else int(grids["pixels"])
+        self.edge_grid = None if grids["edges"] is None else int(grids["edges"])
         # z_h / z_p are as wide as the backbone's pooling makes them (2 x 2 cells: 4 · feature_dim, cpu_small)
         latent = backbone.pooled_dim
-        widths = {"predicted": latent, "hidden": latent, "pixels": pixel_width}
+        widths = {
+            "predicted": latent,
+            "hidden": latent,
+            "pixels": 3 * (self.pixel_size or 0) ** 2,
+            "edges": 6 * (self.edge_grid or 0) ** 2,
+        }
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
             raise ConfigError(f"FailureMonitor dtype: expected a floating torch dtype, found {dtype!r}")
         width = sum(widths[k] for k in self.kind_parts)
@@ -184,7 +210,8 @@ class FailureMonitor:
                 f"{feature_kind!r} has width {width} (backbone latents {latent} wide: "
                 f"feature_dim {backbone.feature_dim}"
                 + (f", pool_grid {backbone.pool_grid}" if getattr(backbone, "pool_grid", 1) != 1 else "")
-                + (f", pixels {pixel_size}² x 3" if "pixels" in self.kind_parts else "")
+                + (f", pixels {self.pixel_size}² x 3" if "pixels" in self.kind_parts else "")
+                + (f", edges {self.edge_grid}² x 6" if "edges" in self.kind_parts else "")
                 + "): the detector was trained on other features"
             )
         if frame_size is not None and (len(frame_size) != 2 or min(frame_size) < 1):
@@ -235,6 +262,7 @@ class FailureMonitor:
         record_timings: bool = False,
         on_nonfinite: str = "raise",
         pixel_size: int | None = None,
+        edge_grid: int | None = None,
     ) -> FailureMonitor:
         """Build a monitor from an ACPredictorModule checkpoint, a FailureDetectorModule checkpoint and an α.
 
@@ -253,7 +281,8 @@ class FailureMonitor:
             bands: a bands.json (or another checkpoint) to take the band from instead of detector_ckpt.
             feature_kind: override the detector input recorded with the bands ("predicted", "hidden", or
                 kinds joined by "+", e.g. "hidden+pixels").
-            device, dtype, frame_size, record_timings, on_nonfinite, pixel_size: see :class:`FailureMonitor`.
+            device, dtype, frame_size, record_timings, on_nonfinite, pixel_size, edge_grid: see
+                :class:`FailureMonitor`.
         """
         bb = load_backbone(predictor_ckpt, backbone)
         if isinstance(detector_ckpt, (str, Path)):
@@ -302,6 +331,7 @@ class FailureMonitor:
             on_nonfinite=on_nonfinite,
             score_smoothing=smoothing,
             pixel_size=pixel_size,
+            edge_grid=edge_grid,
         )
 
     # -- the stream ------------------------------------------------------------------------------------
@@ -428,6 +458,8 @@ class FailureMonitor:
                 parts.append(self.backbone.pool(tokens[None]))  # (1, D)
             elif kind == "pixels":  # the offline pixels kind, pooled on the device from the uint8 frame
                 parts.append(pool_frames(frame_t[None], self.pixel_size).to(tokens.dtype))  # (1, 3·size²)
+            elif kind == "edges":  # the offline edges kind, from the same uint8 frame
+                parts.append(pool_edges(frame_t[None], self.edge_grid).to(tokens.dtype))  # (1, 6·grid²)
             else:
                 window = self._tokens.window_with(tokens)[None]  # (1, n, N, D), n = min(t + 1, K)
                 chunks = self._chunks.window_with(chunk_t)[None]  # (1, n, Hc, A)
