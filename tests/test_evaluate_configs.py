@@ -27,8 +27,9 @@ def test_shipped_eval_configs_parse(path):
     # The paper's three heads on both latents everywhere; cpu_small adds the small-data binned_linear head.
     heads = ("mlp", "lstm", "transformer") + (("binned_linear",) if path.stem == "cpu_small" else ())
     pairs = {(h, k) for h in heads for k in ("predicted", "hidden")}
-    # cpu_small also reads the pooled frame, alone and beside z (its extraction config writes the pixels kind)
-    pixel_kinds = ("pixels", "predicted+pixels", "hidden+pixels")
+    # cpu_small also reads the pooled frame, alone and beside z, and the colour edges, alone and beside the
+    # pooled frame (its extraction config writes the pixels and edges kinds)
+    pixel_kinds = ("pixels", "predicted+pixels", "hidden+pixels", "edges", "pixels+edges")
     extra = {("binned_linear", k) for k in pixel_kinds} if path.stem == "cpu_small" else set()
     assert {(m.head, m.features) for m in cfg.methods} == pairs | extra
     if path.stem == "cpu_small":
@@ -70,7 +71,8 @@ def test_few_hundred_rollouts_overlay_changes_only_what_it_says():
         assert det.refit_on_val and det.module_args["standardize"]  # every head refitted, inputs standardised
         assert det.module_args.get("score_smoothing") is None  # the raw per-call score at this size
         if m.head == "binned_linear":  # 16 bins on z, 8 beside the 768 pooled-pixel inputs
-            assert m.head_args == {"num_bins": 8 if "pixels" in m.features else 16}
+            frame = {"pixels", "edges"} & set(m.features.split("+"))
+            assert m.head_args == {"num_bins": 8 if frame else 16}
             assert det.module_args["optimizer"] == "lbfgs"
     # the rest of cpu_small is untouched
     # the band: cpu_small's std / 0.5, with the split again (the jackknife helps only with ~10 successes)
@@ -132,7 +134,8 @@ def test_cpu_small_extraction_writes_the_kinds_its_eval_config_reads():
     needed = {k for m in cfg.methods for k in m.features.split("+")}
     extract = yaml.safe_load((ROOT / "configs/extract/cpu_small.yaml").read_text())["model"]["init_args"]
     written = {"hidden", "predicted"} | ({"pixels"} if extract.get("pixel_size") else set())
-    assert needed <= written and "pixels" in needed
+    written |= {"edges"} if extract.get("edge_grid") else set()
+    assert needed <= written and {"pixels", "edges"} <= needed
 
 
 def test_demo_methods_read_only_what_the_demo_extraction_writes():

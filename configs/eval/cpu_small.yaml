@@ -55,6 +55,18 @@ methods:                            # heads × feature kinds ("a+b": concatenate
     features: hidden+pixels
     head_args: {num_bins: 8}
     detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, cross_fit: 5, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
+  # ... and on the frame's colour edges (`edges`: the colour structure tensor averaged over 8 x 8 cells, which
+  # configs/extract/cpu_small.yaml writes; docs/quality.md round 11: a cube in a bin of another colour changes
+  # hue where one in its own bin changes brightness, which cell means blur away), alone and beside the pooled
+  # frame: at 150 sim rollouts bins 0.80 -> 0.94 (BalAcc 0.76 -> 0.90), stack 0.93, upright 0.9x
+  - head: binned_linear
+    features: edges
+    head_args: {num_bins: 8}
+    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, cross_fit: 5, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
+  - head: binned_linear
+    features: pixels+edges
+    head_args: {num_bins: 8}
+    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, cross_fit: 5, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
 detector:                           # training of every detector (FailureDetectorModule + FeatureDataModule)
   max_epochs: 60                    # upper bound; patience below ends most fits earlier
   patience: 15                      # stop after 15 epochs without a better val/auroc (the best epoch is kept)

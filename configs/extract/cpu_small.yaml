@@ -13,6 +13,7 @@ model:
     backbone: null              # rebuilt from that checkpoint's hyper-parameters, with its trained weights
     pool_grid: null             # null: the checkpoint backbone's pooling; 1 = mean over patches, 2 = 2 x 2 cell means
     pixel_size: 8               # also write `pixels` (frames average-pooled to 8 x 8 RGB, 192 values) for pixels / hidden+pixels heads (quality.md round 7: 8 beat 16 alone); null: z only
+    edge_grid: 8                # also write `edges` (each frame's colour structure tensor averaged over 8 x 8 cells, 384 values) for edges / pixels+edges heads (quality.md round 11); null: none
 data:
   class_path: foresight_pl.features.extraction.RolloutEpisodesDataModule
   init_args:

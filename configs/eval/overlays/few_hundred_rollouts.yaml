@@ -10,7 +10,7 @@
 # reason binned_linear is not cross-fitted here (cpu_small's cross_fit: 5 is dropped with its method list): the
 # calib part already holds ~50 successes; measured at 600 (stack, bins; 8 x 8 kinds) cross-fitting was level on
 # average (BalAcc +0.003, each task's best row +0.01-0.02) at 5x the fits (docs/quality.md round 8).
-methods:                            # the whole list is replaced (YAML lists do not merge): cpu_small's eleven methods
+methods:                            # the whole list is replaced (YAML lists do not merge): cpu_small's thirteen methods
   - {head: mlp, features: predicted, head_args: {hidden_dim: 64}}
   - {head: lstm, features: predicted, head_args: {hidden_dim: 64}}
   - {head: transformer, features: predicted, head_args: {hidden_dim: 64, ff_dim: 256}}
@@ -38,6 +38,16 @@ methods:                            # the whole list is replaced (YAML lists do 
     detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, module_args: {optimizer: lbfgs}}
   - head: binned_linear
     features: hidden+pixels
+    head_args: {num_bins: 8}
+    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, module_args: {optimizer: lbfgs}}
+  # the colour edges alone and beside the pooled frame (cpu_small's rows, docs/quality.md round 11): 8 bins as
+  # the pooled frame's; measured at 150 rollouts per task only, not at 600
+  - head: binned_linear
+    features: edges
+    head_args: {num_bins: 8}
+    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, module_args: {optimizer: lbfgs}}
+  - head: binned_linear
+    features: pixels+edges
     head_args: {num_bins: 8}
     detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, module_args: {optimizer: lbfgs}}
 band_scheme: split                  # sets A / B, half each (cpu_small's split_fraction 0.5 and std modulation)

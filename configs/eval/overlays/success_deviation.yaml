@@ -6,7 +6,7 @@
 # task x input cells (bins' best row 0.804 -> 0.843, upright's 0.912 -> 0.945) but stack's pooled frame, its best
 # input, fell 0.938 -> 0.825. So it is an option to compare on your folds, not the default; the report's
 # "Selected without the test fold" row and `foresight deploy --method auto` choose among the rows of one run.
-methods:                            # replaces cpu_small's whole list (YAML lists do not merge): the same eleven methods
+methods:                            # replaces cpu_small's whole list (YAML lists do not merge): the same thirteen methods
   - {head: mlp, features: predicted, head_args: {hidden_dim: 64}}
   - {head: lstm, features: predicted, head_args: {hidden_dim: 64}}
   - {head: transformer, features: predicted, head_args: {hidden_dim: 64, ff_dim: 256}}
@@ -45,5 +45,14 @@ methods:                            # replaces cpu_small's whole list (YAML list
     detector: {batch_size: 4096, weight_decay: 1.0e-3, patience: 8, refit_on_val: true, cross_fit: 5, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
   - head: binned_linear
     features: hidden+pixels
+    head_args: {num_bins: 8, success_deviation: true}
+    detector: {batch_size: 4096, weight_decay: 1.0e-3, patience: 8, refit_on_val: true, cross_fit: 5, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
+  # ... and on the colour edges, alone and beside the pooled frame (docs/quality.md round 11)
+  - head: binned_linear
+    features: edges
+    head_args: {num_bins: 8, success_deviation: true}
+    detector: {batch_size: 4096, weight_decay: 1.0e-3, patience: 8, refit_on_val: true, cross_fit: 5, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
+  - head: binned_linear
+    features: pixels+edges
     head_args: {num_bins: 8, success_deviation: true}
     detector: {batch_size: 4096, weight_decay: 1.0e-3, patience: 8, refit_on_val: true, cross_fit: 5, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
