@@ -9,9 +9,11 @@ Stages (each reads what the previous one wrote under --out, so any of them can b
 5.   predictor fit the small AC predictor (configs/predictor/cpu_small.yaml + configs/demo/predictor.yaml) on
                separately generated rollouts (another seed), so it has never seen a frame of the
                evaluation episodes
-6.   extract   z_h and z_p of every evaluation episode (configs/extract/cpu_small.yaml + configs/demo/extract.yaml)
-7.   evaluate  mlp / lstm / transformer / binned_linear on predicted and on hidden latents, 3-fold protocol, α sweep
-               (configs/eval/cpu_small.yaml + configs/demo/eval.yaml); prints the results table
+6.   extract   z_h and z_p of every evaluation episode, and its frames' 8 x 8 pooled colour and colour edges
+               (configs/extract/cpu_small.yaml + configs/demo/extract.yaml)
+7.   evaluate  mlp / lstm / transformer / binned_linear on predicted and on hidden latents, binned_linear on
+               pixels+edges, 3-fold protocol, α sweep (configs/eval/cpu_small.yaml + configs/demo/eval.yaml);
+               prints the results table
 """
 
 from __future__ import annotations

@@ -48,6 +48,8 @@ def test_predictor_and_extract_stages_chain_through_disk(tmp_path, capsys):
     index = read_feature_index(out / "features")
     assert sorted(e.episode_id for e in index.episodes) == sorted(eval_ids)
     assert {"hidden", "predicted"} <= set(index.feature_dims)
+    # the demo's binned_linear/pixels+edges row: 8 x 8 pooled RGB and 8 x 8 cells of six tensor entries
+    assert (index.feature_dims["pixels"], index.feature_dims["edges"]) == (192, 384)
     assert index.backbone["predictor_checkpoint"]["path"].endswith("best.ckpt")
 
 
@@ -61,17 +63,19 @@ def test_evaluate_stage_from_prepared_features(tmp_path, capsys):
         base = rng.normal(size=(rec.num_calls, 6)).astype(np.float32)
         records.append({"episode_id": rec.episode_id, "label": rec.label, "task": rec.task, "policy": rec.policy,
                         "exec_horizon": rec.exec_horizon, "failure_onset": rec.failure_onset,
-                        "predicted": base + drift, "hidden": base + 0.5 * drift})  # fmt: skip
+                        "predicted": base + drift, "hidden": base + 0.5 * drift,
+                        "pixels": rng.random((rec.num_calls, 192), dtype=np.float32),
+                        "edges": rng.random((rec.num_calls, 384), dtype=np.float32) * 1e-2})  # fmt: skip
     write_feature_shards(records, out / "features", backbone_info={"name": "test"})
     capsys.readouterr()
 
     assert foresight(["demo", "--out", str(out), "--stages", "evaluate", "--detector-epochs", "1"]) == 0
     printed = capsys.readouterr().out
-    assert "[7/7] evaluating" in printed and "[24/24] fold 2" in printed
+    assert "[7/7] evaluating" in printed and "[27/27] fold 2" in printed
     rows = [line for line in printed.splitlines() if line.startswith("| ") and "/" in line.split("|")[1]]
-    assert [r.split("|")[1].strip() for r in rows[:8]] == [
+    assert [r.split("|")[1].strip() for r in rows[:9]] == [
         "mlp/predicted", "lstm/predicted", "transformer/predicted", "binned_linear/predicted",
-        "mlp/hidden", "lstm/hidden", "transformer/hidden", "binned_linear/hidden",
+        "mlp/hidden", "lstm/hidden", "transformer/hidden", "binned_linear/hidden", "binned_linear/pixels+edges",
     ]  # fmt: skip
     results = json.loads((out / "eval" / "results.json").read_text())
     assert results == recompute_results(out / "eval" / "scores.jsonl")

@@ -146,7 +146,8 @@ def test_demo_methods_read_only_what_the_demo_extraction_writes():
     )
     needed = {k for m in cfg.methods for k in m.features.split("+")}
     demo = yaml.safe_load((ROOT / "configs/demo/extract.yaml").read_text())["model"]["init_args"]
-    assert demo["pixel_size"] is None and needed == {"predicted", "hidden"}
+    written = {"predicted", "hidden"} | {k for k, opt in (("pixels", "pixel_size"), ("edges", "edge_grid")) if demo[opt]}
+    assert needed == written == {"predicted", "hidden", "pixels", "edges"}
 
 
 def test_detection_quality_benchmark_runs_each_kind_with_the_configs_own_settings_for_it():

@@ -1,7 +1,7 @@
 # `foresight demo` stage 7, on top of configs/eval/cpu_small.yaml (what differs for the demo):
 #   foresight evaluate --config configs/eval/cpu_small.yaml --config configs/demo/eval.yaml \
 #       --features OUT/features --splits OUT/rollouts/splits.json --rollouts OUT/rollouts --output_dir OUT/eval
-# Eight methods x 3 folds = 24 detector fits on 2 CPU cores: cpu_small.yaml's heads and training (standardised
+# Nine methods x 3 folds = 27 detector fits on 2 CPU cores: cpu_small.yaml's heads and training (standardised
 # features, patience on val/auroc, calibrated rollout score), with fewer epochs for the demo's time budget.
 # The detector keys below repeat cpu_small's small-data choices, so this overlay gives them on top of
 # configs/eval/tiny.yaml too.
@@ -21,6 +21,12 @@ methods:
     detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, cross_fit: 5, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
   - head: binned_linear
     features: hidden
+    head_kwargs: {num_bins: 8}
+    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, cross_fit: 5, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
+  # the same head on the frame's 8 x 8 pooled colour and colour edges (not the world model: a direct view of the
+  # frame, docs/quality.md round 11; on the demo's mixed set 0.805 against 0.697 on z_p)
+  - head: binned_linear
+    features: pixels+edges
     head_kwargs: {num_bins: 8}
     detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, cross_fit: 5, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
 detector:

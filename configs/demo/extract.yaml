@@ -9,4 +9,5 @@ data:
     num_workers: 0                 # decode in the main process: on 2 cores a worker only competes with the model
 model:
   init_args:
-    pixel_size: null               # no pooled-pixel kind: the demo's methods read z only (z + pixels scored lower on its mixed set)
+    pixel_size: 8                  # the 8 x 8 pooled frame ... (as cpu_small; the demo's z + pixels rows scored lower on its mixed set, so it has none)
+    edge_grid: 8                   # ... and its colour edges, for the demo's binned_linear/pixels+edges row (as cpu_small)
