@@ -146,7 +146,8 @@ def test_demo_methods_read_only_what_the_demo_extraction_writes():
     )
     needed = {k for m in cfg.methods for k in m.features.split("+")}
     demo = yaml.safe_load((ROOT / "configs/demo/extract.yaml").read_text())["model"]["init_args"]
-    written = {"predicted", "hidden"} | {k for k, opt in (("pixels", "pixel_size"), ("edges", "edge_grid")) if demo[opt]}
+    frame_kinds = {"pixels": "pixel_size", "edges": "edge_grid"}
+    written = {"predicted", "hidden"} | {k for k, opt in frame_kinds.items() if demo[opt]}
     assert needed == written == {"predicted", "hidden", "pixels", "edges"}
 
 
