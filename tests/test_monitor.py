@@ -298,7 +298,7 @@ def test_hidden_plus_pixels_detector_matches_offline(pipeline):
         FailureMonitor(monitor.backbone, monitor.head, None, feature_kind="hidden+pixels", pixel_size=0)
 
 
-def test_predicted_plus_edges_detector_matches_offline(pipeline):
+def test_predicted_plus_edges_detector_matches_offline(pipeline, capsys):
     """A detector on "predicted+edges" scores the same online; with pixels too, one grid must be given."""
     from foresight_pl.baselines.edges import pooled_edges
     from foresight_pl.baselines.pixels import add_pixel_features
@@ -328,6 +328,14 @@ def test_predicted_plus_edges_detector_matches_offline(pipeline):
         FailureMonitor(bb, head, None, feature_kind="pixels+edges")
     with pytest.raises(ConfigError, match="FailureMonitor edge_grid: expected a positive integer, found 0"):
         FailureMonitor(bb, head, None, feature_kind="predicted+edges", edge_grid=0)
+    # the replay CLI passes --edge-grid through: the trained grid replays, another is refused with the message
+    replay = ["monitor", "replay", "--predictor", str(pipeline["predictor"]), "--detector", str(out / "best.ckpt"),
+              "--shards", str(pipeline["rollouts"]), "--episode", ep.episode_id, "--summary"]  # fmt: skip
+    capsys.readouterr()
+    assert cli_main([*replay, "--edge-grid", "4"]) == 0
+    assert f"summary: episode {ep.episode_id}" in capsys.readouterr().out
+    assert cli_main([*replay, "--edge-grid", "8"]) == 2
+    assert "edges 8² x 6" in capsys.readouterr().err
 
 
 def test_dtype_option(pipeline):
