@@ -258,15 +258,10 @@ def test_hidden_latents_need_no_predictor_and_match_offline(pipeline):
     assert all(s.threshold == float("inf") and not s.alarm for s in steps)
 
 
-def test_hidden_plus_pixels_detector_matches_offline(pipeline):
-    """A detector trained on extracted "hidden+pixels" features scores the same online, from frames alone."""
-    from foresight_pl.baselines.pixels import add_pixel_features
-
-    root = pipeline["root"]
-    add_pixel_features(pipeline["features"], pipeline["rollouts"], root / "features_px", size=8)
+def _fit_mlp_detector(features: Path, kind: str, out: Path) -> Path:
+    """A 2-epoch MLP detector on `kind` with its conformal bands: -> the folder holding best.ckpt."""
     module = FailureDetectorModule(head="mlp", head_kwargs=HEADS["mlp"], lr=1e-3, standardize=True)
-    dm = FeatureDataModule(str(root / "features_px"), split_episodes=SPLIT, kind="hidden+pixels", batch_size=8)
-    out = root / "det_hpx"
+    dm = FeatureDataModule(str(features), split_episodes=SPLIT, kind=kind, batch_size=8)
     trainer = Trainer(
         max_epochs=2, accelerator="cpu", devices=1, logger=False, enable_progress_bar=False,
         enable_model_summary=False, num_sanity_val_steps=0, default_root_dir=out,
@@ -274,6 +269,16 @@ def test_hidden_plus_pixels_detector_matches_offline(pipeline):
                    ConformalCalibration(alphas=ALPHAS, quantile="linear")],
     )  # fmt: skip
     trainer.fit(module, datamodule=dm)
+    return out
+
+
+def test_hidden_plus_pixels_detector_matches_offline(pipeline):
+    """A detector trained on extracted "hidden+pixels" features scores the same online, from frames alone."""
+    from foresight_pl.baselines.pixels import add_pixel_features
+
+    root = pipeline["root"]
+    add_pixel_features(pipeline["features"], pipeline["rollouts"], root / "features_px", size=8)
+    out = _fit_mlp_detector(root / "features_px", "hidden+pixels", root / "det_hpx")
     assert load_bands(out / "best.ckpt").payload["feature_kind"] == "hidden+pixels"
     # the pooled frame's side is read from the head's input width (8 here), or given as the extraction's
     monitor = FailureMonitor.from_checkpoints(pipeline["predictor"], out / "best.ckpt", alpha=0.5)
@@ -305,16 +310,7 @@ def test_predicted_plus_edges_detector_matches_offline(pipeline, capsys):
 
     root = pipeline["root"]
     add_pixel_features(pipeline["features"], pipeline["rollouts"], root / "features_edges", size=8, edge_grid=4)
-    out = root / "det_pe"
-    module = FailureDetectorModule(head="mlp", head_kwargs=HEADS["mlp"], lr=1e-3, standardize=True)
-    dm = FeatureDataModule(str(root / "features_edges"), split_episodes=SPLIT, kind="predicted+edges", batch_size=8)
-    trainer = Trainer(
-        max_epochs=2, accelerator="cpu", devices=1, logger=False, enable_progress_bar=False,
-        enable_model_summary=False, num_sanity_val_steps=0, default_root_dir=out,
-        callbacks=[ModelCheckpoint(dirpath=out, filename="best", monitor="val/auroc", mode="max", save_top_k=1),
-                   ConformalCalibration(alphas=ALPHAS, quantile="linear")],
-    )  # fmt: skip
-    trainer.fit(module, datamodule=dm)
+    out = _fit_mlp_detector(root / "features_edges", "predicted+edges", root / "det_pe")
     monitor = FailureMonitor.from_checkpoints(pipeline["predictor"], out / "best.ckpt", alpha=0.5)
     assert monitor.kind_parts == ["predicted", "edges"] and monitor.edge_grid == 4  # read from the width
     ep = pipeline["episodes"]["ep00005"]
