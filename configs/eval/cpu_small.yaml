@@ -58,7 +58,8 @@ methods:                            # heads × feature kinds ("a+b": concatenate
   # ... and on the frame's colour edges (`edges`: the colour structure tensor averaged over 8 x 8 cells, which
   # configs/extract/cpu_small.yaml writes; docs/quality.md round 11: a cube in a bin of another colour changes
   # hue where one in its own bin changes brightness, which cell means blur away), alone and beside the pooled
-  # frame: at 150 sim rollouts bins 0.80 -> 0.94 (BalAcc 0.76 -> 0.90), stack 0.93, upright 0.9x
+  # frame: at 150 sim rollouts bins 0.80 -> 0.94 (BalAcc 0.76 -> 0.90); stack 0.925, upright 0.942, level with the
+  # pooled frame there
   - head: binned_linear
     features: edges
     head_args: {num_bins: 8}
