@@ -180,7 +180,7 @@ def test_calibration_split_without_successes(features, tmp_path) -> None:
         _fit(features, tmp_path, split_episodes=parts)
 
 
-def test_module_bad_config(features) -> None:
+def test_module_bad_config(features, tmp_path) -> None:
     from foresight_pl.errors import PluginError
 
     with pytest.raises(PluginError, match="Did you mean 'transformer'"):
@@ -188,7 +188,8 @@ def test_module_bad_config(features) -> None:
     with pytest.raises(ConfigError, match="early_weight"):
         FailureDetectorModule(early_weight="late")
     model = FailureDetectorModule(head="mlp", input_dim=5)
-    trainer = pl.Trainer(logger=False, enable_progress_bar=False, enable_model_summary=False, max_epochs=1)
+    trainer = pl.Trainer(logger=False, enable_progress_bar=False, enable_model_summary=False, max_epochs=1,
+                         default_root_dir=tmp_path)  # fmt: skip
     with pytest.raises(
         ConfigError, match=r"model\.input_dim is 5 but the datamodule's predicted features have width 8"
     ):
