@@ -1,12 +1,14 @@
 """Detection quality side by side: reference probes vs every detector head on every feature kind (issue 15).
 
     .venv/bin/python benchmarks/detection_quality.py --features F --rollouts R [--splits S] --out OUT \
-        [--config configs/eval/tiny.yaml --config configs/demo/eval.yaml] [--kinds predicted,hidden,pixels] \
+        [--config configs/eval/tiny.yaml --config configs/demo/eval.yaml] [--kinds predicted,hidden,pixels,edges] \
         [--heads mlp,binned_linear] [-- any `foresight evaluate` override, e.g. --detector.max_epochs 50]
 
-For one feature directory (z_h "hidden", z_p "predicted") and, for the ``pixels`` kind, the pooled frames
-the extraction wrote (cpu_small: 8 x 8) or, if it wrote none, the rollout shards pooled here (--pixel-size,
-default 16; written once as feature shards under OUT/pixels-16-rgb), on the same split file and folds:
+For one feature directory (z_h "hidden", z_p "predicted") and, for the ``pixels`` and ``edges`` kinds, the
+pooled frames and colour edges the extraction wrote (cpu_small: 8 x 8 each) or, if it wrote none, the rollout
+frames pooled here (--pixel-size, default 16; --edge-grid, default 8; written once as a copy of the features
+under OUT/features-with-...), on the same split file and folds; by default for z_p, z_h, pixels and every
+other kind the config's methods read (cpu_small: z + pixels, edges, pixels + edges):
 
 * the probes of foresight_pl.baselines.probes (early/mid/last-call logistic regression, per-call max,
   per-call standardised max), trained on the train + val parts of each round (the data a head learns and
@@ -147,6 +149,15 @@ def method_template(cfg, head: str, kind: str) -> Any:
     return head_templates(cfg).get(head, MethodConfig(head=head))
 
 
+#: Kinds every run compares (the world model's two latents and the pooled frame), before the config's own.
+REFERENCE_KINDS = ("predicted", "hidden", "pixels")
+
+
+def default_kinds(cfg) -> list[str]:
+    """The reference kinds, then every other kind the config's methods read, in config order (no repeats)."""
+    return list(dict.fromkeys([*REFERENCE_KINDS, *(m.features for m in cfg.methods)]))
+
+
 def default_probe_parts(cfg, heads: list[str], kinds: list[str]) -> str:
     """The parts the probes learn from: what the heads learn from (train + val, and calib when cross-fitted).
 
@@ -165,7 +176,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--splits", default=None, help="split file (default <rollouts>/splits.json)")
     parser.add_argument("--out", required=True, help="output folder")
     parser.add_argument("--config", action="append", default=None, help="eval config(s), in order (repeatable)")
-    parser.add_argument("--kinds", default="predicted,hidden,pixels")
+    parser.add_argument(
+        "--kinds", default=None,
+        help="comma-separated kinds (default: predicted, hidden, pixels and every kind the config's methods read)",
+    )  # fmt: skip
     parser.add_argument("--heads", default=None, help="comma-separated heads (default: the config's methods' heads)")
     parser.add_argument(
         "--pixel-size", type=int, default=None,
@@ -198,13 +212,13 @@ def main(argv: list[str] | None = None) -> int:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    kinds = [k for k in args.kinds.split(",") if k]
     heads = [h for h in args.heads.split(",") if h] if args.heads else None
     splits = args.splits or str(Path(args.rollouts) / "splits.json")
     base = ["--features", args.features, "--splits", splits, "--figures", "false", "--progress", "true"]
     configs = args.config or DEFAULT_CONFIGS
     cfg_args = [a for c in configs for a in ("--config", c)] + base + overrides
     cfg = parse_eval_config(cfg_args)
+    kinds = [k for k in args.kinds.split(",") if k] if args.kinds else default_kinds(cfg)
     heads = heads or list(head_templates(cfg))
     args.probe_parts = args.probe_parts or default_probe_parts(cfg, heads, kinds)
     with_pixels = [k for k in kinds if "pixels" in k.split("+")]

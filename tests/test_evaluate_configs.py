@@ -170,6 +170,12 @@ def test_detection_quality_benchmark_runs_each_kind_with_the_configs_own_setting
     assert bench.method_template(cfg, "my_head", "hidden").head == "my_head"  # a head the config lacks: plain
     # the probes learn from what the heads learn from: calib too once a head is cross-fitted (cpu_small)
     small = parse_eval_config(["--config", str(ROOT / "configs/eval/cpu_small.yaml")])
+    # by default the reference kinds, then every other kind the config reads (cpu_small: its frame kinds too)
+    assert bench.default_kinds(small) == [
+        "predicted", "hidden", "pixels", "predicted+pixels", "hidden+pixels", "edges", "pixels+edges",
+    ]  # fmt: skip
+    tiny = parse_eval_config([a for c in bench.DEFAULT_CONFIGS for a in ("--config", c)])
+    assert bench.default_kinds(tiny) == ["predicted", "hidden", "pixels", "pixels+edges"]  # the demo overlay's row
     assert bench.default_probe_parts(small, ["binned_linear"], ["pixels"]) == "train,val,calib"
     assert bench.default_probe_parts(small, ["mlp", "transformer"], ["hidden"]) == "train,val"
     assert bench.default_probe_parts(cfg, ["binned_linear"], ["hidden"]) == "train,val"  # the overlay: no cross-fit
