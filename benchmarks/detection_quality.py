@@ -49,20 +49,13 @@ def _fmt(mean: float | None, std: float | None) -> str:
     return "–" if mean is None else f"{mean:.3f} ± {std:.3f}"
 
 
-def extracted_pixel_size(features: str) -> int | None:
-    """Side of the pooled frames a feature directory already holds (cpu_small's extraction writes 8), or None."""
+def extracted_grid(features: str, kind: str) -> int | None:
+    """Grid side of a frame kind (pixels, edges) a feature directory already holds (cpu_small: 8), or None."""
     from foresight_pl.features.shards import read_feature_index
+    from foresight_pl.monitor.failure_monitor import CELL_WIDTH
 
-    width = read_feature_index(features).feature_dims.get("pixels")
-    return None if width is None else math.isqrt(int(width) // 3)
-
-
-def extracted_edge_grid(features: str) -> int | None:
-    """Grid of the edges kind a feature directory already holds, or None."""
-    from foresight_pl.features.shards import read_feature_index
-
-    width = read_feature_index(features).feature_dims.get("edges")
-    return None if width is None else math.isqrt(int(width) // 6)
+    width = read_feature_index(features).feature_dims.get(kind)
+    return None if width is None else math.isqrt(int(width) // CELL_WIDTH[kind])
 
 
 def features_with_frame_kinds(
@@ -223,16 +216,16 @@ def main(argv: list[str] | None = None) -> int:
     args.probe_parts = args.probe_parts or default_probe_parts(cfg, heads, kinds)
     with_pixels = [k for k in kinds if "pixels" in k.split("+")]
     with_edges = [k for k in kinds if "edges" in k.split("+")]
-    extracted = extracted_pixel_size(args.features) if with_pixels else None
+    extracted = extracted_grid(args.features, "pixels") if with_pixels else None
     if extracted is not None and args.pixel_size not in (None, extracted):
         parser.error(f"--pixel-size {args.pixel_size}: {args.features} already holds {extracted} x {extracted} pixels")
-    extracted_grid = extracted_edge_grid(args.features) if with_edges else None
-    if extracted_grid is not None and args.edge_grid not in (None, extracted_grid):
-        parser.error(f"--edge-grid {args.edge_grid}: {args.features} already holds edges on a {extracted_grid} grid")
+    extracted_edges = extracted_grid(args.features, "edges") if with_edges else None
+    if extracted_edges is not None and args.edge_grid not in (None, extracted_edges):
+        parser.error(f"--edge-grid {args.edge_grid}: {args.features} already holds edges on a {extracted_edges} grid")
     size = args.pixel_size or extracted or 16
-    grid = args.edge_grid or extracted_grid or 8
+    grid = args.edge_grid or extracted_edges or 8
     add_size = size if with_pixels and extracted is None else None  # pooled here from the rollouts' frames
-    add_grid = grid if with_edges and extracted_grid is None else None
+    add_grid = grid if with_edges and extracted_edges is None else None
     if (add_size or add_grid) and not args.rollouts:
         parser.error("the pixels and edges kinds need --rollouts when the extraction did not write them")
     features_dir = features_with_frame_kinds(out, args.features, args.rollouts, add_size, add_grid, args.gray)

@@ -19,7 +19,8 @@ from foresight_pl.errors import ConfigError, DataError
 
 #: Entries of the symmetric 3 × 3 colour structure tensor kept per cell, in this order.
 TENSOR_ENTRIES = ("rr", "rg", "rb", "gg", "gb", "bb")
-_ROWS, _COLS = (0, 0, 0, 1, 1, 2), (0, 1, 2, 1, 2, 2)
+# channel pairs (a, b) of those entries, as index lists (a tuple would index several dimensions)
+_ROWS, _COLS = [0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]
 
 
 def edge_width(grid: int) -> int:
@@ -43,12 +44,9 @@ def pool_edges(frames: Any, grid: int = 8) -> Any:
     if isinstance(grid, bool) or not isinstance(grid, int) or grid < 1 or grid > min(shape[1], shape[2]):
         raise ConfigError(f"pooled_edges: grid must be an integer in 1..{min(shape[1], shape[2])}, found {grid!r}")
     x = (frames.to(torch.float32) / 255.0).permute(0, 3, 1, 2)  # (T, 3, H, W)
-    gx = torch.zeros_like(x)
-    gy = torch.zeros_like(x)
-    gx[..., :, :-1] = x[..., :, 1:] - x[..., :, :-1]  # forward differences; the last column / row has none
-    gy[..., :-1, :] = x[..., 1:, :] - x[..., :-1, :]
-    rows, cols = list(_ROWS), list(_COLS)
-    tensor = gx[:, rows] * gx[:, cols] + gy[:, rows] * gy[:, cols]  # (T, 6, H, W)
+    gx = F.pad(x.diff(dim=3), (0, 1))  # forward differences, zero at the last column / row (they have none)
+    gy = F.pad(x.diff(dim=2), (0, 0, 0, 1))
+    tensor = gx[:, _ROWS] * gx[:, _COLS] + gy[:, _ROWS] * gy[:, _COLS]  # (T, 6, H, W)
     pooled = F.adaptive_avg_pool2d(tensor, grid)  # (T, 6, grid, grid)
     return pooled.permute(0, 2, 3, 1).reshape(shape[0], -1)
 

@@ -191,16 +191,12 @@ class FailureMonitor:
         known = {k: CELL_WIDTH[k] * int(v) ** 2 for k, v in grids.items() if v is not None}
         for kind in unknown:
             grids[kind] = _grid_of(getattr(head, "input_dim", None), self.kind_parts, backbone.pooled_dim, kind, known)
+            known[kind] = CELL_WIDTH[kind] * grids[kind] ** 2
         self.pixel_size = None if grids["pixels"] is None else int(grids["pixels"])
         self.edge_grid = None if grids["edges"] is None else int(grids["edges"])
         # z_h / z_p are as wide as the backbone's pooling makes them (2 x 2 cells: 4 · feature_dim, cpu_small)
         latent = backbone.pooled_dim
-        widths = {
-            "predicted": latent,
-            "hidden": latent,
-            "pixels": 3 * (self.pixel_size or 0) ** 2,
-            "edges": 6 * (self.edge_grid or 0) ** 2,
-        }
+        widths = {"predicted": latent, "hidden": latent, "pixels": 0, "edges": 0, **known}
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
             raise ConfigError(f"FailureMonitor dtype: expected a floating torch dtype, found {dtype!r}")
         width = sum(widths[k] for k in self.kind_parts)
