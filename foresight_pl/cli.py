@@ -20,6 +20,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "evaluate": ("foresight_pl.evaluation.cli:main", "3-fold protocol: train, calibrate, test, α sweep, report"),
     "deploy": ("foresight_pl.evaluation.deploy:main", "cross-fit one detector on every rollout for the monitor"),
     "monitor": ("foresight_pl.monitor.cli:main", "replay an episode through the online FailureMonitor"),
+    "serve": ("foresight_pl.serve.cli:main", "serve the monitor beside a live policy (openpi websocket protocol)"),
     "validate": ("foresight_pl.trainer.cli:validate_main", "run the validation loop of a trained model"),
     "test": ("foresight_pl.trainer.cli:test_main", "run the test loop of a trained model"),
     "predict": ("foresight_pl.trainer.cli:predict_main", "run the predict loop of a trained model"),

@@ -27,6 +27,10 @@ class PluginError(ForesightError, KeyError):
         return str(self.args[0]) if self.args else ""
 
 
+class ServeError(ForesightError):
+    """`foresight serve`: an error reply of the monitor server, or a server / policy server that cannot be used."""
+
+
 class TrainingError(ForesightError):
     """Training that cannot go on: a non-finite loss, or weights that became NaN / infinite."""
 
