@@ -5,7 +5,8 @@ the metadata message first. Monitor mode answers ``{"type": "reset", "episode_id
 ``{"type": "step", "frame", "chunk", "state"}`` messages; proxy mode (proxy.py) forwards openpi observations
 to the team's policy server and monitors what comes back. Every bad message gets one text error reply and
 changes nothing: the connection and its monitor state stay usable. HTTP ``GET /healthz`` on the same port
-answers ``ok``. Model steps run one at a time on a worker thread so that the event loop keeps serving.
+answers ``ok``. Model steps run one at a time (monitor mode: on the event loop; proxy mode: on a worker thread,
+so that the policy calls of other connections overlap them).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
+import torch
 from websockets.asyncio.server import Server, ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
@@ -82,7 +84,11 @@ class MonitorServer:
         self.port: int | None = None
         self.connections = 0  # open now
         self.served = 0  # accepted since start
-        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="foresight-step")
+        # torch's CPU thread count is per thread for OpenMP: the worker takes the count set here (--threads)
+        threads = torch.get_num_threads()
+        self._executor = ThreadPoolExecutor(
+            max_workers=1, thread_name_prefix="foresight-step", initializer=torch.set_num_threads, initargs=(threads,)
+        )
         self._thread: threading.Thread | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop: asyncio.Future | None = None
@@ -102,15 +108,20 @@ class MonitorServer:
     # -- one connection --------------------------------------------------------------------------------------
 
     async def run_step(self, monitor: FailureMonitor, frame: Any, chunk: Any, state: Any) -> dict[str, Any]:
-        """monitor.step on the worker thread -> the reply map (latency_ms: the step's own time)."""
-        loop = asyncio.get_running_loop()
+        """monitor.step -> the reply map (latency_ms: the step's own time).
+
+        Monitor mode runs it on the event loop: steps are one at a time either way, and a thread hop costs
+        two wake-ups per call (measured: 1.08x in-process inline against 1.20x on a worker, docs/benchmarks.md).
+        Proxy mode runs it on the worker thread, so that other connections' policy calls go on meanwhile."""
 
         def call() -> dict[str, Any]:
             start = time.perf_counter()
             out = monitor.step(frame, chunk, state)
             return step_reply(out, 1e3 * (time.perf_counter() - start))
 
-        return await loop.run_in_executor(self._executor, call)
+        if self.options.policy is None:
+            return call()
+        return await asyncio.get_running_loop().run_in_executor(self._executor, call)
 
     async def _handler(self, connection: ServerConnection) -> None:
         from foresight_pl.serve.proxy import PolicyUpstream, proxy_message
