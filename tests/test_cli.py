@@ -49,6 +49,7 @@ HELP_SHOWS = {
     "evaluate": "--methods",
     "deploy": "--method",
     "monitor": "replay",
+    "serve": "--policy-timeout",
     "validate": "--ckpt_path",
     "test": "--ckpt_path",
     "predict": "--return_predictions",

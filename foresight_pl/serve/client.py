@@ -2,14 +2,14 @@
 
 from __future__ import annotations
 
-from typing import Any
-
-from websockets.exceptions import ConnectionClosed
-from websockets.sync.client import ClientConnection, connect
+from typing import TYPE_CHECKING, Any
 
 from foresight_pl.errors import ServeError
 from foresight_pl.serve import codec
 from foresight_pl.serve.protocol import REPLY_KEY
+
+if TYPE_CHECKING:
+    from websockets.sync.client import ClientConnection
 
 
 class MonitorClient:
@@ -27,6 +27,8 @@ class MonitorClient:
     ) -> None:
         self.uri = host if host.startswith(("ws://", "wss://")) else f"ws://{host}:{port}"
         self.timeout = timeout
+        from websockets.sync.client import connect  # the [serve] extra
+
         headers = {"Authorization": f"Api-Key {api_key}"} if api_key else None
         try:
             self._ws: ClientConnection = connect(
@@ -39,6 +41,8 @@ class MonitorClient:
         self.metadata: dict[str, Any] = meta.get(REPLY_KEY, meta)
 
     def _receive(self) -> dict[str, Any]:
+        from websockets.exceptions import ConnectionClosed
+
         try:
             data = self._ws.recv(timeout=self.timeout)
         except TimeoutError:
@@ -54,6 +58,8 @@ class MonitorClient:
 
     def request(self, message: dict[str, Any]) -> dict[str, Any]:
         """Send one message map and return the reply map; ServeError on an error reply."""
+        from websockets.exceptions import ConnectionClosed
+
         try:
             self._ws.send(codec.packb(message))
         except ConnectionClosed as err:

@@ -14,7 +14,6 @@ from __future__ import annotations
 import math
 from typing import Any
 
-import msgpack
 import numpy as np
 
 from foresight_pl.errors import DataError
@@ -114,6 +113,8 @@ def unpackb(data: bytes, max_bytes: int | None = None) -> Any:
         raise CodecError(f"expected a binary msgpack message, found {type(data).__name__}")
     if max_bytes is not None and len(data) > max_bytes:
         raise CodecError(f"message of {len(data)} bytes is over the limit of {max_bytes} bytes")
+    import msgpack  # the [serve] extra
+
     try:
         # timestamp=0 decodes msgpack's timestamp ext (-1) to a Timestamp object, which _check then refuses
         obj = msgpack.unpackb(bytes(data), raw=False, ext_hook=_reject_ext, timestamp=0, strict_map_key=False)
@@ -141,4 +142,6 @@ def _default(obj: Any) -> Any:
 
 def packb(obj: Any) -> bytes:
     """Encode one message (dicts, lists, numbers, strings, numpy arrays) in openpi's layout -> bytes."""
+    import msgpack  # the [serve] extra
+
     return msgpack.packb(obj, default=_default, use_bin_type=True)

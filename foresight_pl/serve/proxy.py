@@ -13,9 +13,6 @@ from __future__ import annotations
 import asyncio
 from typing import TYPE_CHECKING, Any
 
-from websockets.asyncio.client import ClientConnection, connect
-from websockets.exceptions import ConnectionClosed
-
 from foresight_pl.errors import DataError, ForesightError, ServeError
 from foresight_pl.serve import codec
 from foresight_pl.serve.protocol import (
@@ -29,6 +26,8 @@ from foresight_pl.serve.protocol import (
 )
 
 if TYPE_CHECKING:
+    from websockets.asyncio.client import ClientConnection
+
     from foresight_pl.serve.server import MonitorServer, Session
 
 
@@ -51,6 +50,9 @@ class PolicyUpstream:
         return link
 
     async def _open(self) -> None:
+        from websockets.asyncio.client import connect  # the [serve] extra
+        from websockets.exceptions import ConnectionClosed
+
         headers = {"Authorization": f"Api-Key {self.api_key}"} if self.api_key else None
         try:
             ws = await asyncio.wait_for(
@@ -73,6 +75,8 @@ class PolicyUpstream:
 
     async def infer(self, raw: bytes) -> dict[str, Any]:
         """Send one observation, return the policy's reply map; ServeError on timeout, close or error reply."""
+        from websockets.exceptions import ConnectionClosed
+
         if self.ws is None:
             await self._open()  # the link was dropped by an earlier timeout or close
         ws = self.ws

@@ -18,17 +18,18 @@ import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
-from websockets.asyncio.server import Server, ServerConnection, serve
-from websockets.exceptions import ConnectionClosed
-from websockets.http11 import Request, Response
 
 from foresight_pl.errors import DataError, ForesightError
 from foresight_pl.monitor.failure_monitor import FailureMonitor
 from foresight_pl.serve import codec
 from foresight_pl.serve.protocol import REPLY_KEY, ServeOptions, error_text, metadata, step_reply
+
+if TYPE_CHECKING:
+    from websockets.asyncio.server import ServerConnection
+    from websockets.http11 import Request, Response
 
 HARD_LIMIT_FACTOR = 4  # frames up to this many times max_message_bytes are read (and refused); beyond, closed
 
@@ -124,6 +125,8 @@ class MonitorServer:
         return await asyncio.get_running_loop().run_in_executor(self._executor, call)
 
     async def _handler(self, connection: ServerConnection) -> None:
+        from websockets.exceptions import ConnectionClosed  # the [serve] extra
+
         from foresight_pl.serve.proxy import PolicyUpstream, proxy_message
 
         session = Session(monitor_like(self.template))
@@ -186,8 +189,9 @@ class MonitorServer:
 
     async def run(self, stop: asyncio.Future, ready: threading.Event | None = None) -> None:
         """Serve until `stop` is done, then close every connection (code 1001, going away)."""
+        from websockets.asyncio.server import serve  # the [serve] extra
+
         limit = HARD_LIMIT_FACTOR * self.options.max_message_bytes
-        server: Server
         async with serve(
             self._handler,
             self.options.host,
@@ -207,7 +211,10 @@ class MonitorServer:
         ready = threading.Event()
         errors: list[BaseException] = []
 
+        threads = torch.get_num_threads()
+
         def main() -> None:
+            torch.set_num_threads(threads)  # monitor-mode steps run on this thread
             loop = asyncio.new_event_loop()
             self._loop = loop
             self._stop = loop.create_future()

@@ -20,16 +20,14 @@ from foresight_pl.errors import DataError
 from foresight_pl.serve.client import MonitorClient
 from foresight_pl.serve.protocol import lookup
 
-try:  # subclass openpi's interface when it is installed; Runtime only calls the three methods
-    from openpi_client.runtime.subscriber import Subscriber as _Base
-except ImportError:  # pragma: no cover (openpi-client is a test dependency)
-    _Base = object  # type: ignore[assignment,misc]
-
 log = logging.getLogger(__name__)
 
 
-class MonitorSubscriber(_Base):
+class MonitorSubscriber:
     """Feeds a Runtime episode to the monitor; ``verdicts`` holds each call's reply, ``alarm`` the latched alarm.
+
+    It has the three methods of ``openpi_client.runtime.subscriber.Subscriber`` (an interface without
+    behaviour, which Runtime only calls), so the package does not need openpi-client installed.
 
     Args:
         client: a connected :class:`MonitorClient`.
