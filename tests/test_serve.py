@@ -140,7 +140,8 @@ def _raw(port: int):
 
 def test_codec_reads_and_writes_openpi_layout_byte_for_byte():
     obs = {"observation/image": np.arange(48, dtype=np.uint8).reshape(4, 4, 3), "observation/state": np.ones(4),
-           "prompt": "pick", "n": np.float32(2.5), "nested": {"a": [1, 2.0, None, True]}}  # fmt: skip
+           "prompt": "pick", "n": np.float32(2.5), "nested": {"a": [1, 2.0, None, True]},
+           "words": np.array(["pick", "up"]), "raw": np.array([b"ab"])}  # fmt: skip
     wire = msgpack_numpy.packb(obs)
     assert codec.packb(obs) == wire  # the same bytes as openpi's own encoder
     back = codec.unpackb(wire)
@@ -148,6 +149,7 @@ def test_codec_reads_and_writes_openpi_layout_byte_for_byte():
     assert back["observation/image"].dtype == np.uint8 and back["observation/state"].dtype == np.float64
     assert back["n"] == np.float32(2.5) and type(back["n"]) is np.float32
     assert back["prompt"] == "pick" and back["nested"] == {"a": [1, 2.0, None, True]}
+    assert back["words"].tolist() == ["pick", "up"] and back["raw"].tolist() == [b"ab"]  # fixed-width text
     np.testing.assert_array_equal(msgpack_numpy.unpackb(codec.packb(back))["observation/state"], np.ones(4))
 
 
@@ -159,6 +161,8 @@ def test_codec_reads_and_writes_openpi_layout_byte_for_byte():
         (msgpack.packb({b"__ndarray__": True, b"data": b"\x00" * 8, b"dtype": "|O", b"shape": [1]}), "'|O'"),
         (msgpack.packb({b"__ndarray__": True, b"data": b"\x00" * 16, b"dtype": "<c8", b"shape": [2]}), "'<c8'"),
         (msgpack.packb({b"__ndarray__": True, b"data": b"\x00" * 8, b"dtype": ">f4", b"shape": [2]}), "'>f4'"),
+        (msgpack.packb({b"__ndarray__": True, b"data": b"\x00" * 8, b"dtype": "<M8[s]", b"shape": [1]}), "'<M8"),
+        (msgpack.packb({b"__ndarray__": True, b"data": b"", b"dtype": "[('a', '<f4')]", b"shape": [0]}), "'a'"),
         (msgpack.packb({b"__ndarray__": True, b"data": b"\x00" * 7, b"dtype": "<f4", b"shape": [2]}), "needs 8"),
         (msgpack.packb({b"__ndarray__": True, b"data": b"", b"dtype": "<f4", b"shape": [-1]}), "non-negative"),
         (msgpack.packb({b"__ndarray__": True, b"data": b"", b"dtype": "<f4", b"shape": [0], b"x": 1}), "exactly"),

@@ -3,15 +3,16 @@
 openpi's policy server and its `openpi_client` send an array as the msgpack map
 ``{b"__ndarray__": True, b"data": <raw bytes>, b"dtype": "<f4", b"shape": [H, W, 3]}`` and a numpy scalar as
 ``{b"__npgeneric__": True, b"data": <number>, b"dtype": "<f4"}``. This module writes and reads that layout
-itself, and the reader accepts nothing else: no msgpack ext type, no dtype outside :data:`DTYPES` (never
-``object``, so no Python object is ever built from the wire: the pickle-over-the-network class of bug cannot
-happen here), a shape that matches the bytes, and only maps, lists, strings, bytes, numbers, booleans and nil
+itself, and the reader accepts nothing else: no msgpack ext type, no dtype but :data:`DTYPES` and fixed-width
+text (never ``object``, so no Python object is ever built from the wire: the pickle-over-the-network class of
+bug cannot happen here), a shape that matches the bytes, and only maps, lists, strings, bytes, numbers, booleans and nil
 around the arrays. Anything else is a :class:`CodecError` that says what was found where.
 """
 
 from __future__ import annotations
 
 import math
+import re
 from typing import Any
 
 import numpy as np
@@ -38,6 +39,8 @@ DTYPES: dict[str, np.dtype] = {
         "float64",
     )
 }
+# Fixed-width text arrays (numpy's "<U5", "|S5", e.g. a prompt as np.array("pick")): plain characters, no objects.
+_TEXT = re.compile(r"^(<U|\|S)[1-9][0-9]{0,3}$")
 _SCALARS = (str, bytes, int, float, bool, type(None))
 
 
@@ -49,11 +52,18 @@ def _reject_ext(code: int, data: bytes) -> Any:
     raise CodecError(f"msgpack ext type {code} ({len(data)} bytes) found: only the numpy map layout is accepted")
 
 
+def allowed(name: Any) -> bool:
+    """Whether a numpy dtype string (``dtype.str``) is on the allow-list: numbers, bools, fixed-width text."""
+    return isinstance(name, str) and (name in DTYPES or _TEXT.match(name) is not None)
+
+
 def _dtype(value: Any, where: str) -> np.dtype:
     name = value.decode("ascii", "replace") if isinstance(value, bytes) else value
-    if not isinstance(name, str) or name not in DTYPES:
-        raise CodecError(f"{where}: dtype {value!r} is not allowed; expected one of {sorted(DTYPES)}")
-    return DTYPES[name]
+    if not allowed(name):
+        raise CodecError(
+            f"{where}: dtype {value!r} is not allowed; expected one of {sorted(DTYPES)} or text (<U n, |S n)"
+        )
+    return DTYPES.get(name) or np.dtype(name)
 
 
 def _array(obj: dict, where: str) -> np.ndarray:
@@ -90,9 +100,9 @@ def _check(obj: Any, where: str) -> Any:
     """Walk the decoded tree: arrays from their maps, every other value of an allowed type."""
     if isinstance(obj, dict):
         if ND_KEY in obj:
-            return _array(obj, where)
+            return _array(obj, where or "message")
         if GEN_KEY in obj:
-            return _generic(obj, where)
+            return _generic(obj, where or "message")
         out = {}
         for key, value in obj.items():
             if not isinstance(key, (str, bytes)):
@@ -127,12 +137,12 @@ def unpackb(data: bytes, max_bytes: int | None = None) -> Any:
 
 def _default(obj: Any) -> Any:
     if isinstance(obj, np.ndarray):
-        if obj.dtype.str not in DTYPES:
-            raise CodecError(f"cannot send an array of dtype {obj.dtype}; expected one of {sorted(DTYPES)}")
+        if not allowed(obj.dtype.str):
+            raise CodecError(f"cannot send an array of dtype {obj.dtype}; expected one of {sorted(DTYPES)} or text")
         return {ND_KEY: True, b"data": np.ascontiguousarray(obj).tobytes(), b"dtype": obj.dtype.str,
                 b"shape": list(obj.shape)}  # fmt: skip
     if isinstance(obj, np.generic):
-        if obj.dtype.str not in DTYPES:
+        if obj.dtype.str not in DTYPES:  # numeric scalars only: their data travels as a msgpack number
             raise CodecError(f"cannot send a scalar of dtype {obj.dtype}; expected one of {sorted(DTYPES)}")
         return {GEN_KEY: True, b"data": obj.item(), b"dtype": obj.dtype.str}
     if isinstance(obj, tuple):
