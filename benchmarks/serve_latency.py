@@ -10,7 +10,9 @@ shared machine hit both), for N > 1 one in-process episode before and one after 
 
 Printed per N: p50 / p99 per-call latency (server and in-process), their p50 ratio, calls per second (all
 clients together; in-process: one stream), the server-side step time (latency_ms in the replies) and the
-p50 of the last fifth of calls over the first fifth (growth with t).
+p50 of the last fifth of calls over the first fifth (growth with t; on a shared machine the load drifts, so
+for N = 1, where both episodes advance in alternating blocks, the server's growth over the in-process growth
+is the number that isolates serving).
 
     python benchmarks/serve_latency.py                     # N = 1, 4; M = 200; tiny preset, Transformer head
     python benchmarks/serve_latency.py --clients 1 --calls 100 --threads 1
@@ -125,8 +127,9 @@ def main() -> None:
     print(f"serve_latency: tiny preset, Transformer head, M = {args.calls} calls per episode, torch threads "
           f"{args.threads}, load average {os.getloadavg()[0]:.1f}, torch {torch.__version__}")  # fmt: skip
     print("| N clients | server p50 ms | server p99 ms | in-process p50 ms | in-process p99 ms | p50 ratio | "
-          "calls/s server | calls/s in-process | server step p50 ms | growth server | growth in-process |")  # fmt: skip
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+          "calls/s server | calls/s in-process | server step p50 ms | growth server | growth in-process | "
+          "growth ratio |")  # fmt: skip
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     try:
         for n in args.clients:
             local_times: list[float] = []
@@ -178,13 +181,14 @@ def main() -> None:
                 "growth_local": growth(local_times[: args.calls]),
             }
             row["p50_ratio"] = row["server_p50_ms"] / row["local_p50_ms"]
+            row["growth_ratio"] = row["growth_server"] / row["growth_local"]
             for s in streams:
                 s.client.close()
             print(
                 f"| {n} | {row['server_p50_ms']:.2f} | {row['server_p99_ms']:.2f} | {row['local_p50_ms']:.2f} | "
                 f"{row['local_p99_ms']:.2f} | {row['p50_ratio']:.2f} | {row['calls_per_s_server']:.1f} | "
                 f"{row['calls_per_s_local']:.1f} | {row['server_step_p50_ms']:.2f} | {row['growth_server']:.2f} | "
-                f"{row['growth_local']:.2f} |",
+                f"{row['growth_local']:.2f} | {row['growth_ratio']:.2f} |",
                 flush=True,
             )
             print("json", json.dumps(row), flush=True)

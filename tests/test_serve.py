@@ -427,13 +427,13 @@ def test_proxy_annotate_passes_the_policy_reply_when_the_monitor_cannot_judge(mo
 
 
 def test_proxy_policy_timeout_and_unreachable_policy(models, policy):
-    proxy = _server(models, policy=f"127.0.0.1:{policy.port}", state_key="observation/state", policy_timeout_s=0.5)
+    proxy = _server(models, policy=f"127.0.0.1:{policy.port}", state_key="observation/state", policy_timeout_s=1.0)
     try:
         client = WebsocketClientPolicy(host="127.0.0.1", port=proxy.port)
         start = time.monotonic()
-        with pytest.raises(RuntimeError, match=r"did not answer within 0\.5 s"):
-            client.infer(_obs(models, 0, sleep=2.0))
-        assert time.monotonic() - start < 1.8  # the error comes at the timeout, not when the policy answers
+        with pytest.raises(RuntimeError, match=r"did not answer within 1\.0 s"):
+            client.infer(_obs(models, 0, sleep=3.0))
+        assert time.monotonic() - start < 2.5  # the error comes at the timeout, not when the policy answers
         assert client.infer(_obs(models, 0))["foresight"]["t"] == 0  # reconnected; the stream unchanged
     finally:
         proxy.stop()

@@ -138,7 +138,8 @@ class MonitorServer:
                 try:
                     session.upstream = await PolicyUpstream.connect(self.options)
                 except ForesightError as err:
-                    await connection.close(1011, error_text(err)[:120])  # close reasons are short
+                    reason = error_text(err).encode()[:120].decode(errors="ignore")  # at most 123 bytes
+                    await connection.close(1011, reason)
                     return
                 meta = {**session.upstream.metadata, REPLY_KEY: self.meta}
             await connection.send(codec.packb(meta))
