@@ -29,7 +29,7 @@ from openpi_client.runtime.agents.policy_agent import PolicyAgent
 from openpi_client.runtime.environment import Environment
 from openpi_client.runtime.runtime import Runtime
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
-from websockets.exceptions import ConnectionClosed
+from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect as ws_connect
 from websockets.sync.server import serve as sync_serve
 
@@ -320,9 +320,14 @@ def test_healthz_api_key_and_bind_address(models):
 class PolicyServer:
     """An openpi-protocol policy server: metadata first, then {"actions": chunk} for obs["step"] (recorded)."""
 
-    def __init__(self, chunks: np.ndarray) -> None:
+    def __init__(self, chunks: np.ndarray, api_key: str | None = None) -> None:
         self.chunks = chunks
         self.calls = 0
+
+        def check_key(connection, request):
+            if api_key is not None and request.headers.get("Authorization") != f"Api-Key {api_key}":
+                return connection.respond(401, "wrong key\n")
+            return None
 
         def handler(ws) -> None:
             ws.send(msgpack_numpy.packb({"policy": "replay", "action_horizon": int(chunks.shape[1])}))
@@ -337,7 +342,7 @@ class PolicyServer:
             except ConnectionClosed:
                 pass
 
-        self.server = sync_serve(handler, "127.0.0.1", 0, compression=None, max_size=None)
+        self.server = sync_serve(handler, "127.0.0.1", 0, compression=None, max_size=None, process_request=check_key)
         self.port = self.server.socket.getsockname()[1]
         self.thread = threading.Thread(target=self.server.serve_forever, daemon=True)
         self.thread.start()
@@ -445,6 +450,26 @@ def test_proxy_policy_timeout_and_unreachable_policy(models, policy):
         assert closed.value.rcvd.code == 1011 and "cannot reach the policy server" in closed.value.rcvd.reason
     finally:
         dead.stop()
+
+
+def test_proxy_api_keys_on_both_sides(models):
+    policy = PolicyServer(models["episodes"]["ep00002"].chunks[:N], api_key="policy-key")
+    good = _server(models, policy=f"127.0.0.1:{policy.port}", state_key="observation/state", api_key="robot-key",
+                   policy_api_key="policy-key")  # fmt: skip
+    bad = _server(models, policy=f"127.0.0.1:{policy.port}", policy_api_key="wrong")
+    try:
+        client = WebsocketClientPolicy(host="127.0.0.1", port=good.port, api_key="robot-key")
+        assert client.infer(_obs(models, 0))["foresight"]["t"] == 0
+        with pytest.raises(InvalidStatus, match="401"):  # openpi's client without the proxy's key
+            WebsocketClientPolicy(host="127.0.0.1", port=good.port)
+        ws = ws_connect(f"ws://127.0.0.1:{bad.port}", open_timeout=10, proxy=None)
+        with pytest.raises(ConnectionClosed) as closed:
+            ws.recv(timeout=10)
+        assert closed.value.rcvd.code == 1011 and "refused the connection" in closed.value.rcvd.reason
+    finally:
+        good.stop()
+        bad.stop()
+        policy.stop()
 
 
 # -- the openpi Runtime subscriber -----------------------------------------------------------------------------
