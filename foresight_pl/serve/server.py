@@ -17,7 +17,7 @@ import http
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import torch
@@ -58,8 +58,7 @@ class Session:
 
     monitor: FailureMonitor
     upstream: Any = None  # proxy.PolicyUpstream
-    calls: int = 0
-    extra: dict[str, Any] = field(default_factory=dict)
+    calls: int = 0  # calls answered
 
 
 class MonitorServer:
