@@ -372,17 +372,24 @@ def test_openpi_client_through_the_proxy_equals_in_process_monitor(models, polic
         meta = client.get_server_metadata()
         assert meta["policy"] == "replay" and meta["action_horizon"] == 8  # the policy server's own metadata
         assert meta["foresight"]["mode"] == "proxy" and meta["foresight"]["state_key"] == "observation/state"
+        other = WebsocketClientPolicy(host="127.0.0.1", port=proxy.port)  # a second robot at the same time
+        replies, others = [], []
+        thread = threading.Thread(target=lambda: others.extend(other.infer(_obs(models, i)) for i in range(N)))
+        thread.start()
         replies = [client.infer(_obs(models, i)) for i in range(N)]
+        thread.join(60)
     finally:
         proxy.stop()
     chunks = models["episodes"]["ep00002"].chunks
     for i, r in enumerate(replies):  # the policy's reply, unchanged, plus the verdict
         np.testing.assert_array_equal(r["actions"], chunks[i])
         assert r["actions"].dtype == chunks.dtype and r["server_timing"] == {"infer_ms": 0.1}
-    scores = [r["foresight"]["score"] for r in replies]
-    np.testing.assert_allclose(scores, [s.score for s in ref], atol=1e-6, rtol=0)
-    assert [r["foresight"]["alarm"] for r in replies] == [s.alarm for s in ref]
-    assert policy.calls == N
+    for got in (replies, others):  # each connection its own stream, equal to the in-process monitor
+        scores = [r["foresight"]["score"] for r in got]
+        np.testing.assert_allclose(scores, [s.score for s in ref], atol=1e-6, rtol=0)
+        assert [r["foresight"]["alarm"] for r in got] == [s.alarm for s in ref]
+        assert [r["foresight"]["t"] for r in got] == list(range(N))
+    assert policy.calls == 2 * N
 
 
 def test_proxy_on_alarm_stop_withholds_actions_until_a_reset(models, policy):
