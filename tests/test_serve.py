@@ -373,7 +373,7 @@ def test_openpi_client_through_the_proxy_equals_in_process_monitor(models, polic
         assert meta["policy"] == "replay" and meta["action_horizon"] == 8  # the policy server's own metadata
         assert meta["foresight"]["mode"] == "proxy" and meta["foresight"]["state_key"] == "observation/state"
         other = WebsocketClientPolicy(host="127.0.0.1", port=proxy.port)  # a second robot at the same time
-        replies, others = [], []
+        others: list = []
         thread = threading.Thread(target=lambda: others.extend(other.infer(_obs(models, i)) for i in range(N)))
         thread.start()
         replies = [client.infer(_obs(models, i)) for i in range(N)]
