@@ -24,8 +24,8 @@ import time
 from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
-from foresight_pl.data.convert_hdf5 import HDF5Options, convert_hdf5
-from foresight_pl.data.convert_lerobot import LeRobotOptions, convert_lerobot
+from foresight_pl.data.convert.hdf5 import HDF5Options, convert_hdf5
+from foresight_pl.data.convert.lerobot import LeRobotOptions, convert_lerobot
 from foresight_pl.data.validate import validate_dataset
 from foresight_pl.testing.robot_formats import write_hdf5, write_lerobot
 

@@ -8,7 +8,7 @@ import pytest
 pytest.importorskip("h5py", reason="extra foresight-pl[hdf5] is part of the test install")
 
 from foresight_pl.data.cli import main as data_main
-from foresight_pl.data.convert_hdf5 import HDF5Options, convert_hdf5
+from foresight_pl.data.convert.hdf5 import HDF5Options, convert_hdf5
 from foresight_pl.data.images import decode_image
 from foresight_pl.data.shards import iter_episodes, read_index
 from foresight_pl.data.validate import validate_dataset

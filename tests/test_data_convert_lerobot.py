@@ -13,7 +13,7 @@ pytest.importorskip("pyarrow", reason="extra foresight-pl[lerobot] is part of th
 pytest.importorskip("av", reason="extra foresight-pl[lerobot] is part of the test install")
 
 from foresight_pl.data.cli import main as data_main
-from foresight_pl.data.convert_lerobot import LeRobotOptions, convert_lerobot
+from foresight_pl.data.convert.lerobot import LeRobotOptions, convert_lerobot
 from foresight_pl.data.shards import iter_episodes, read_index
 from foresight_pl.data.validate import validate_dataset
 from foresight_pl.errors import DataError

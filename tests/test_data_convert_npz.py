@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from foresight_pl.cli import main as foresight_main
-from foresight_pl.data.convert_npz import convert_npz, read_npz_episode
+from foresight_pl.data.convert.npz import convert_npz, read_npz_episode
 from foresight_pl.data.shards import iter_episodes, read_index
 from foresight_pl.data.validate import validate_dataset
 from foresight_pl.errors import DataError

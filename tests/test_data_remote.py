@@ -14,7 +14,7 @@ import pytest
 pytest.importorskip("av", reason="extra foresight-pl[lerobot] is part of the test install")
 
 from foresight_pl.cli import main as foresight_main
-from foresight_pl.data.convert_lerobot import LeRobotOptions, convert_lerobot
+from foresight_pl.data.convert.lerobot import LeRobotOptions, convert_lerobot
 from foresight_pl.data.inspection import inspect_dataset
 from foresight_pl.data.schema import ShardIndex
 from foresight_pl.data.shards import iter_episodes, read_index

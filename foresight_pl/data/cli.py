@@ -65,13 +65,13 @@ def _sim(args: Namespace) -> int:
 
 def _convert(args: Namespace) -> int:
     if args.format == "npz":
-        from foresight_pl.data.convert_npz import convert_npz
+        from foresight_pl.data.convert.npz import convert_npz
 
         index = convert_npz(
             args.src, args.out, dataset=args.dataset, ignore_keys=args.ignore_key, progress=True, **_writer_kwargs(args)
         )
     elif args.format in ("lerobot", "hdf5"):
-        from foresight_pl.data.convert_cli import run_converter
+        from foresight_pl.data.convert.cli import run_converter
 
         index = run_converter(args, _writer_kwargs(args))
         if index is None:  # --preview only
@@ -189,7 +189,7 @@ def build_parser() -> ArgumentParser:
         if fmt == "npz":
             c.add_argument("--ignore-key", action="append", default=[], help="drop this npz key on purpose")
         else:
-            from foresight_pl.data.convert_cli import add_robot_options
+            from foresight_pl.data.convert.cli import add_robot_options
 
             add_robot_options(c, fmt)
         _add_writer_options(c)

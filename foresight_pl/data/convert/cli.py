@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 from typing import Any
 
-from foresight_pl.data.convert_common import parse_label
+from foresight_pl.data.convert.common import parse_label
 from foresight_pl.data.schema import ACTION_MODES, ShardIndex
 from foresight_pl.errors import DataError
 
@@ -76,11 +76,11 @@ def run_converter(args: argparse.Namespace, writer_kwargs: dict[str, Any]) -> Sh
         "progress": not args.no_progress,
     }
     if args.format == "lerobot":
-        from foresight_pl.data.convert_lerobot import LeRobotOptions, convert_lerobot
+        from foresight_pl.data.convert.lerobot import LeRobotOptions, convert_lerobot
 
         opts = LeRobotOptions(**common, action_key=args.action_key, state_key=args.state_key or None)
         return convert_lerobot(args.src, args.out, opts, dataset=args.dataset, **writer_kwargs)
-    from foresight_pl.data.convert_hdf5 import HDF5Options, convert_hdf5, write_preview
+    from foresight_pl.data.convert.hdf5 import HDF5Options, convert_hdf5, write_preview
 
     hopts = HDF5Options(**common, state_keys=args.state_key, flip=args.flip, use_dones=not args.no_dones)
     if args.preview:

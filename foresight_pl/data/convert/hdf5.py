@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from foresight_pl.data.convert_common import (
+from foresight_pl.data.convert.common import (
     LabelResolver,
     call_frames,
     chunks_at,

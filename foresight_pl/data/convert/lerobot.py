@@ -8,7 +8,7 @@ Paths come from `meta/info.json`'s `data_path` / `video_path` templates:
 * v3.0: many episodes per parquet / mp4 file; one row per episode in `meta/episodes/*/*.parquet` with
   `data/chunk_index|file_index`, `videos/<key>/chunk_index|file_index|from_timestamp|to_timestamp`.
 
-Each episode's N frames become policy calls every `exec_horizon` frames (`convert_common.call_frames`);
+Each episode's N frames become policy calls every `exec_horizon` frames (`common.call_frames`);
 the chunk of a call is the Hc recorded actions from its frame on.
 """
 
@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from foresight_pl.data.convert_common import (
+from foresight_pl.data.convert.common import (
     LabelResolver,
     call_frames,
     chunks_at,
