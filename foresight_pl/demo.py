@@ -311,7 +311,7 @@ def main(argv: Sequence[str] = ()) -> int:
         )
     stages = list(STAGES) if args.stages == "all" else [s.strip() for s in args.stages.split(",") if s.strip()]
     start = time.perf_counter()
-    from foresight_pl.evaluation.protocol import torch_threads
+    from foresight_pl.evaluation.runtime import torch_threads
 
     # Measured on 2 shared cores: extraction 112 calls/s with 1 thread, 22 calls/s with 2 (OpenMP workers
     # spin-wait for a core that another process holds). Restored afterwards for callers in the same process.

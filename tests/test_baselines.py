@@ -337,7 +337,7 @@ def test_safe_sweep_keeps_the_grid_point_with_the_best_val_auroc():
 
 
 def test_paper_table_cells_and_pooling_of_evaluation_folders(evaluated):
-    from foresight_pl.baselines.table import load_eval_dirs, paper_table
+    from foresight_pl.evaluation.paper_table import load_eval_dirs, paper_table
 
     results, runs = load_eval_dirs([evaluated.out])
     assert results == json.loads((evaluated.out / "results.json").read_text())  # pooling one folder = itself

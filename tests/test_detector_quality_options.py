@@ -163,8 +163,8 @@ def test_pixel_feature_shards_hold_pooled_frames(tmp_path, tiny_rollouts):
 
 
 def test_calibrated_rollout_scores_keep_every_alarm_and_standardise_per_call():
+    from foresight_pl.conformal.calibration import calibrate_curves
     from foresight_pl.conformal.functional import first_alarm
-    from foresight_pl.evaluation.calibrated_scores import calibrate_curves
 
     rng = np.random.default_rng(0)
     succ = [rng.uniform(0.2, 0.6, size=n) for n in (5, 7, 7, 6)]

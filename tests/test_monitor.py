@@ -32,9 +32,9 @@ from foresight_pl.errors import CheckpointError, ConfigError, DataError
 from foresight_pl.features.extraction import FeatureExtractor
 from foresight_pl.features.latents import extract_episode_features
 from foresight_pl.features.shards import iter_feature_episodes, write_feature_shards
+from foresight_pl.io.digest import state_dict_digest
 from foresight_pl.monitor.failure_monitor import FailureMonitor, MonitorStep
 from foresight_pl.predictor.module import ACPredictorModule
-from foresight_pl.predictor.tokens import state_dict_digest
 from foresight_pl.trainer.cli import run_lightning_cli
 
 ROOT = Path(__file__).resolve().parents[1]

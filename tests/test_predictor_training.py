@@ -21,11 +21,12 @@ from foresight_pl.data.shards import iter_episodes, read_index, write_rollout_sh
 from foresight_pl.data.splits import make_splits
 from foresight_pl.data.synthetic import generate_episodes
 from foresight_pl.errors import ConfigError, DataError
+from foresight_pl.io.digest import state_dict_digest
 from foresight_pl.predictor.callbacks import TrainingTrace
 from foresight_pl.predictor.datamodule import RolloutDataModule, clip_starts, split_round_robin
 from foresight_pl.predictor.losses import copy_last_losses
 from foresight_pl.predictor.module import ACPredictorModule
-from foresight_pl.predictor.tokens import build_backbone_from_config, state_dict_digest
+from foresight_pl.predictor.tokens import build_backbone_from_config
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ROOT / "configs" / "predictor" / "tiny.yaml"

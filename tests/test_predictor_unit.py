@@ -10,11 +10,11 @@ import torch
 
 from foresight_pl.backbones.vjepa2.backbone import VJEPA2Backbone
 from foresight_pl.errors import ConfigError
+from foresight_pl.io.digest import state_dict_digest
 from foresight_pl.predictor.datamodule import clip_starts, collate_clips, split_round_robin
 from foresight_pl.predictor.losses import copy_last_losses, predictor_losses
 from foresight_pl.predictor.module import ACPredictorModule
 from foresight_pl.predictor.schedule import warmup_cosine_factor, weight_decay_groups
-from foresight_pl.predictor.tokens import state_dict_digest
 
 
 def test_schedule_hand_values():

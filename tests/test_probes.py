@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from foresight_pl.baselines import probes
+from foresight_pl.conformal.calibration import per_call_moments, standardise_curves
 from foresight_pl.errors import ConfigError, DataError
 
 sk_lm = pytest.importorskip("sklearn.linear_model")
@@ -102,10 +103,10 @@ def test_per_call_probe_equals_a_weighted_sklearn_fit_on_all_calls():
 
 def test_per_call_standardisation_by_calibration_successes():
     curves = [np.array([1.0, 2.0, 3.0]), np.array([3.0, 4.0])]
-    mu, sigma = probes.per_call_moments(curves)
+    mu, sigma = per_call_moments(curves)
     np.testing.assert_allclose(mu, [2.0, 3.0, 3.0])
     np.testing.assert_allclose(sigma, [1.0, 1.0, 1e-8])
-    out = probes.standardise_curves([np.array([2.0, 5.0, 3.0, 3.5])], mu[:2], sigma[:2])[0]
+    out = standardise_curves([np.array([2.0, 5.0, 3.0, 3.5])], mu[:2], sigma[:2])[0]
     np.testing.assert_allclose(out, [0.0, 2.0, 0.0, 0.5])  # beyond the horizon: the last μ, σ
     tr, ytr = _episodes(seed=4)
     te, yte = _episodes(seed=5)

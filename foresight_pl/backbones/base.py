@@ -25,6 +25,11 @@ import numpy as np
 import torch
 from torch import nn
 
+from foresight_pl.backbones.checkpoints import load_into, read_checkpoint
+from foresight_pl.backbones.objective import ac_training_losses
+from foresight_pl.errors import CheckpointError
+from foresight_pl.io.digest import tensors_digest
+
 
 class Backbone(nn.Module, ABC):
     """A frozen visual encoder plus an action-conditioned predictor over policy calls.
@@ -156,9 +161,6 @@ class Backbone(nn.Module, ABC):
     def restore_frozen_state(self, state: dict[str, torch.Tensor], saved_digest: str | None, where: str) -> None:
         """Fill `state` (backbone-relative names) with this backbone's own frozen tensors that it lacks,
         after checking their digest against the one recorded when the checkpoint was saved."""
-        from foresight_pl.errors import CheckpointError
-        from foresight_pl.predictor.tokens import tensors_digest
-
         own = {k: v for k, v in self.frozen_state().items() if k not in state}
         if not own:
             return
@@ -175,9 +177,6 @@ class Backbone(nn.Module, ABC):
         """Load the weights a `foresight fit` checkpoint (ACPredictorModule) holds for this backbone, strictly:
         every ``backbone.*`` tensor; the ``backbone.encoder.*`` ones are optional (save_encoder: false drops
         them, the configured encoder is kept). No attribute name is assumed (contract v2)."""
-        from foresight_pl.backbones.checkpoints import load_into, read_checkpoint
-        from foresight_pl.errors import CheckpointError
-
         ckpt = read_checkpoint(path)
         state = ckpt.get("state_dict")
         if not isinstance(state, dict):
@@ -198,7 +197,6 @@ def default_training_losses(
     rollout_steps: int = 2,
 ) -> dict[str, torch.Tensor]:
     """The AC objective of any object with ``predict`` (see :meth:`Backbone.training_losses`)."""
-    from foresight_pl.backbones.objective import ac_training_losses
 
     def step(tokens, chunk_prefix, state_prefix, _extrinsics):
         return backbone.predict(tokens, chunk_prefix, state_prefix)

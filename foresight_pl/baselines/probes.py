@@ -28,6 +28,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from foresight_pl.conformal.calibration import per_call_moments, standardise_curves
 from foresight_pl.errors import ConfigError, DataError
 
 ProbeKind = Literal["fraction", "per_call_max", "per_call_std_max", "length"]
@@ -259,31 +260,6 @@ def per_call_probe(train: Sequence[Any], train_labels: Any, test: Sequence[Any],
     """
     model = _per_call_model(train, train_labels, C)
     return [model.predict_proba(e) for e in _episodes(test, "per_call_probe test")]
-
-
-def per_call_moments(curves: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """μ_t and σ_t (ddof 0) over the curves that reach call t: K × (T_k,) -> (T_max,), (T_max,).
-
-    σ_t below 1e-8 is raised to 1e-8 (a single curve, or identical values) so standardising never divides by 0.
-    """
-    if not curves:
-        raise DataError("per_call_moments: expected at least one calibration success, found none")
-    longest = max(len(c) for c in curves)
-    stacked = np.full((len(curves), longest), np.nan)
-    for i, c in enumerate(curves):
-        stacked[i, : len(c)] = c
-    mu = np.nanmean(stacked, axis=0)
-    sigma = np.maximum(np.nanstd(stacked, axis=0), 1e-8)
-    return mu, sigma
-
-
-def standardise_curves(curves: Sequence[np.ndarray], mu: np.ndarray, sigma: np.ndarray) -> list[np.ndarray]:
-    """(s_t − μ_t) / σ_t, holding the last μ, σ beyond the calibrated horizon: M × (T_j,) -> M × (T_j,)."""
-    out = []
-    for c in curves:
-        idx = np.minimum(np.arange(len(c)), len(mu) - 1)
-        out.append((np.asarray(c, dtype=np.float64) - mu[idx]) / sigma[idx])
-    return out
 
 
 def per_call_standardised_probe(

@@ -15,14 +15,23 @@ For every round r and every configured baseline:
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
+from foresight_pl.baselines.data import load_rollout_inputs
+from foresight_pl.baselines.methods import check_baseline_name, create_baseline
+from foresight_pl.conformal.functional import conformal_quantile, fit_bands
+from foresight_pl.detectors.datamodule import PARTS, FeatureDataModule
 from foresight_pl.errors import ConfigError, DataError
+from foresight_pl.evaluation.records import EpisodeScores, FoldBand, FoldRun, safe_dirname
+from foresight_pl.evaluation.runtime import torch_threads
+from foresight_pl.features.shards import INDEX_FILE, KINDS, read_feature_index
 
 CALIBRATIONS = ("fcp", "max")
 #: Feature kinds a baseline may read: the feature shards' kinds, or pooled pixels from the rollout frames.
@@ -36,10 +45,6 @@ def resolve_auto_features(features_dir: str | Path | None, rollouts: str | Path 
     """`auto` -> policy where the feature shards carry it, else hidden (the paper's adaptation). Before the
     features exist (per-fold retraining) the rollout index decides: extraction copies a policy embedding
     when the rollouts have one. None when neither index exists yet."""
-    import json
-
-    from foresight_pl.features.shards import INDEX_FILE, read_feature_index
-
     if features_dir and (Path(features_dir) / INDEX_FILE).is_file():
         return "policy" if "policy" in read_feature_index(features_dir).feature_dims else "hidden"
     if rollouts and (Path(rollouts) / "index.json").is_file():
@@ -49,8 +54,6 @@ def resolve_auto_features(features_dir: str | Path | None, rollouts: str | Path 
 
 def check_baseline_config(b: Any, features_dir: str | Path | None = None, rollouts: str | Path | None = None) -> None:
     """ConfigError for an unknown baseline name or calibration; resolves features `auto` (in place)."""
-    from foresight_pl.baselines.methods import check_baseline_name
-
     check_baseline_name(b.name)
     if b.features == AUTO:
         b.features = resolve_auto_features(features_dir, rollouts) or AUTO
@@ -64,9 +67,6 @@ def check_baseline_config(b: Any, features_dir: str | Path | None = None, rollou
 
 def _episodes(cfg: Any, b: Any, fold: int, features_dir: Path, splits_file: Path) -> tuple[dict, int]:
     """The round's parts as episode dicts (copies), with x of the requested kind; -> (parts, feature width)."""
-    from foresight_pl.detectors.datamodule import PARTS, FeatureDataModule
-    from foresight_pl.features.shards import KINDS, read_feature_index
-
     index = read_feature_index(features_dir)
     kind = "policy" if b.features == AUTO and "policy" in index.feature_dims else b.features
     kind = "hidden" if kind == AUTO else kind
@@ -86,10 +86,6 @@ def _episodes(cfg: Any, b: Any, fold: int, features_dir: Path, splits_file: Path
 
 
 def _attach_rollout_inputs(cfg: Any, b: Any, parts: dict, needs_actions: bool, pixels_grid: int | None) -> int:
-    import torch
-
-    from foresight_pl.baselines.data import load_rollout_inputs
-
     ids = [e["episode_id"] for p in parts.values() for e in p]
     extra = load_rollout_inputs(cfg.rollouts, ids, actions=needs_actions, pixels_grid=pixels_grid, who=b.method_label)
     width = 0
@@ -110,9 +106,6 @@ def _attach_rollout_inputs(cfg: Any, b: Any, parts: dict, needs_actions: bool, p
 
 
 def _bands(cfg: Any, label: str, fold: int, calibration: str, succ: list[np.ndarray]) -> list:
-    from foresight_pl.conformal.functional import conformal_quantile, fit_bands
-    from foresight_pl.evaluation.records import FoldBand
-
     if calibration == "fcp":
         fitted = fit_bands(
             succ, cfg.alphas, quantile=cfg.quantile, modulation=cfg.modulation, split_fraction=cfg.split_fraction,
@@ -134,13 +127,7 @@ def _enc(x: float) -> float | str:
 
 
 def run_baseline_fold(cfg: Any, b: Any, fold: int, features_dir: Path, splits_file: Path, run_dir: Path):
-    """Fit, calibrate and test one baseline in one round: -> protocol.FoldRun (scores, bands, run facts)."""
-    import torch
-
-    from foresight_pl.baselines.methods import create_baseline
-    from foresight_pl.evaluation.protocol import FoldRun, torch_threads
-    from foresight_pl.evaluation.records import EpisodeScores
-
+    """Fit, calibrate and test one baseline in one round: -> records.FoldRun (scores, bands, run facts)."""
     label = b.method_label
     run_dir.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
@@ -223,9 +210,7 @@ def run_baseline_fold(cfg: Any, b: Any, fold: int, features_dir: Path, splits_fi
 
 
 def run_baselines(cfg: Any, fold: int, features_dir: Path, splits_file: Path, runs_dir: Path) -> Iterator:
-    """Every configured baseline in round `fold`, in config order: yields protocol.FoldRun."""
-    from foresight_pl.evaluation.protocol import _safe
-
+    """Every configured baseline in round `fold`, in config order: yields records.FoldRun."""
     for b in cfg.baselines:
-        run_dir = runs_dir / _safe(b.method_label) / f"fold{fold}"
+        run_dir = runs_dir / safe_dirname(b.method_label) / f"fold{fold}"
         yield run_baseline_fold(cfg, b, fold, features_dir, splits_file, run_dir)

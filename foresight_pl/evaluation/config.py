@@ -105,7 +105,7 @@ class DetectorTrainingConfig:
     rollout_score: Literal["raw", "calibrated"] = "raw"
     """raw: scores s_t as the head gives them (paper); calibrated: z_t = (s_t − μ_t)/σ_t over the calibration
     successes at call t, bands transformed alike (alarms unchanged, ROC-AUC of max_t z_t); see
-    evaluation/calibrated_scores.py."""
+    conformal/calibration.py."""
     batch_size: int = 32
     """Episodes per batch (padded to the longest with a mask)."""
     lr: float = 1e-4
@@ -196,7 +196,8 @@ class EvalConfig:
             )
         if self.band_scheme not in SCHEMES:
             raise ConfigError(f"evaluate config: `band_scheme` must be split or jackknife, found {self.band_scheme!r}")
-        from foresight_pl.baselines.runner import check_baseline_config
+        # Deferred: the baseline runner pulls in torch and Lightning; `foresight evaluate --help` parses configs only.
+        from foresight_pl.evaluation.baseline_runner import check_baseline_config
 
         for b in self.baselines:
             check_baseline_config(b, self.features if self.predictor.mode == "checkpoint" else None, self.rollouts)

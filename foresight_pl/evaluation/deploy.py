@@ -47,13 +47,8 @@ def deploy_detector(cfg: EvalConfig, label: str, train_only_tasks: Sequence[str]
 
     train_only_tasks: tasks whose episodes every member trains on, outside the cross-fitted pool."""
     from foresight_pl.evaluation.ensemble import cross_fit_parts
-    from foresight_pl.evaluation.protocol import (
-        _cross_fit_scores,
-        _trained_member,
-        _write_member_bands,
-        quiet_lightning,
-        torch_threads,
-    )
+    from foresight_pl.evaluation.protocol import _cross_fit_scores, _trained_member, _write_member_bands
+    from foresight_pl.evaluation.runtime import quiet_lightning, torch_threads
     from foresight_pl.features.shards import read_feature_index
 
     method = find_method(cfg, label)
@@ -117,7 +112,7 @@ def deploy_auto(cfg: EvalConfig, train_only_tasks: Sequence[str] = ()) -> dict[s
 
     -> the selected method's summary plus "selected" (its label) and "candidates" [{method, oof_auroc, dir}];
     also written to OUT/deploy.json. Ties go to the label that sorts first (selection.pick_per_fold)."""
-    from foresight_pl.evaluation.protocol import _safe
+    from foresight_pl.evaluation.records import safe_dirname
     from foresight_pl.evaluation.selection import pick_per_fold
 
     labels = [m.label for m in cfg.methods if cfg.method_detector(m).cross_fit >= 3]
@@ -130,7 +125,7 @@ def deploy_auto(cfg: EvalConfig, train_only_tasks: Sequence[str] = ()) -> dict[s
     if out.exists():
         shutil.rmtree(out)  # no candidate of an earlier run beside the new ones
     summaries = {
-        label: deploy_detector(replace(cfg, output_dir=str(out / _safe(label))), label, train_only_tasks)
+        label: deploy_detector(replace(cfg, output_dir=str(out / safe_dirname(label))), label, train_only_tasks)
         for label in labels
     }
     picks = pick_per_fold({label: {0: s["oof_auroc"]} for label, s in summaries.items()})
@@ -140,7 +135,9 @@ def deploy_auto(cfg: EvalConfig, train_only_tasks: Sequence[str] = ()) -> dict[s
             f"found { ({k: s['oof_auroc'] for k, s in summaries.items()}) }"
         )
     selected = picks[0]
-    candidates = [{"method": k, "oof_auroc": s["oof_auroc"], "dir": str(out / _safe(k))} for k, s in summaries.items()]
+    candidates = [
+        {"method": k, "oof_auroc": s["oof_auroc"], "dir": str(out / safe_dirname(k))} for k, s in summaries.items()
+    ]
     summary = {**summaries[selected], "selected": selected, "candidates": candidates}
     write_json_atomic(out / "deploy.json", summary)
     return summary

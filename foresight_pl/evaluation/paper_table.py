@@ -3,7 +3,7 @@
 `foresight evaluate` with a `baselines:` list writes it for its one data set as ``paper_table.md``. Several
 evaluation outputs (one per data set) are combined with::
 
-    python -m foresight_pl.baselines.table --out table.md synthetic=runs/eval_synth sim_push=runs/eval_sim
+    python -m foresight_pl.evaluation.paper_table --out table.md synthetic=runs/eval_synth sim_push=runs/eval_sim
 
 ``NAME=DIR1,DIR2`` pools several evaluation folders of one data set (distinct (method, fold) pairs, same splits).
 """
@@ -19,6 +19,8 @@ from typing import Any
 import numpy as np
 
 from foresight_pl.errors import DataError
+from foresight_pl.evaluation.records import read_scores
+from foresight_pl.evaluation.report import compute_results
 
 PAPER_TABLE = "paper_table.md"
 
@@ -87,9 +89,6 @@ def write_paper_table(
 def load_eval_dirs(paths: Sequence[str | Path]) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """Results and per-run facts of one data set from one or more `foresight evaluate` output folders (e.g. a
     baseline run later, or one fold per folder): their scores.jsonl are pooled and the results recomputed."""
-    from foresight_pl.evaluation.records import read_scores
-    from foresight_pl.evaluation.report import compute_results
-
     episodes, bands, runs, owner = [], [], [], {}
     for path in paths:
         p = Path(path)
@@ -113,7 +112,7 @@ def load_eval_dirs(paths: Sequence[str | Path]) -> tuple[dict[str, Any], list[di
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Combine evaluation folders (NAME=DIR ...) into one paper-layout table."""
-    parser = argparse.ArgumentParser(prog="python -m foresight_pl.baselines.table", description=__doc__)
+    parser = argparse.ArgumentParser(prog="python -m foresight_pl.evaluation.paper_table", description=__doc__)
     parser.add_argument("datasets", nargs="+", help="NAME=DIR[,DIR...]: a data-set column and its evaluate output(s)")
     parser.add_argument("--out", default=None, help="write the table here (default: print only)")
     args = parser.parse_args(argv)

@@ -15,33 +15,32 @@ not results (timings, best val/auroc, checkpoint paths, the resolved config) go 
 
 from __future__ import annotations
 
-import contextlib
-import logging
 import math
 import shutil
 import time
-import warnings
-from collections.abc import Callable, Iterator, Sequence
-from dataclasses import asdict, dataclass, field, replace
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
 from foresight_pl.data.io import write_json_atomic
 from foresight_pl.errors import ConfigError, DataError
+from foresight_pl.evaluation.baseline_runner import run_baselines
 from foresight_pl.evaluation.config import EvalConfig, MethodConfig
-from foresight_pl.evaluation.records import SCORES_FILE, EpisodeScores, FoldBand, read_scores, write_scores
+from foresight_pl.evaluation.paper_table import write_paper_table
+from foresight_pl.evaluation.records import (
+    SCORES_FILE,
+    EpisodeScores,
+    FoldBand,
+    FoldRun,
+    read_scores,
+    safe_dirname,
+    write_scores,
+)
 from foresight_pl.evaluation.report import recompute_results, write_results
+from foresight_pl.evaluation.runtime import quiet_lightning, torch_threads
 
 RUN_FILE = "run.json"
-
-
-@dataclass
-class FoldRun:
-    """What one (method, fold) produced: test scores, bands and run facts."""
-
-    episodes: list[EpisodeScores]
-    bands: list[FoldBand]
-    info: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass
@@ -53,40 +52,6 @@ class EvalOutputs:
     files: dict[str, Path]
     figures: dict[str, Path]
     run: dict[str, Any]
-
-
-@contextlib.contextmanager
-def torch_threads(n: int | None) -> Iterator[None]:
-    """Set torch's intra-op thread count for a block (None: leave it), restoring it afterwards."""
-    import torch
-
-    before = torch.get_num_threads()
-    if n is not None:
-        torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
-
-
-@contextlib.contextmanager
-def quiet_lightning() -> Iterator[None]:
-    """Silence Lightning's per-fit banners and hints: evaluate runs dozens of small fits."""
-    import lightning.pytorch  # noqa: F401  (its first import sets its loggers' levels: import before overriding them)
-
-    names = ("lightning.pytorch", "lightning.fabric", "lightning")
-    loggers = [logging.getLogger(n) for n in names]
-    levels = [lg.level for lg in loggers]
-    for lg in loggers:
-        lg.setLevel(logging.ERROR)
-    try:
-        with warnings.catch_warnings():
-            # "does not have many workers", "log_every_n_steps", sanity-check hints: not actionable here.
-            warnings.filterwarnings("ignore", module=r"lightning\..*")
-            yield
-    finally:
-        for lg, level in zip(loggers, levels):
-            lg.setLevel(level)
 
 
 def run_fold(
@@ -132,7 +97,7 @@ def run_fold(
             n_successes = len(calib_scores)
         deltas = None
         if cfg.detector.rollout_score == "calibrated":
-            from foresight_pl.evaluation.calibrated_scores import calibrate_curves
+            from foresight_pl.conformal.calibration import calibrate_curves
 
             if calib_scores is None:
                 calib_scores = fit.module.score_episodes([it for it in calib if int(it["label"]) == 0])
@@ -227,7 +192,7 @@ def _pool_auroc(cfg: EvalConfig, curves: list, labels: list[int], success_curves
     from foresight_pl.evaluation import metrics
 
     if cfg.detector.rollout_score == "calibrated":
-        from foresight_pl.evaluation.calibrated_scores import calibrate_curves
+        from foresight_pl.conformal.calibration import calibrate_curves
 
         curves, _ = calibrate_curves(success_curves, curves, [])
     auc = float(metrics.rollout_roc_auc(curves, labels))
@@ -503,14 +468,12 @@ def run_evaluation(cfg: EvalConfig, say: Callable[[str], None] | None = None) ->
         features_dir = fold_features(cfg, fold, splits_file, say)
         for method in cfg.methods:
             run = run_fold(
-                cfg, method, fold, features_dir, splits_file, out / "runs" / _safe(method.label) / f"fold{fold}"
+                cfg, method, fold, features_dir, splits_file, out / "runs" / safe_dirname(method.label) / f"fold{fold}"
             )
             runs.append(run)
             bar.update(1)
             say(_progress_line(len(runs), n_total, run))
         if cfg.baselines:
-            from foresight_pl.baselines.runner import run_baselines
-
             for run in run_baselines(cfg, fold, features_dir, splits_file, out / "runs"):
                 runs.append(run)
                 bar.update(1)
@@ -523,8 +486,6 @@ def run_evaluation(cfg: EvalConfig, say: Callable[[str], None] | None = None) ->
     results = recompute_results(scores_path)
     files = write_results(results, out)
     if cfg.baselines:
-        from foresight_pl.baselines.table import write_paper_table
-
         files["paper"] = write_paper_table({"data": results}, {"data": [r.info for r in runs]}, out)
     files["scores"] = scores_path
     report_done = time.perf_counter()
@@ -570,10 +531,6 @@ def _progress_line(k: int, n: int, run: FoldRun) -> str:
         f"calib {i['n_calib']:>3} test {i['n_test']:>3} | best val/auroc {val} | test ROC-AUC {auc:.3f} "
         f"| {i['seconds']:.1f} s"
     )
-
-
-def _safe(label: str) -> str:
-    return "".join(c if c.isalnum() or c in "-_" else "_" for c in label)
 
 
 def _config_dict(cfg: EvalConfig) -> dict[str, Any]:

@@ -87,6 +87,20 @@ class FoldBand:
         return self.band.threshold(length)
 
 
+@dataclass
+class FoldRun:
+    """What one (method, fold) produced: test scores, bands and run facts (head or baseline alike)."""
+
+    episodes: list[EpisodeScores]
+    bands: list[FoldBand]
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+def safe_dirname(label: str) -> str:
+    """A method label as a folder name: every character but letters, digits, '-' and '_' becomes '_'."""
+    return "".join(c if c.isalnum() or c in "-_" else "_" for c in label)
+
+
 def _floats(values: np.ndarray) -> list[float]:
     return [float(v) for v in np.asarray(values, dtype=np.float64).ravel()]
 

@@ -1,1 +1,1 @@
-"""Safe reading of files the package did not necessarily write itself (checkpoints)."""
+"""Low-level I/O: safe reading of checkpoints the package did not necessarily write itself, tensor digests."""

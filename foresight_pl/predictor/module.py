@@ -20,9 +20,9 @@ from torch import nn
 
 from foresight_pl.backbones.base import Backbone
 from foresight_pl.errors import CheckpointError, ConfigError
+from foresight_pl.io.digest import state_dict_digest, tensors_digest
 from foresight_pl.predictor.losses import copy_last_losses, encode_targets, predictor_losses
 from foresight_pl.predictor.schedule import ScheduleFactor, weight_decay_groups
-from foresight_pl.predictor.tokens import state_dict_digest, tensors_digest
 from foresight_pl.trainer.finite import check_finite_checkpoint, check_finite_loss
 
 VAL_METRICS = ("loss", "loss_tf", "loss_ar")

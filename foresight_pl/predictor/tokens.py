@@ -1,27 +1,22 @@
 """The token cache: precompute the frozen encoder's targets of a rollout shard directory once.
 
-Also the encoder digest (`state_dict_digest`) that ties a cache, a predictor-only checkpoint and a
-configured encoder together, and building a predictor config's backbone without a Trainer.
+Also the digest of what training changes (`trainable_digest`, over foresight_pl.io.digest), which ties a
+cache, a predictor-only checkpoint and a configured encoder together, and building a predictor config's
+backbone without a Trainer.
 """
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-from torch import nn
 
 from foresight_pl.backbones.base import Backbone
 from foresight_pl.data.io import write_json_atomic
 from foresight_pl.errors import ConfigError
-
-
-def state_dict_digest(module: nn.Module) -> str:
-    """SHA-1 over the names, shapes, dtypes and bytes of a module's state dict (order-independent of devices)."""
-    return tensors_digest(module.state_dict())
+from foresight_pl.io.digest import state_dict_digest, tensors_digest
 
 
 def trainable_digest(backbone: Backbone) -> str:
@@ -31,18 +26,6 @@ def trainable_digest(backbone: Backbone) -> str:
     if predictor is not None:
         return state_dict_digest(predictor)
     return tensors_digest({n: p for g in backbone.parameter_groups() for n, p in g["params"]})
-
-
-def tensors_digest(tensors: dict[str, torch.Tensor]) -> str:
-    """SHA-1 over the names, shapes, dtypes and bytes of named tensors (order- and device-independent)."""
-    digest = hashlib.sha1()
-    for name, tensor in sorted(tensors.items()):
-        t = tensor.detach().cpu().contiguous()
-        digest.update(f"{name}:{tuple(t.shape)}:{t.dtype}".encode())
-        # bf16 has no numpy dtype: hash the raw bytes through a same-width integer view.
-        raw = t.view(torch.int16) if t.dtype in (torch.bfloat16, torch.float16) else t
-        digest.update(raw.numpy().tobytes())
-    return digest.hexdigest()
 
 
 TOKENS_FORMAT = "foresight-tokens"
