@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from pathlib import Path
@@ -51,18 +50,18 @@ def _fmt(mean: float | None, std: float | None) -> str:
 
 def extracted_grid(features: str, kind: str) -> int | None:
     """Grid side of a frame kind (pixels, edges) a feature directory already holds (cpu_small: 8), or None."""
+    from foresight_pl.features.kinds import FEATURE_KINDS
     from foresight_pl.features.shards import read_feature_index
-    from foresight_pl.monitor.failure_monitor import CELL_WIDTH
 
     width = read_feature_index(features).feature_dims.get(kind)
-    return None if width is None else math.isqrt(int(width) // CELL_WIDTH[kind])
+    return None if width is None else FEATURE_KINDS[kind].grid_for_width(int(width), f"{features}: {kind} kind")
 
 
 def features_with_frame_kinds(
     out: Path, features: str, rollouts: str, size: int | None, edge_grid: int | None, gray: bool
 ) -> Path:
     """A feature directory holding z_h, z_p and the frame kinds the kinds need (pixels, edges), written once."""
-    from foresight_pl.baselines.pixels import add_pixel_features
+    from foresight_pl.features.frame_shards import add_pixel_features
 
     if size is None and edge_grid is None:
         return Path(features)  # the extraction wrote every frame kind needed

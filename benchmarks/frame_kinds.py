@@ -19,8 +19,8 @@ from collections.abc import Callable
 import torch
 
 from foresight_pl.backbones.vjepa2.backbone import VJEPA2Backbone
-from foresight_pl.baselines.edges import pool_edges
-from foresight_pl.baselines.probes import pool_frames
+from foresight_pl.features.edges import pool_edges
+from foresight_pl.features.pixels import pool_frames
 
 
 def _median_ms(fn: Callable[[], object], repeats: int, device: torch.device) -> float:

@@ -146,8 +146,8 @@ def test_patience_stops_evaluation_fits_early(tmp_path, feats, one_thread):
 
 
 def test_pixel_feature_shards_hold_pooled_frames(tmp_path, tiny_rollouts):
-    from foresight_pl.baselines.pixels import write_pixel_features
     from foresight_pl.data.shards import iter_episodes
+    from foresight_pl.features.frame_shards import write_pixel_features
 
     index = write_pixel_features(tiny_rollouts, tmp_path / "px", size=8, gray=True)
     assert index.feature_dims == {"pixels": 64}

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from foresight_pl.baselines.edges import TENSOR_ENTRIES, edge_width, pooled_edges
-from foresight_pl.baselines.probes import pooled_pixels
 from foresight_pl.errors import ConfigError, DataError
+from foresight_pl.features.edges import TENSOR_ENTRIES, edge_width, pooled_edges
+from foresight_pl.features.pixels import pooled_pixels
 
 
 def _loop_reference(frames: np.ndarray, grid: int) -> np.ndarray:

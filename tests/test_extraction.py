@@ -116,9 +116,9 @@ def test_extraction_with_a_trained_predictor_checkpoint_uses_its_weights(tiny_ro
 
 
 def test_pixel_kind_is_block_means_and_add_pixel_features_matches_extraction(tiny_rollouts, tmp_path):
-    from foresight_pl.baselines.pixels import add_pixel_features
     from foresight_pl.detectors.datamodule import FeatureDataModule
     from foresight_pl.errors import ConfigError, DataError
+    from foresight_pl.features.frame_shards import add_pixel_features
     from foresight_pl.features.shards import write_feature_shards
 
     torch.manual_seed(0)
@@ -173,10 +173,10 @@ def test_pixel_kind_is_block_means_and_add_pixel_features_matches_extraction(tin
 
 
 def test_edges_kind_from_extraction_equals_the_one_added_afterwards(tiny_rollouts, tmp_path):
-    from foresight_pl.baselines.edges import pooled_edges
-    from foresight_pl.baselines.pixels import add_pixel_features
     from foresight_pl.detectors.datamodule import FeatureDataModule
     from foresight_pl.errors import ConfigError, DataError
+    from foresight_pl.features.edges import pooled_edges
+    from foresight_pl.features.frame_shards import add_pixel_features
     from foresight_pl.features.shards import write_feature_shards
 
     torch.manual_seed(0)

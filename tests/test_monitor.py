@@ -274,7 +274,7 @@ def _fit_mlp_detector(features: Path, kind: str, out: Path) -> Path:
 
 def test_hidden_plus_pixels_detector_matches_offline(pipeline):
     """A detector trained on extracted "hidden+pixels" features scores the same online, from frames alone."""
-    from foresight_pl.baselines.pixels import add_pixel_features
+    from foresight_pl.features.frame_shards import add_pixel_features
 
     root = pipeline["root"]
     add_pixel_features(pipeline["features"], pipeline["rollouts"], root / "features_px", size=8)
@@ -296,7 +296,7 @@ def test_hidden_plus_pixels_detector_matches_offline(pipeline):
     z_only = FailureMonitor.from_checkpoints(pipeline["predictor"], pipeline["detectors"]["lstm"])
     with pytest.raises(ConfigError, match=r"values are left, not 3 · grid² for pixels"):
         FailureMonitor(z_only.backbone, z_only.head, None, feature_kind="hidden+pixels")  # nothing left for pixels
-    kinds = r"\['predicted', 'hidden', 'pixels', 'edges'\]"
+    kinds = r"\['hidden', 'predicted', 'pixels', 'edges'\]"
     with pytest.raises(ConfigError, match=rf"feature_kind: expected kinds from {kinds}"):
         FailureMonitor(monitor.backbone, monitor.head, None, feature_kind="hidden+policy")
     with pytest.raises(ConfigError, match=r"FailureMonitor pixel_size: expected a positive integer, found 0"):
@@ -305,8 +305,8 @@ def test_hidden_plus_pixels_detector_matches_offline(pipeline):
 
 def test_predicted_plus_edges_detector_matches_offline(pipeline, capsys):
     """A detector on "predicted+edges" scores the same online; with pixels too, one grid must be given."""
-    from foresight_pl.baselines.edges import pooled_edges
-    from foresight_pl.baselines.pixels import add_pixel_features
+    from foresight_pl.features.edges import pooled_edges
+    from foresight_pl.features.frame_shards import add_pixel_features
 
     root = pipeline["root"]
     add_pixel_features(pipeline["features"], pipeline["rollouts"], root / "features_edges", size=8, edge_grid=4)

@@ -8,6 +8,7 @@ import pytest
 from foresight_pl.baselines import probes
 from foresight_pl.conformal.calibration import per_call_moments, standardise_curves
 from foresight_pl.errors import ConfigError, DataError
+from foresight_pl.features.pixels import pooled_pixels
 
 sk_lm = pytest.importorskip("sklearn.linear_model")
 sk_pre = pytest.importorskip("sklearn.preprocessing")
@@ -131,14 +132,14 @@ def test_probe_table_marks_which_probes_look_at_the_end():
 def test_pooled_pixels_are_block_means():
     rng = np.random.default_rng(0)
     frames = rng.integers(0, 256, size=(2, 32, 64, 3), dtype=np.uint8)
-    out = probes.pooled_pixels(frames, size=16)
+    out = pooled_pixels(frames, size=16)
     assert out.shape == (2, 16 * 16 * 3)
     ref = frames.astype(np.float64).reshape(2, 16, 2, 16, 4, 3).mean(axis=(2, 4)) / 255.0
     np.testing.assert_allclose(out, ref.reshape(2, -1), atol=1e-6)
-    gray = probes.pooled_pixels(frames, size=16, gray=True)
+    gray = pooled_pixels(frames, size=16, gray=True)
     np.testing.assert_allclose(gray, (ref @ np.array([0.299, 0.587, 0.114])).reshape(2, -1), atol=1e-6)
     with pytest.raises(DataError, match=r"\(T, H, W, 3\)"):
-        probes.pooled_pixels(frames[..., 0])
+        pooled_pixels(frames[..., 0])
 
 
 def test_bad_inputs_raise_named_errors():

@@ -14,7 +14,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from foresight_pl.data.shards import iter_episodes
 from foresight_pl.errors import ConfigError, DataError
+from foresight_pl.features.pixels import pooled_pixels
 
 
 class Standardizer:
@@ -99,8 +101,6 @@ def load_rollout_inputs(
     if rollouts is None:
         need = "action chunks" if actions else "frames for pooled pixels"
         raise ConfigError(f"baseline {who!r} needs {need} from rollout shards; set `rollouts:` in the eval config")
-    from foresight_pl.baselines.probes import pooled_pixels
-    from foresight_pl.data.shards import iter_episodes
 
     out: dict[str, dict[str, np.ndarray]] = {}
     for ep in iter_episodes(rollouts, list(episode_ids)):

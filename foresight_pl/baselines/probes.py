@@ -303,36 +303,3 @@ def run_probe(
     if not calib_successes:
         raise DataError(f"probe {name!r} needs calibration successes, found none")
     return per_call_standardised_probe(train, train_labels, calib_successes, test, C=C)
-
-
-# -- pooled pixels ---------------------------------------------------------------------------------------
-
-
-def pool_frames(frames: Any, size: int = 16, gray: bool = False) -> Any:
-    """Average-pooled frames in [0, 1], flattened, as a torch tensor on the frames' device: (T, H, W, 3) uint8
-    -> (T, size·size·C) float32, C = 1 (gray) or 3.
-
-    Pooling is area averaging over a size × size grid (exact block means when H and W are multiples of size);
-    gray uses the ITU-R 601 luma weights. The online monitor calls it on the device frame of each step.
-    """
-    import torch
-    import torch.nn.functional as F
-
-    shape = tuple(frames.shape)
-    if len(shape) != 4 or shape[-1] != 3 or shape[0] == 0:
-        raise DataError(f"pooled_pixels: expected frames (T, H, W, 3), found shape {shape}")
-    if size < 1 or size > min(shape[1], shape[2]):
-        raise ConfigError(f"pooled_pixels: size must be in 1..{min(shape[1], shape[2])}, found {size}")
-    x = (frames.to(torch.float32) / 255.0).permute(0, 3, 1, 2)  # (T, 3, H, W)
-    if gray:
-        weights = torch.tensor([0.299, 0.587, 0.114], device=x.device).view(1, 3, 1, 1)
-        x = (x * weights).sum(1, keepdim=True)
-    pooled = F.adaptive_avg_pool2d(x, size)  # (T, C, size, size)
-    return pooled.permute(0, 2, 3, 1).reshape(shape[0], -1)
-
-
-def pooled_pixels(frames: Any, size: int = 16, gray: bool = False) -> np.ndarray:
-    """:func:`pool_frames` of numpy frames, as numpy: (T, H, W, 3) uint8 -> (T, size·size·C) float32."""
-    import torch
-
-    return pool_frames(torch.from_numpy(np.asarray(frames)), size, gray).numpy()

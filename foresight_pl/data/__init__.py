@@ -1,1 +1,1 @@
-"""Rollout data: schema, WebDataset shards, validation, synthetic rollouts, converters and splits."""
+"""Rollout data: schema, shards, checks (validate, inspect, splits) and sources (synthetic, sim/, convert/)."""

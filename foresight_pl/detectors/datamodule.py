@@ -126,7 +126,7 @@ class FeatureDataModule(pl.LightningDataModule):
             what = "is not in the shards" if len(self.kind_parts) == 1 else f"needs {absent}, not in the shards"
             hint = (
                 " (write them with `foresight extract ... --model.init_args.pixel_size 16` / `edge_grid 8`, or add "
-                "them to these features with foresight_pl.baselines.pixels.add_pixel_features)"
+                "them to these features with foresight_pl.features.frame_shards.add_pixel_features)"
                 if {"pixels", "edges"} & set(absent)
                 else ""
             )

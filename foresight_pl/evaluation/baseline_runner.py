@@ -31,7 +31,8 @@ from foresight_pl.detectors.datamodule import PARTS, FeatureDataModule
 from foresight_pl.errors import ConfigError, DataError
 from foresight_pl.evaluation.records import EpisodeScores, FoldBand, FoldRun, safe_dirname
 from foresight_pl.evaluation.runtime import torch_threads
-from foresight_pl.features.shards import INDEX_FILE, KINDS, read_feature_index
+from foresight_pl.features.kinds import KINDS
+from foresight_pl.features.shards import INDEX_FILE, read_feature_index
 
 CALIBRATIONS = ("fcp", "max")
 #: Feature kinds a baseline may read: the feature shards' kinds, or pooled pixels from the rollout frames.

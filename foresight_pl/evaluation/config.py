@@ -9,8 +9,7 @@ from typing import Any, Literal
 from foresight_pl.conformal.alphas import PAPER_ALPHAS, check_alphas
 from foresight_pl.conformal.functional import SCHEMES
 from foresight_pl.errors import ConfigError
-
-FEATURE_KINDS = ("predicted", "hidden", "policy", "pixels", "edges")
+from foresight_pl.features.kinds import kind_parts
 
 
 @dataclass
@@ -204,10 +203,8 @@ class EvalConfig:
         labels = [m.label for m in self.methods] + [b.method_label for b in self.baselines]
         if len(set(labels)) != len(labels):
             raise ConfigError(f"evaluate config: method names must be unique, found {labels}")
-        from foresight_pl.features.kinds import kind_parts
-
         for m in self.methods:
-            kind_parts(m.features, f"evaluate config: method {m.label!r} features", FEATURE_KINDS)
+            kind_parts(m.features, f"evaluate config: method {m.label!r} features")
         unknown = [m for m in self.figure_methods or [] if m not in labels]
         if unknown:
             raise ConfigError(f"evaluate config: figure_methods {unknown} are not among the methods {labels}")

@@ -26,9 +26,9 @@ from foresight_pl.errors import DataError
 from foresight_pl.evaluation import metrics
 from foresight_pl.evaluation.alpha import mean_over_folds, select_alpha
 from foresight_pl.evaluation.records import EpisodeScores, FoldBand, band_table, read_scores
+from foresight_pl.features.kinds import KINDS
 
 RESULTS_FORMAT = "foresight-results/1"
-FEATURE_KINDS = ("hidden", "predicted", "policy", "pixels", "edges")
 
 #: Threshold metrics summarised at the chosen α (keys of metrics.band_metrics).
 ALPHA_METRICS = (
@@ -314,9 +314,9 @@ def _ablation_lines(methods: list[dict]) -> list[str]:
     cells: dict[tuple[str, str], dict] = {}
     for m in methods:
         head, sep, kind = m["method"].partition("/")
-        if sep and kind in FEATURE_KINDS:
+        if sep and kind in KINDS:
             cells[(kind, head)] = m["summary"]["auroc"]
-    kinds = [k for k in FEATURE_KINDS if any(c[0] == k for c in cells)]
+    kinds = [k for k in KINDS if any(c[0] == k for c in cells)]
     heads = sorted({h for _, h in cells}, key=lambda h: (HEAD_ORDER.index(h) if h in HEAD_ORDER else 9, h))
     if len(kinds) < 2:
         return []

@@ -1,1 +1,2 @@
-"""Stage 3: extract world-model features z_h / z_p (Lightning predict + writer) and the feature-shard format."""
+"""Stage 3: the feature-kind table (kinds.py), world-model features z_h / z_p (Lightning predict + writer),
+the pooled frame and colour edges, and the feature-shard format."""

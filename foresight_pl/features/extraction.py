@@ -26,6 +26,7 @@ from foresight_pl.backbones.base import Backbone
 from foresight_pl.backbones.checkpoints import read_checkpoint
 from foresight_pl.data.shards import check_shard_files, iter_episodes, read_index
 from foresight_pl.errors import CheckpointError, ConfigError, DataError, ForesightError
+from foresight_pl.features.kinds import frame_kind_arrays
 from foresight_pl.features.latents import extract_episode_features
 from foresight_pl.features.shards import (
     PART_SUFFIX,
@@ -163,10 +164,10 @@ class FeatureExtractor(pl.LightningModule):
             g = means of a g x g grid of patch cells); None keeps the backbone's. Pooling does not change the
             predictor, so one checkpoint can be extracted either way.
         pixel_size: also write the ``pixels`` kind, every call's frame average-pooled to pixel_size x
-            pixel_size RGB in [0, 1] (foresight_pl.baselines.probes.pooled_pixels), so a detector can read
+            pixel_size RGB in [0, 1] (foresight_pl.features.pixels), so a detector can read
             ``hidden+pixels``; None (default) writes z_h and z_p only.
         edge_grid: also write the ``edges`` kind, every call's colour structure tensor averaged over
-            edge_grid x edge_grid cells (foresight_pl.baselines.edges, 6·edge_grid² values), so a detector can
+            edge_grid x edge_grid cells (foresight_pl.features.edges, 6·edge_grid² values), so a detector can
             read ``edges`` or ``predicted+edges``; None (default) writes none.
         """
         super().__init__()
@@ -226,10 +227,7 @@ class FeatureExtractor(pl.LightningModule):
         record["num_calls"] = int(batch["frames"].shape[0])
         record["hidden"] = feats["hidden"].float().cpu().numpy()
         record["predicted"] = feats["predicted"].float().cpu().numpy()
-        if self.pixel_size is not None or self.edge_grid is not None:
-            from foresight_pl.baselines.pixels import frame_kind_arrays
-
-            record.update(frame_kind_arrays(batch["frames"], self.pixel_size, self.edge_grid))
+        record.update(frame_kind_arrays(batch["frames"], {"pixels": self.pixel_size, "edges": self.edge_grid}))
         if record.get("policy_features") is None:
             record.pop("policy_features", None)
         return record

@@ -1,8 +1,10 @@
-"""Pooled-pixel feature shards: every call's frame average-pooled to size × size, as feature kind ``pixels``.
+"""Feature shards of the frame kinds (``pixels``, ``edges``) from rollout frames, without the encoder.
 
-The reference features of issue 15: if a probe on 16 × 16 pooled pixels detects failures, so must a detector
-head on them. Written in the ordinary feature-shard format (features_io), so the FeatureDataModule, every
-head and `foresight evaluate` read them like z_h / z_p.
+``write_pixel_features`` writes pooled-pixel shards alone (the reference features of issue 15: if a probe on
+16 × 16 pooled pixels detects failures, so must a detector head on them); ``add_pixel_features`` copies an
+extraction's feature directory with frame kinds added. Both write the ordinary feature-shard format
+(foresight_pl.features.shards), so the FeatureDataModule, every head and `foresight evaluate` read them like
+z_h / z_p.
 """
 
 from __future__ import annotations
@@ -11,14 +13,20 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from foresight_pl.baselines.probes import pooled_pixels
+from foresight_pl.data.shards import iter_episodes
 from foresight_pl.errors import DataError
+from foresight_pl.features.kinds import frame_kind_arrays
+from foresight_pl.features.pixels import pooled_pixels
+from foresight_pl.features.shards import (
+    EPISODE_FIELDS,
+    iter_feature_episodes,
+    read_feature_index,
+    write_feature_shards,
+)
 
 
 def pixel_records(rollouts: str | Path, size: int = 16, gray: bool = False) -> Iterator[dict[str, Any]]:
     """Feature records of every episode of a rollout-shard set: features {"pixels": (T, size·size·C)}."""
-    from foresight_pl.data.shards import iter_episodes
-
     for ep in iter_episodes(rollouts):
         yield {
             "episode_id": ep.episode_id,
@@ -36,8 +44,6 @@ def write_pixel_features(
     rollouts: str | Path, out_dir: str | Path, size: int = 16, gray: bool = False, max_episodes_per_shard: int = 64
 ):
     """Write pooled-pixel feature shards + index.json for every episode of `rollouts`: -> FeatureIndex."""
-    from foresight_pl.features.shards import write_feature_shards
-
     out = Path(out_dir)
     if (out / "index.json").exists():
         raise DataError(f"pixel features: {out} already holds a feature index; remove it or choose another folder")
@@ -45,18 +51,6 @@ def write_pixel_features(
     return write_feature_shards(
         pixel_records(rollouts, size, gray), out, backbone_info=info, max_episodes_per_shard=max_episodes_per_shard
     )
-
-
-def frame_kind_arrays(frames: Any, pixel_size: int | None, edge_grid: int | None, gray: bool = False) -> dict:
-    """The frame-derived kinds of one episode: (T, H, W, 3) uint8 -> {"pixels": (T, ·), "edges": (T, ·)} (those set)."""
-    from foresight_pl.baselines.edges import pooled_edges
-
-    out: dict[str, Any] = {}
-    if pixel_size is not None:
-        out["pixels"] = pooled_pixels(frames, size=pixel_size, gray=gray)
-    if edge_grid is not None:
-        out["edges"] = pooled_edges(frames, grid=edge_grid)
-    return out
 
 
 def add_pixel_features(
@@ -71,20 +65,12 @@ def add_pixel_features(
     """Copy a feature directory with frame kinds added from the rollouts' frames: -> FeatureIndex.
 
     ``pixels`` (pooled to size × size; size None: not added) and, with edge_grid, ``edges`` (the colour
-    structure tensor per cell, foresight_pl.baselines.edges), so an existing extraction can feed
+    structure tensor per cell, foresight_pl.features.edges), so an existing extraction can feed
     ``hidden+pixels`` or ``predicted+edges`` without re-running the encoder. Every feature episode needs its
     rollout, with one frame per call (DataError naming the episode otherwise); rollouts the feature directory
     does not hold (e.g. an extraction of some parts only) are not added. A kind the directory already holds
     is refused, not overwritten.
     """
-    from foresight_pl.data.shards import iter_episodes
-    from foresight_pl.features.shards import (
-        EPISODE_FIELDS,
-        iter_feature_episodes,
-        read_feature_index,
-        write_feature_shards,
-    )
-
     added = [k for k, v in (("pixels", size), ("edges", edge_grid)) if v is not None]
     if not added:
         raise DataError("pixel features: nothing to add (size and edge_grid are both null)")
@@ -97,7 +83,7 @@ def add_pixel_features(
         raise DataError(f"pixel features: {features_dir} already holds the {' and '.join(present)} kind")
     wanted = {e.episode_id for e in index.episodes}
     frame_kinds = {
-        ep.episode_id: frame_kind_arrays(ep.frames, size, edge_grid, gray)
+        ep.episode_id: frame_kind_arrays(ep.frames, {"pixels": size, "edges": edge_grid}, gray)
         for ep in iter_episodes(rollouts)
         if ep.episode_id in wanted
     }

@@ -6,13 +6,16 @@ Layout of a feature directory::
                                        hidden.npy      float16 [T, D]   z_h(t), pooled encoder latent
                                        predicted.npy   float16 [T, D]   z_p(t), pooled predicted latent
                                        policy.npy      float16 [T, Dp]  optional policy embedding
+                                       pixels.npy      float16 [T, Dk]  optional frame kinds: pooled pixels,
+                                       edges.npy                        colour edges (foresight_pl.features.kinds)
                                        meta.json       episode fields + backbone info + kinds
     <dir>/features.part.json         the writer's own index part (one per prefix, e.g. one per DDP rank)
     <dir>/index.json                 merged index: feature dims, kinds, shards, one row per episode
 
-Kinds are named ``hidden``, ``predicted`` and ``policy``. In a record (the writer's input) the arrays
-sit under those keys, except that the policy embedding is ``policy_features`` (``policy`` is the policy's
-*name*, as in ``data.schema.Episode``); a nested ``features={kind: array}`` dict works too.
+The kinds (``hidden``, ``predicted``, ``policy``, ``pixels``, ``edges``) are those of the one table in
+foresight_pl.features.kinds. In a record (the writer's input) the arrays sit under the kinds' names, except
+that the policy embedding is ``policy_features`` (``policy`` is the policy's *name*, as in
+``data.schema.Episode``); a nested ``features={kind: array}`` dict works too.
 
 Every episode of one directory carries the same kinds with the same widths; the writer refuses a
 record that differs, and the reader checks shapes against the index, so nothing is padded or dropped
@@ -37,23 +40,12 @@ import numpy as np
 from foresight_pl.data.io import write_json_atomic
 from foresight_pl.data.schema import EpisodeFacts
 from foresight_pl.errors import DataError
+from foresight_pl.features.kinds import FLOAT16_MAX, KINDS, RECORD_KEYS, STORAGE_DTYPE
 
 INDEX_FILE = "index.json"
 PART_SUFFIX = ".part.json"
 INDEX_FORMAT = "foresight-features"
 INDEX_VERSION = 1
-# "pixels": average-pooled frames (foresight_pl.baselines.pixels), the issue-15 reference features;
-# "edges": cell means of the colour structure tensor (foresight_pl.baselines.edges, quality.md round 11).
-KINDS: tuple[str, ...] = ("hidden", "predicted", "policy", "pixels", "edges")
-#: Record key of each kind's array (the policy embedding is not `policy`, which names the policy).
-RECORD_KEYS = {
-    "hidden": "hidden",
-    "predicted": "predicted",
-    "policy": "policy_features",
-    "pixels": "pixels",
-    "edges": "edges",
-}
-FLOAT16_MAX = float(np.finfo(np.float16).max)
 # Same rule as rollout shards: WebDataset cuts keys at the first "." and "/" would make folders.
 _EPISODE_ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_\-]*$")
 _PREFIX_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_\-]*$")
@@ -222,7 +214,7 @@ def _check_arrays(arrays: dict[str, np.ndarray], dims: dict[str, int] | None, wh
 
 def _npy_bytes(a: np.ndarray) -> bytes:
     buf = io.BytesIO()
-    np.save(buf, np.ascontiguousarray(a, dtype=np.float16), allow_pickle=False)
+    np.save(buf, np.ascontiguousarray(a, dtype=STORAGE_DTYPE), allow_pickle=False)
     return buf.getvalue()
 
 

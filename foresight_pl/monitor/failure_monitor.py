@@ -28,14 +28,12 @@ import torch
 
 from foresight_pl.backbones.base import Backbone
 from foresight_pl.backbones.checkpoints import check_state_dict
-from foresight_pl.baselines.edges import pool_edges
-from foresight_pl.baselines.probes import pool_frames
 from foresight_pl.conformal.functional import Band
 from foresight_pl.detectors.base import DetectorHead
 from foresight_pl.detectors.smoothing import check_smoothing, smooth_step
 from foresight_pl.errors import CheckpointError, ConfigError, DataError, ForesightError
+from foresight_pl.features.kinds import FEATURE_KINDS, FRAME_KINDS, ONLINE_KINDS, kind_parts
 
-FEATURE_KINDS = ("predicted", "hidden", "pixels", "edges")  # each alone or joined by "+" (e.g. "hidden+pixels")
 ON_NONFINITE = ("raise", "alarm")  # what a NaN / infinite score does (docs/monitor.md#non-finite-scores)
 COMPONENTS = ("encoder", "predictor", "head")
 
@@ -99,24 +97,14 @@ class _Ring:
         self.count = min(self.count + 1, self.capacity)
 
 
-#: Values per grid cell of each frame kind: pooled RGB (pixels), the colour structure tensor's entries (edges).
-CELL_WIDTH = {"pixels": 3, "edges": 6}
-GRID_OPTION = {"pixels": "pixel_size", "edges": "edge_grid"}
-
-
 def _grid_of(input_dim: int | None, parts: Sequence[str], latent_dim: int, kind: str, known: dict[str, int]) -> int:
     """Grid side of frame kind `kind` a head was trained with, from its input width less every other part's."""
-    others = sum(latent_dim if k not in CELL_WIDTH else known.get(k, 0) for k in parts if k != kind)
-    rest = (input_dim or 0) - others
-    per = CELL_WIDTH[kind]
-    size = math.isqrt(max(rest, 0) // per)
-    if rest <= 0 or per * size * size != rest:
-        raise ConfigError(
-            f"the detector head takes features of width {input_dim}: after {'+'.join(parts)}'s other parts "
-            f"({others} values; latents {latent_dim} each) {rest} values are left, not {per} · grid² for {kind}; "
-            f"pass the extraction's {GRID_OPTION[kind]}"
-        )
-    return size
+    others = sum(latent_dim if k not in FRAME_KINDS else known.get(k, 0) for k in parts if k != kind)
+    where = (
+        f"the detector head takes features of width {input_dim}: after {'+'.join(parts)}'s other parts "
+        f"({others} values; latents {latent_dim} each)"
+    )
+    return FEATURE_KINDS[kind].grid_for_width((input_dim or 0) - others, where)
 
 
 def _sync(device: torch.device) -> None:
@@ -147,7 +135,7 @@ class FailureMonitor:
             fitted on scores smoothed so), None for none. ``from_checkpoints`` reads it from the bands.
         pixel_size: side of the pooled-pixel grid of the ``pixels`` kind (the extraction's ``pixel_size``);
             None: read from the head's input width (what is left after z_p / z_h is 3 · size²).
-        edge_grid: grid of the ``edges`` kind (the extraction's ``edge_grid``; foresight_pl.baselines.edges);
+        edge_grid: grid of the ``edges`` kind (the extraction's ``edge_grid``; foresight_pl.features.edges);
             None: read from the head's input width (6 · grid²). With both pixels and edges, give at least one.
     """
 
@@ -173,30 +161,30 @@ class FailureMonitor:
                 f"FailureMonitor on_nonfinite: expected one of {list(ON_NONFINITE)}, found {on_nonfinite!r}"
             )
         self.on_nonfinite = on_nonfinite
-        from foresight_pl.features.kinds import kind_parts
-
         # The monitor computes world-model latents and pooled frames; policy embeddings come from the policy.
-        self.kind_parts = kind_parts(feature_kind, "FailureMonitor feature_kind", FEATURE_KINDS)
+        self.kind_parts = kind_parts(feature_kind, "FailureMonitor feature_kind", ONLINE_KINDS)
         grids = {"pixels": pixel_size, "edges": edge_grid}
         for kind, value in grids.items():
             bad = not isinstance(value, int) or isinstance(value, bool) or value < 1
             if value is not None and bad:
-                raise ConfigError(f"FailureMonitor {GRID_OPTION[kind]}: expected a positive integer, found {value!r}")
-        unknown = [k for k in CELL_WIDTH if k in self.kind_parts and grids[k] is None]
+                option = FEATURE_KINDS[kind].grid_option
+                raise ConfigError(f"FailureMonitor {option}: expected a positive integer, found {value!r}")
+        unknown = [k for k in FRAME_KINDS if k in self.kind_parts and grids[k] is None]
         if len(unknown) > 1:
             raise ConfigError(
                 f"FailureMonitor feature_kind {feature_kind!r}: the head's width cannot tell the pixels grid from "
                 "the edges grid; pass pixel_size or edge_grid (the extraction's)"
             )
-        known = {k: CELL_WIDTH[k] * int(v) ** 2 for k, v in grids.items() if v is not None}
+        known = {k: FEATURE_KINDS[k].width(grid=v) for k, v in grids.items() if v is not None}
         for kind in unknown:
             grids[kind] = _grid_of(getattr(head, "input_dim", None), self.kind_parts, backbone.pooled_dim, kind, known)
-            known[kind] = CELL_WIDTH[kind] * grids[kind] ** 2
+            known[kind] = FEATURE_KINDS[kind].width(grid=grids[kind])
         self.pixel_size = None if grids["pixels"] is None else int(grids["pixels"])
         self.edge_grid = None if grids["edges"] is None else int(grids["edges"])
+        self._grids = {"pixels": self.pixel_size, "edges": self.edge_grid}
         # z_h / z_p are as wide as the backbone's pooling makes them (2 x 2 cells: 4 · feature_dim, cpu_small)
         latent = backbone.pooled_dim
-        widths = {"predicted": latent, "hidden": latent, "pixels": 0, "edges": 0, **known}
+        widths = {k: FEATURE_KINDS[k].width(latent_dim=latent) for k in ("hidden", "predicted")} | known
         if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
             raise ConfigError(f"FailureMonitor dtype: expected a floating torch dtype, found {dtype!r}")
         width = sum(widths[k] for k in self.kind_parts)
@@ -452,10 +440,9 @@ class FailureMonitor:
         for kind in self.kind_parts:
             if kind == "hidden":
                 parts.append(self.backbone.pool(tokens[None]))  # (1, D)
-            elif kind == "pixels":  # the offline pixels kind, pooled on the device from the uint8 frame
-                parts.append(pool_frames(frame_t[None], self.pixel_size).to(tokens.dtype))  # (1, 3·size²)
-            elif kind == "edges":  # the offline edges kind, from the same uint8 frame
-                parts.append(pool_edges(frame_t[None], self.edge_grid).to(tokens.dtype))  # (1, 6·grid²)
+            elif kind in FRAME_KINDS:  # the offline pixels / edges kind, pooled on the device from the uint8 frame
+                pool = FEATURE_KINDS[kind].pool
+                parts.append(pool(frame_t[None], self._grids[kind]).to(tokens.dtype))  # (1, cell_width · grid²)
             else:
                 window = self._tokens.window_with(tokens)[None]  # (1, n, N, D), n = min(t + 1, K)
                 chunks = self._chunks.window_with(chunk_t)[None]  # (1, n, Hc, A)
