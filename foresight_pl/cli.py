@@ -42,6 +42,7 @@ def _usage() -> str:
 
 def plugins_main(argv: Sequence[str] = ()) -> int:
     """Print group -> name -> distribution==version -> object path for every plugin."""
+    # deferred: jsonargparse only when the verb runs, so its --help stays fast
     from jsonargparse import ArgumentParser
 
     from foresight_pl.registry import plugin_table

@@ -53,9 +53,11 @@ def write_data(out: Path, data: str, episodes: int, seed: int, size: int, worker
     if data not in DATA_KINDS:
         raise ConfigError(f"foresight demo --data: expected one of {list(DATA_KINDS)}, found {data!r}")
     if data == "synthetic":
+        # deferred: loaded when the command runs, so its --help stays fast
         from foresight_pl.data.synthetic import write_synthetic
 
         return write_synthetic(out, episodes, seed, size, overwrite=True)
+    # deferred: loaded when the command runs, so its --help stays fast
     from foresight_pl.data.sim.generate import write_sim
     from foresight_pl.data.sim.rollout import SimConfig
 
@@ -75,6 +77,7 @@ def run_demo(
     workers: int = 2,
 ) -> dict[str, Any]:
     """Make rollouts in out_dir/rollouts, validate, inspect and split them; returns what was made."""
+    # deferred: loaded when the command runs, so its --help stays fast
     from foresight_pl.data.inspection import format_inspection, inspect_dataset
     from foresight_pl.data.splits import make_splits
     from foresight_pl.data.validate import validate_dataset
@@ -137,6 +140,7 @@ def fit_predictor(
     workers: int = 2,
 ) -> Path:  # fmt: skip
     """Stage 5: generate the predictor's own rollouts, split them, fit the tiny AC predictor: -> best.ckpt."""
+    # deferred: loaded when the command runs, so its --help stays fast
     from foresight_pl.data.splits import make_splits
     from foresight_pl.trainer.cli import run_lightning_cli
 
@@ -173,6 +177,7 @@ def fit_predictor(
 
 def extract_features(out: Path, cfg: Path, checkpoint: Path) -> Path:
     """Stage 6: z_h, z_p of every evaluation episode with the fitted predictor: -> the feature directory."""
+    # deferred: loaded when the command runs, so its --help stays fast
     from foresight_pl.features.cli import extract_main
 
     features = out / "features"
@@ -191,6 +196,7 @@ def extract_features(out: Path, cfg: Path, checkpoint: Path) -> Path:
 
 def evaluate(out: Path, cfg: Path, epochs: int | None, extra: Sequence[str] = ()):
     """Stage 7: the 3-fold protocol over the six demo methods; prints and returns the report."""
+    # deferred: loaded when the command runs, so its --help stays fast
     from foresight_pl.evaluation.cli import print_summary
     from foresight_pl.evaluation.config import parse_eval_config
     from foresight_pl.evaluation.protocol import run_evaluation
@@ -267,6 +273,7 @@ def run_full_demo(
 
 def main(argv: Sequence[str] = ()) -> int:
     """Entry point of `foresight demo`."""
+    # deferred: jsonargparse only when the verb runs, so its --help stays fast
     from jsonargparse import ArgumentParser, DefaultHelpFormatter
 
     class KeepLayout(DefaultHelpFormatter):
@@ -311,6 +318,7 @@ def main(argv: Sequence[str] = ()) -> int:
         )
     stages = list(STAGES) if args.stages == "all" else [s.strip() for s in args.stages.split(",") if s.strip()]
     start = time.perf_counter()
+    # deferred: loaded when the command runs, so its --help stays fast
     from foresight_pl.evaluation.runtime import torch_threads
 
     # Measured on 2 shared cores: extraction 112 calls/s with 1 thread, 22 calls/s with 2 (OpenMP workers

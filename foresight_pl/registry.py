@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import difflib
+import importlib
 from dataclasses import dataclass
 from importlib.metadata import EntryPoint, entry_points
+from pathlib import Path
 from typing import Any
 
-from foresight_pl.errors import PluginError
+from foresight_pl.errors import ConfigError, PluginError
 
 BACKBONE_GROUP = "foresight_pl.backbones"
 DETECTOR_GROUP = "foresight_pl.detectors"
@@ -132,10 +134,6 @@ def _is_entry_point_style(name: str) -> bool:
 
 def _check_importable(path: str, registries: tuple[Registry, ...]) -> None:
     """Raise a ConfigError with "did you mean" when the dotted class_path `path` does not import."""
-    import importlib
-
-    from foresight_pl.errors import ConfigError
-
     module_name, _, attr = path.rpartition(".")
     try:
         module = importlib.import_module(module_name)
@@ -214,8 +212,7 @@ def resolve_cli_args(args: list[str]) -> list[str]:
 
 
 def _resolve_arg(key: str, value: str) -> str:
-    from pathlib import Path
-
+    # deferred: yaml on first use; importing this module stays light (torch-free)
     import yaml
 
     if key == "--config" and Path(value).is_file():

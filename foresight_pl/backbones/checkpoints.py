@@ -17,6 +17,7 @@ SHOW = 5  # how many keys of each kind an error lists
 
 def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     """torch.load a checkpoint on CPU, memory-mapped when the file format allows it; CheckpointError otherwise."""
+    # deferred: Lightning only to read checkpoints; this module runs without it
     from foresight_pl.io.checkpoints import safe_load
 
     path = Path(path)

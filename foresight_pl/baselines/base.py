@@ -18,6 +18,7 @@ from torch import nn
 
 from foresight_pl.baselines.data import Standardizer, flatten_calls
 from foresight_pl.errors import ConfigError, DataError
+from foresight_pl.evaluation.metrics import max_scores, roc_auc
 
 Episode = dict[str, Any]
 
@@ -27,8 +28,6 @@ def _labels(episodes: Sequence[Episode]) -> torch.Tensor:
 
 
 def _val_auroc(scores: list[np.ndarray], episodes: Sequence[Episode]) -> float:
-    from foresight_pl.evaluation.metrics import max_scores, roc_auc
-
     return roc_auc(np.array([int(e["label"]) for e in episodes]), max_scores(scores))
 
 

@@ -6,6 +6,7 @@ Methods live one family per module: safe.py (SAFE-MLP, SAFE-LSTM), logpzo.py (FA
 
 from __future__ import annotations
 
+import difflib
 from collections.abc import Sequence
 from typing import Any
 
@@ -14,6 +15,7 @@ import numpy as np
 from foresight_pl.baselines.base import Baseline, Episode, _labels
 from foresight_pl.baselines.gauge import GaugeStyleBaseline
 from foresight_pl.baselines.logpzo import LogpZOBaseline
+from foresight_pl.baselines.probes import PROBES, run_probe
 from foresight_pl.baselines.rnd import RNDBaseline
 from foresight_pl.baselines.safe import SAFE_LR_GRID, SAFE_REG_GRID, SafeLSTMBaseline, SafeMLPBaseline
 from foresight_pl.errors import ConfigError
@@ -38,8 +40,6 @@ class ProbeBaseline(Baseline):
     online = True
 
     def __init__(self, input_dim: int, *, probe: str = "per-call probe, max", C: float = 1.0, **kwargs: Any) -> None:
-        from foresight_pl.baselines.probes import PROBES
-
         super().__init__(input_dim, **kwargs)
         if probe not in PROBES:
             raise ConfigError(f"baseline probe: unknown probe {probe!r}; expected one of {list(PROBES)}")
@@ -62,8 +62,6 @@ class ProbeBaseline(Baseline):
 
     def score(self, episodes: Sequence[Episode]) -> list[np.ndarray]:
         """Probe score curves: E episodes -> E arrays (T_i,)."""
-        from foresight_pl.baselines.probes import run_probe
-
         if self._train is None:
             raise ConfigError("baseline probe: score() before fit()")
         test = [np.asarray(e["x"], dtype=np.float64) for e in episodes]
@@ -106,8 +104,6 @@ def baseline_names() -> list[str]:
 def check_baseline_name(name: str) -> None:
     """ConfigError naming the known baselines (and close matches) for an unknown name."""
     if name not in BASELINES:
-        import difflib
-
         close = difflib.get_close_matches(name, BASELINES, n=3)
         hint = f"; did you mean {close}?" if close else ""
         raise ConfigError(f"unknown baseline {name!r}: expected one of {baseline_names()}{hint}")

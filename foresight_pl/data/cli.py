@@ -19,6 +19,7 @@ CONVERTERS: dict[str, str] = {
 
 
 def _add_writer_options(p: ArgumentParser) -> None:
+    # deferred: loaded when the command runs, so its --help stays fast
     from foresight_pl.data.shards import DEFAULT_MAX_BYTES_PER_SHARD, DEFAULT_MAX_CALLS_PER_SHARD
 
     p.add_argument("--image-format", choices=("png", "jpg"), default="png", help="frame codec (png is lossless)")
@@ -43,6 +44,7 @@ def _writer_kwargs(args: Namespace) -> dict:
 
 
 def _synth(args: Namespace) -> int:
+    # deferred: loaded when the command runs, so its --help stays fast
     from foresight_pl.data.synthetic import write_synthetic
 
     if args.episodes < 1:
@@ -58,6 +60,7 @@ def _synth(args: Namespace) -> int:
 
 
 def _sim(args: Namespace) -> int:
+    # deferred: loaded when the command runs, so its --help stays fast
     from foresight_pl.data.sim.cli import run_sim
 
     return run_sim(args, _writer_kwargs(args))
@@ -65,12 +68,14 @@ def _sim(args: Namespace) -> int:
 
 def _convert(args: Namespace) -> int:
     if args.format == "npz":
+        # deferred: loaded when the command runs, so its --help stays fast
         from foresight_pl.data.convert.npz import convert_npz
 
         index = convert_npz(
             args.src, args.out, dataset=args.dataset, ignore_keys=args.ignore_key, progress=True, **_writer_kwargs(args)
         )
     elif args.format in ("lerobot", "hdf5"):
+        # deferred: loaded when the command runs, so its --help stays fast
         from foresight_pl.data.convert.cli import run_converter
 
         index = run_converter(args, _writer_kwargs(args))
@@ -86,6 +91,7 @@ def _convert(args: Namespace) -> int:
 
 
 def _validate(args: Namespace) -> int:
+    # deferred: loaded when the command runs, so its --help stays fast
     from foresight_pl.data.validate import validate_dataset
 
     report = validate_dataset(args.dir)
@@ -101,6 +107,7 @@ def _validate(args: Namespace) -> int:
 
 
 def _inspect(args: Namespace) -> int:
+    # deferred: loaded when the command runs, so its --help stays fast
     from foresight_pl.data.inspection import format_inspection, inspect_dataset, inspection_json
 
     info = inspect_dataset(args.dir)
@@ -109,6 +116,7 @@ def _inspect(args: Namespace) -> int:
 
 
 def _split(args: Namespace) -> int:
+    # deferred: loaded when the command runs, so its --help stays fast
     from foresight_pl.data.remote import is_url
     from foresight_pl.data.shards import read_index
     from foresight_pl.data.splits import PARTS, make_splits
@@ -132,6 +140,7 @@ def _split(args: Namespace) -> int:
 
 
 def _merge(args: Namespace) -> int:
+    # deferred: loaded when the command runs, so its --help stays fast
     from foresight_pl.data.merge import merge_rollout_dirs
 
     start = time.perf_counter()
@@ -171,6 +180,7 @@ def build_parser() -> ArgumentParser:
     _add_writer_options(p)
     sub.add_subcommand("synth", p, help="generate synthetic long-horizon tabletop rollouts")
 
+    # deferred: loaded when the command runs, so its --help stays fast
     from foresight_pl.data.sim.cli import add_sim_options
 
     p = _parser("Simulate PyBullet Franka Panda rollouts (needs foresight-pl[sim]).")
@@ -189,6 +199,7 @@ def build_parser() -> ArgumentParser:
         if fmt == "npz":
             c.add_argument("--ignore-key", action="append", default=[], help="drop this npz key on purpose")
         else:
+            # deferred: loaded when the command runs, so its --help stays fast
             from foresight_pl.data.convert.cli import add_robot_options
 
             add_robot_options(c, fmt)

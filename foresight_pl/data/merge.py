@@ -14,6 +14,7 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 from foresight_pl.data.schema import Episode, ShardIndex
+from foresight_pl.data.shards import iter_episodes, read_index, write_rollout_shards
 from foresight_pl.errors import DataError
 
 
@@ -57,8 +58,6 @@ def merge_rollout_dirs(
     overwrite: bool = False,
 ) -> ShardIndex:
     """Write the episodes of every source shard directory, in order, into one shard directory; returns its index."""
-    from foresight_pl.data.shards import iter_episodes, read_index, write_rollout_shards
-
     if len(sources) < 2:
         raise DataError(f"data merge: expected at least 2 source directories, found {len(sources)}")
     srcs = [str(s) for s in sources]

@@ -76,6 +76,7 @@ class _HTTPStream(io.RawIOBase):
 def _fs(url: str) -> tuple[Any, str]:
     """(fsspec filesystem, path inside it) of a URL; DataError naming the missing package."""
     try:
+        # deferred: the optional extra foresight-pl[remote]
         import fsspec
     except ImportError:
         raise DataError(

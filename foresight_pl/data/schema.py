@@ -13,6 +13,7 @@ from typing import Any, TypedDict
 import numpy as np
 
 from foresight_pl.data.io import write_json_atomic
+from foresight_pl.data.remote import is_url, join, read_bytes
 from foresight_pl.errors import DataError
 
 INDEX_FILE = "index.json"
@@ -255,8 +256,6 @@ class ShardIndex:
     @classmethod
     def from_path(cls, path: str | os.PathLike) -> ShardIndex:
         """Read and validate index.json from a shard directory (or the file itself); raise DataError if bad."""
-        from foresight_pl.data.remote import is_url, join, read_bytes
-
         if is_url(path):  # a shard directory by URL (http(s), s3, gs, any fsspec URL)
             url = str(path)
             file_name = url if url.endswith(".json") else str(join(url, INDEX_FILE))

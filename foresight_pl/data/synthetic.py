@@ -19,6 +19,8 @@ from typing import Any
 import numpy as np
 
 from foresight_pl.data.schema import Episode, ShardIndex
+from foresight_pl.data.shards import write_rollout_shards
+from foresight_pl.errors import ConfigError
 
 CHUNK_LEN = 8  # steps per action chunk (H)
 EXEC_HORIZON = 4  # steps executed before the next call (H')
@@ -639,8 +641,6 @@ def rollout_to_episode(rollout: Rollout, size: int = 64) -> Episode:
 def generate_episodes(num_episodes: int, seed: int, size: int = 64) -> Iterator[Episode]:
     """Episodes 0..num_episodes-1 of the synthetic data set `seed` at `size` x `size` pixels (deterministic)."""
     if size < 16:
-        from foresight_pl.errors import ConfigError
-
         raise ConfigError(f"size: expected at least 16 pixels so objects stay visible, found {size}")
     for rollout in simulate_rollouts(num_episodes, seed):
         yield rollout_to_episode(rollout, size)
@@ -656,9 +656,8 @@ def write_synthetic(
     **writer_kwargs: Any,
 ) -> ShardIndex:
     """Generate the synthetic data set and write it as rollout shards (a tqdm bar if `progress`); returns the index."""
+    # deferred: tqdm on first use; importing this module stays light (torch-free)
     from tqdm import tqdm
-
-    from foresight_pl.data.shards import write_rollout_shards
 
     writer_kwargs.setdefault("dataset", DATASET_NAME)
     episodes = tqdm(

@@ -11,6 +11,8 @@ from __future__ import annotations
 import os
 from collections.abc import Iterator
 
+from foresight_pl.data.remote import open_read
+
 BLOCK = 512
 _REGULAR = (b"0", b"\0", b"7")  # regular file, old-style regular file, contiguous file
 _SKIP = (b"1", b"2", b"3", b"4", b"5", b"6", b"g")  # links, devices, directories, fifos, global pax header
@@ -54,8 +56,6 @@ def iter_tar_members(path: str | os.PathLike) -> Iterator[tuple[str, bytes]]:
 
     `path` is a local file or a URL (`data.remote.open_read`: streamed, never copied to disk).
     """
-    from foresight_pl.data.remote import open_read
-
     with open_read(path) as f:
         offset = 0
         long_name: str | None = None

@@ -10,6 +10,8 @@ import lightning.pytorch as pl
 import torch
 from torch.utils.data import DataLoader, Dataset
 
+from foresight_pl.data.remote import exists, is_url, join, read_bytes
+from foresight_pl.data.splits import Splits
 from foresight_pl.errors import ConfigError, DataError
 from foresight_pl.features.kinds import concat_kinds, kind_parts
 from foresight_pl.features.shards import iter_feature_episodes, read_feature_index
@@ -54,9 +56,6 @@ def pad_collate(items: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
 
 
 def _load_split(path: str | Path, round: int) -> dict[str, list[str]]:
-    from foresight_pl.data.remote import exists, is_url, read_bytes
-    from foresight_pl.data.splits import Splits  # the DATA helper's split file format
-
     if not (exists(path) if is_url(path) else Path(path).is_file()):
         raise DataError(f"split file {path} not found (run `foresight data split`, or pass --data.splits)")
     splits = Splits.from_text(read_bytes(path), str(path)) if is_url(path) else Splits.from_path(path)
@@ -103,7 +102,6 @@ class FeatureDataModule(pl.LightningDataModule):
             raise ConfigError(f"data.batch_size: expected a positive integer, found {batch_size}/{eval_batch_size}")
         if round < 0:
             raise ConfigError(f"data.round: expected a non-negative round, found {round}")
-        from foresight_pl.data.remote import is_url, join
 
         # a URL (http(s), s3, gs, any fsspec URL) stays a string: Path would fold its '//'
         self.features_dir: Any = features_dir if is_url(features_dir) else Path(features_dir)

@@ -13,6 +13,8 @@ import torch.nn.functional as F
 from torchmetrics.classification import BinaryAUROC
 
 from foresight_pl.detectors.base import DetectorHead
+from foresight_pl.detectors.datamodule import pad_collate
+from foresight_pl.detectors.input_transform import InputTransformHead, feature_statistics
 from foresight_pl.detectors.smoothing import check_smoothing, smooth_scores
 from foresight_pl.errors import ConfigError
 from foresight_pl.registry import DETECTORS
@@ -161,8 +163,6 @@ class FailureDetectorModule(pl.LightningModule):
         standardize, call_feature = bool(hp.get("standardize", False)), bool(hp.get("call_feature", False))
         inner = DETECTORS.create(hp.head, input_dim=int(input_dim) + int(call_feature), **kwargs)
         if standardize or call_feature:
-            from foresight_pl.detectors.input_transform import InputTransformHead
-
             inner = InputTransformHead(inner, int(input_dim), standardize=standardize, call_feature=call_feature)
         self.head = inner
         self.hparams["input_dim"] = int(input_dim)
@@ -204,8 +204,6 @@ class FailureDetectorModule(pl.LightningModule):
         """Give the head what it takes from the training calls: N × (T_i, D) features (setup("fit") only)."""
         median_length = float(np.median([len(x) for x in train]))
         if hasattr(self.head, "set_statistics"):
-            from foresight_pl.detectors.input_transform import feature_statistics
-
             mean, std = feature_statistics(train)
             self.head.set_statistics(mean, std, call_scale=median_length)
         inner = getattr(self.head, "inner", self.head)  # InputTransformHead wraps the registered head
@@ -340,8 +338,6 @@ class FailureDetectorModule(pl.LightningModule):
     @torch.no_grad()
     def score_episodes(self, episodes: Sequence[dict[str, Any]], batch_size: int = 64) -> list[np.ndarray]:
         """Failure scores of in-memory episodes (dicts with x (T_i, D)), in eval mode: -> list of (T_i,) float64."""
-        from foresight_pl.detectors.datamodule import pad_collate
-
         was_training = self.training
         self.eval()
         out: list[np.ndarray] = []

@@ -21,6 +21,7 @@ def print_summary(outputs) -> None:
 
 def main(argv: Sequence[str] = ()) -> int:
     """Parse the eval config, run the protocol, print the table; ForesightErrors reach the CLI dispatcher."""
+    # deferred: loaded when the command runs, so its --help stays fast
     from foresight_pl.evaluation.protocol import run_evaluation
 
     cfg = parse_eval_config(list(argv))

@@ -71,6 +71,7 @@ class BaselineConfig:
         """The name used in tables, figures and the scores file."""
         if self.label:
             return self.label
+        # deferred: torch on first use; importing this module stays light (torch-free)
         from foresight_pl.baselines.methods import display_name
 
         return f"{display_name(self.name)} ({self.features})"
@@ -303,6 +304,7 @@ def check_detector(det: DetectorTrainingConfig, where: str) -> None:
 
 def build_parser():
     """The jsonargparse parser of `foresight evaluate` (config file + dotted overrides)."""
+    # deferred: jsonargparse on first use; importing this module stays light (torch-free)
     from jsonargparse import ActionConfigFile, ArgumentParser
 
     parser = ArgumentParser(
@@ -317,6 +319,7 @@ def build_parser():
 
 def parse_eval_config(argv: list[str]) -> EvalConfig:
     """Parse `--config file.yaml` plus overrides into a validated EvalConfig; bad input raises ConfigError."""
+    # deferred: jsonargparse on first use; importing this module stays light (torch-free)
     from jsonargparse import ArgumentError
 
     parser = build_parser()

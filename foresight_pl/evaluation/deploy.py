@@ -46,6 +46,7 @@ def deploy_detector(cfg: EvalConfig, label: str, train_only_tasks: Sequence[str]
     """Cross-fit the method `label` on every episode of cfg.features; -> {"bands", "members", "n_*"} (paths).
 
     train_only_tasks: tasks whose episodes every member trains on, outside the cross-fitted pool."""
+    # deferred: loaded when the command runs, so its --help stays fast
     from foresight_pl.evaluation.ensemble import cross_fit_parts
     from foresight_pl.evaluation.protocol import _cross_fit_scores, _trained_member, _write_member_bands
     from foresight_pl.evaluation.runtime import quiet_lightning, torch_threads
@@ -112,6 +113,7 @@ def deploy_auto(cfg: EvalConfig, train_only_tasks: Sequence[str] = ()) -> dict[s
 
     -> the selected method's summary plus "selected" (its label) and "candidates" [{method, oof_auroc, dir}];
     also written to OUT/deploy.json. Ties go to the label that sorts first (selection.pick_per_fold)."""
+    # deferred: loaded when the command runs, so its --help stays fast
     from foresight_pl.evaluation.records import safe_dirname
     from foresight_pl.evaluation.selection import pick_per_fold
 

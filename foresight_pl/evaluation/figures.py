@@ -12,7 +12,11 @@ matplotlib.use("Agg")  # headless: evaluation runs on servers and in CI
 import matplotlib.pyplot as plt
 import numpy as np
 
+from foresight_pl.conformal.functional import first_alarm
+from foresight_pl.data.shards import iter_episodes
+from foresight_pl.errors import DataError
 from foresight_pl.evaluation.metrics import roc_curve
+from foresight_pl.evaluation.records import band_table
 
 SAFE_COLOR = "#228B22"  # ForestGreen, as in the paper's qualitative figures
 ALARM_COLOR = "#D62728"
@@ -196,9 +200,6 @@ def draw_report_figures(
     one true positive (the detected failure with the median alarm time) and one true negative (the
     un-flagged success with the median max score) at the chosen α.
     """
-    from foresight_pl.conformal.functional import first_alarm
-    from foresight_pl.evaluation.records import band_table
-
     out = Path(out_dir)
     paths: dict[str, Path] = {}
     by_method: dict[str, list] = {}
@@ -271,9 +272,6 @@ def draw_report_figures(
 
 
 def _load_frames(rollouts: str | Path, episode_ids: Sequence[str]) -> dict[str, np.ndarray]:
-    from foresight_pl.data.shards import iter_episodes
-    from foresight_pl.errors import DataError
-
     ids = sorted(set(episode_ids))
     if not ids:
         return {}

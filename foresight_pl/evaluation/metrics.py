@@ -14,6 +14,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from foresight_pl.conformal.functional import first_alarms as _first_alarms
 from foresight_pl.errors import DataError
 
 Mode = Literal["end", "early"]
@@ -288,8 +289,6 @@ def band_metrics(
     normalised by that length. Alarms only happen at real calls (SAFE also pads test rollouts with their
     last score, which can raise an alarm after the episode ended; we do not).
     """
-    from foresight_pl.conformal.functional import first_alarms as _first_alarms
-
     seqs = _trajectories(scores)
     y = _labels(labels)
     _same_length(np.arange(len(seqs)), y, "rollouts", "labels")

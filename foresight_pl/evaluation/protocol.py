@@ -23,10 +23,23 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
+import lightning.pytorch as pl
+from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
+from lightning.pytorch.loggers import CSVLogger
+from tqdm import tqdm
+
+from foresight_pl.conformal.calibration import calibrate_curves
+from foresight_pl.conformal.callback import BANDS_FORMAT, ConformalCalibration, load_bands
+from foresight_pl.conformal.functional import fit_bands, successes_only
 from foresight_pl.data.io import write_json_atomic
+from foresight_pl.data.splits import Splits
+from foresight_pl.detectors.datamodule import FeatureDataModule
+from foresight_pl.detectors.module import FailureDetectorModule
 from foresight_pl.errors import ConfigError, DataError
+from foresight_pl.evaluation import metrics
 from foresight_pl.evaluation.baseline_runner import run_baselines
 from foresight_pl.evaluation.config import EvalConfig, MethodConfig
+from foresight_pl.evaluation.ensemble import cross_fit_parts, mean_curves, member_splits
 from foresight_pl.evaluation.paper_table import write_paper_table
 from foresight_pl.evaluation.records import (
     SCORES_FILE,
@@ -38,7 +51,9 @@ from foresight_pl.evaluation.records import (
     write_scores,
 )
 from foresight_pl.evaluation.report import recompute_results, write_results
+from foresight_pl.evaluation.retrain import retrain_and_extract
 from foresight_pl.evaluation.runtime import quiet_lightning, torch_threads
+from foresight_pl.io.checkpoints import safe_load
 
 RUN_FILE = "run.json"
 
@@ -58,8 +73,6 @@ def run_fold(
     cfg: EvalConfig, method: MethodConfig, fold: int, features_dir: Path, splits_file: Path, run_dir: Path
 ) -> FoldRun:
     """Train, select, calibrate and test one method in one round; returns its test scores and bands."""
-    from foresight_pl.conformal.callback import load_bands
-
     cfg = replace(cfg, detector=cfg.method_detector(method))  # the method's own overrides, from here on
 
     if run_dir.exists():
@@ -97,8 +110,6 @@ def run_fold(
             n_successes = len(calib_scores)
         deltas = None
         if cfg.detector.rollout_score == "calibrated":
-            from foresight_pl.conformal.calibration import calibrate_curves
-
             if calib_scores is None:
                 calib_scores = fit.module.score_episodes([it for it in calib if int(it["label"]) == 0])
             scores, deltas = calibrate_curves(calib_scores, scores, [b.delta for b in band_list])
@@ -155,9 +166,6 @@ def _ensemble_scores(cfg: EvalConfig, members: list[_Member], test: list, calib:
     The ensemble is the detector: its bands are fitted on its own calibration-success curves, with the
     run's band settings (_fold_bands). -> (M × (T,), S × (T,), one Band per α)
     """
-    from foresight_pl.conformal.functional import successes_only
-    from foresight_pl.evaluation.ensemble import mean_curves
-
     scores = mean_curves([m.fit.module.score_episodes(test) for m in members])
     labels = [int(it["label"]) for it in calib]
     calib_mean = mean_curves([m.fit.module.score_episodes(calib) for m in members])
@@ -174,9 +182,6 @@ def _cross_fit_scores(cfg: EvalConfig, members: list[_Member], test: list) -> tu
     the run's rollout score, is a measure of the method that never touched the test fold.
     -> (M × (T,), S × (T,), one Band per α, ROC-AUC)
     """
-    from foresight_pl.conformal.functional import successes_only
-    from foresight_pl.evaluation.ensemble import mean_curves
-
     scores = mean_curves([m.fit.module.score_episodes(test) for m in members])
     oof, labels = [], []
     for m in members:
@@ -189,11 +194,7 @@ def _cross_fit_scores(cfg: EvalConfig, members: list[_Member], test: list) -> tu
 
 def _pool_auroc(cfg: EvalConfig, curves: list, labels: list[int], success_curves: list) -> float | None:
     """Rollout ROC-AUC of out-of-fold curves with the run's rollout score: N × (T,) -> float (None: one class)."""
-    from foresight_pl.evaluation import metrics
-
     if cfg.detector.rollout_score == "calibrated":
-        from foresight_pl.conformal.calibration import calibrate_curves
-
         curves, _ = calibrate_curves(success_curves, curves, [])
     auc = float(metrics.rollout_roc_auc(curves, labels))
     return None if math.isnan(auc) else auc  # JSON has no NaN; a pool of one class has no ROC-AUC
@@ -202,8 +203,6 @@ def _pool_auroc(cfg: EvalConfig, curves: list, labels: list[int], success_curves
 def _fold_bands(cfg: EvalConfig, calib_scores: list) -> list:
     """One band per α on calibration-success curves, with the settings every ConformalCalibration of the run
     gets (quantile, modulation, split fraction, scheme, seed): S × (T,) -> bands."""
-    from foresight_pl.conformal.functional import fit_bands
-
     return fit_bands(
         calib_scores, cfg.alphas, quantile=cfg.quantile, modulation=cfg.modulation,
         split_fraction=cfg.split_fraction, seed=cfg.detector.seed, scheme=cfg.band_scheme,
@@ -215,8 +214,6 @@ def _write_member_bands(
 ) -> Path:
     """run_dir/bands.json of a cross-fitted or ensembled fold (fold None: every rollout, `foresight deploy`): its
     bands, in the callback's format, with the member checkpoints they belong to (FailureMonitor.from_checkpoints)."""
-    from foresight_pl.conformal.callback import BANDS_FORMAT
-
     hp = dict(members[0].fit.module.hparams)
     payload = {
         "format": BANDS_FORMAT,
@@ -265,8 +262,6 @@ def _trained_member(
     """Fit one head (train/val from `parts` if given), select its epoch on val/auroc, refit if configured.
 
     train_only: ids of the train-only episodes among the train part (weighted by detector.train_only_weight)."""
-    from foresight_pl.io.checkpoints import safe_load
-
     # A cross-fit member's calib part alone is not calibrated on (the fold's bands pool every member's part),
     # and it may hold too few successes for a band: no ConformalCalibration for it.
     calibrate = cfg.detector.cross_fit == 1
@@ -300,9 +295,6 @@ def _member_parts(
     """The members' split parts (ensemble.py): an ensemble deals the round's train + val pool into K train/val
     pairs; cross-fitting deals train + val + calib into K train/val/calib triples. The test part is the round's.
     train_only: the split file's train-only episodes (train_only_ids), added to every member's train part."""
-    from foresight_pl.detectors.datamodule import FeatureDataModule
-    from foresight_pl.evaluation.ensemble import cross_fit_parts, member_splits
-
     det = cfg.detector
     dm = FeatureDataModule(str(features_dir), str(splits_file), round=fold, kind=method.features)
     ids = dm.split_ids()
@@ -348,14 +340,6 @@ def _fit_detector(
     calibrate: fit bands on the calib part at fit end (ConformalCalibration); False: no bands (a cross-fit member).
     train_only: other tasks' episodes in the train part; their loss weight is detector.train_only_weight.
     """
-    import lightning.pytorch as pl
-    from lightning.pytorch.callbacks import ModelCheckpoint
-    from lightning.pytorch.loggers import CSVLogger
-
-    from foresight_pl.conformal.callback import ConformalCalibration
-    from foresight_pl.detectors.datamodule import FeatureDataModule
-    from foresight_pl.detectors.module import FailureDetectorModule
-
     det = cfg.detector
     pl.seed_everything(det.seed, workers=True, verbose=False)
     dm = FeatureDataModule(
@@ -386,8 +370,6 @@ def _fit_detector(
         )  # fmt: skip
         callbacks.append(calib)
     if det.patience is not None and refit_epochs is None:
-        from lightning.pytorch.callbacks import EarlyStopping
-
         # Its place in the list does not matter: calibration runs at fit end, after stopping.
         callbacks.insert(1, EarlyStopping(monitor="val/auroc", mode="max", patience=det.patience))
     trainer = pl.Trainer(
@@ -409,8 +391,6 @@ def _fit_detector(
 
 def train_only_ids(splits_file: Path | None) -> list[str]:
     """The split file's train-only episodes (`foresight data split --train-only-tasks`); none without a file."""
-    from foresight_pl.data.splits import Splits
-
     return [] if splits_file is None else Splits.from_path(splits_file).train_only()
 
 
@@ -444,7 +424,6 @@ def fold_features(cfg: EvalConfig, fold: int, splits_file: Path, say: Callable[[
     """The feature directory of round r: the given one, or (per_fold) a predictor fitted and extracted anew."""
     if cfg.predictor.mode == "checkpoint":
         return Path(cfg.features)
-    from foresight_pl.evaluation.retrain import retrain_and_extract
 
     return retrain_and_extract(cfg, fold, splits_file, say)
 
@@ -452,7 +431,6 @@ def fold_features(cfg: EvalConfig, fold: int, splits_file: Path, say: Callable[[
 def run_evaluation(cfg: EvalConfig, say: Callable[[str], None] | None = None) -> EvalOutputs:
     """Run every (fold, method), write scores.jsonl, then the report and figures computed from it."""
     cfg.validate()
-    from tqdm import tqdm
 
     # tqdm.write keeps the per-fit lines above the bar instead of breaking it.
     say = say or (tqdm.write if cfg.progress else (lambda _msg: None))
@@ -491,6 +469,7 @@ def run_evaluation(cfg: EvalConfig, say: Callable[[str], None] | None = None) ->
     report_done = time.perf_counter()
     figures: dict[str, Path] = {}
     if cfg.figures:
+        # deferred: matplotlib only when figures are drawn
         from foresight_pl.evaluation.figures import draw_report_figures
 
         episodes, bands = read_scores(scores_path)
@@ -512,8 +491,6 @@ def run_evaluation(cfg: EvalConfig, say: Callable[[str], None] | None = None) ->
 
 
 def _check_folds(cfg: EvalConfig, splits_file: Path) -> None:
-    from foresight_pl.data.splits import Splits
-
     n_rounds = Splits.from_path(splits_file).num_rounds
     bad = [f for f in cfg.folds if f >= n_rounds]
     if bad:
@@ -521,8 +498,6 @@ def _check_folds(cfg: EvalConfig, splits_file: Path) -> None:
 
 
 def _progress_line(k: int, n: int, run: FoldRun) -> str:
-    from foresight_pl.evaluation import metrics
-
     i = run.info
     auc = metrics.rollout_roc_auc([e.scores for e in run.episodes], [e.label for e in run.episodes])
     val = "–" if i["best_val_auroc"] is None else f"{i['best_val_auroc']:.3f}"

@@ -26,6 +26,7 @@ from foresight_pl.errors import DataError
 from foresight_pl.evaluation import metrics
 from foresight_pl.evaluation.alpha import mean_over_folds, select_alpha
 from foresight_pl.evaluation.records import EpisodeScores, FoldBand, band_table, read_scores
+from foresight_pl.evaluation.selection import oof_table, pick_per_fold
 from foresight_pl.features.kinds import KINDS
 
 RESULTS_FORMAT = "foresight-results/1"
@@ -201,8 +202,6 @@ def _over_folds(fold_rows: list[dict[str, Any]]) -> dict[str, Any]:
 def _selected_entry(methods: list[dict[str, Any]], bands: Sequence[FoldBand]) -> dict[str, Any] | None:
     """The "selected" row (selection.py): per fold the test metrics of the method with the best out-of-fold
     ROC-AUC, summarised like any row; None unless two or more methods carry one in every fold they ran."""
-    from foresight_pl.evaluation.selection import oof_table, pick_per_fold
-
     folds_of = {m["method"]: {f["fold"]: f for f in m["folds"]} for m in methods}
     oof = {m: per for m, per in oof_table(bands).items() if m in folds_of and set(per) == set(folds_of[m])}
     if len(oof) < 2:

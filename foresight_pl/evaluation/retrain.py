@@ -18,6 +18,8 @@ from typing import Any
 import yaml
 
 from foresight_pl.errors import ConfigError, DataError
+from foresight_pl.features.cli import extract_main
+from foresight_pl.trainer.cli import run_lightning_cli
 
 
 def _load_yaml(path: str, what: str) -> dict[str, Any]:
@@ -103,9 +105,6 @@ def extract_config_for_round(
 
 def retrain_and_extract(cfg, fold: int, splits_file: Path, say: Callable[[str], None]) -> Path:
     """Fit round r's AC predictor and extract every episode with it: -> the round's feature directory."""
-    from foresight_pl.features.cli import extract_main
-    from foresight_pl.trainer.cli import run_lightning_cli
-
     base = Path(cfg.output_dir) / "predictor" / f"fold{fold}"
     if base.exists():
         # Extraction skips episodes already in its output: stale features of an earlier predictor must go.

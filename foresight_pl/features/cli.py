@@ -7,6 +7,7 @@ from collections.abc import Sequence
 
 def extract_main(argv: Sequence[str]) -> int:
     """`foresight extract --config X.yaml [overrides]`: LightningCLI predict with the feature writer."""
+    # deferred: loaded when the command runs, so its --help stays fast
     from foresight_pl.trainer.cli import run_lightning_cli
 
     args = list(argv)

@@ -35,6 +35,7 @@ def pool_edges(frames: Any, grid: int = 8) -> Any:
     Cells are area averages over a grid × grid layout (exact block means when H and W are multiples of grid),
     as the ``pixels`` kind's; the online monitor calls it on the device frame of each step.
     """
+    # deferred: torch on first use; importing this module stays light (torch-free)
     import torch
     import torch.nn.functional as F
 
@@ -53,6 +54,7 @@ def pool_edges(frames: Any, grid: int = 8) -> Any:
 
 def pooled_edges(frames: Any, grid: int = 8) -> np.ndarray:
     """:func:`pool_edges` of numpy frames, as numpy: (T, H, W, 3) uint8 -> (T, grid·grid·6) float32."""
+    # deferred: torch on first use; importing this module stays light (torch-free)
     import torch
 
     return pool_edges(torch.from_numpy(np.asarray(frames)), grid).numpy()

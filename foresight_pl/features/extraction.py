@@ -25,6 +25,7 @@ from torch.utils.data import DataLoader, IterableDataset
 from foresight_pl.backbones.base import Backbone
 from foresight_pl.backbones.checkpoints import read_checkpoint
 from foresight_pl.data.shards import check_shard_files, iter_episodes, read_index
+from foresight_pl.data.splits import Splits
 from foresight_pl.errors import CheckpointError, ConfigError, DataError, ForesightError
 from foresight_pl.features.kinds import frame_kind_arrays
 from foresight_pl.features.latents import extract_episode_features
@@ -35,6 +36,7 @@ from foresight_pl.features.shards import (
     checkpoint_hash,
     merge_feature_indexes,
 )
+from foresight_pl.predictor.module import ACPredictorModule
 
 
 class _EpisodeStream(IterableDataset):
@@ -105,7 +107,6 @@ class RolloutEpisodesDataModule(pl.LightningDataModule):
         ids = index.episode_ids
         if self.splits_file is None:
             return ids
-        from foresight_pl.data.splits import Splits
 
         splits = Splits.from_path(self.splits_file)
         wanted = {e for part in self.parts for e in splits.episodes(self.round, part)}
@@ -235,8 +236,6 @@ class FeatureExtractor(pl.LightningModule):
 
 def backbone_from_predictor_checkpoint(path: str) -> Backbone:
     """The backbone of an ACPredictorModule checkpoint written by `foresight fit`, with its trained weights."""
-    from foresight_pl.predictor.module import ACPredictorModule
-
     ckpt = read_checkpoint(path)
     if "state_dict" not in ckpt or "backbone" not in (ckpt.get("hyper_parameters") or {}):
         raise CheckpointError(

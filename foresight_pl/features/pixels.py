@@ -20,6 +20,7 @@ def pool_frames(frames: Any, size: int = 16, gray: bool = False) -> Any:
     Pooling is area averaging over a size × size grid (exact block means when H and W are multiples of size);
     gray uses the ITU-R 601 luma weights. The online monitor calls it on the device frame of each step.
     """
+    # deferred: torch on first use; importing this module stays light (torch-free)
     import torch
     import torch.nn.functional as F
 
@@ -38,6 +39,7 @@ def pool_frames(frames: Any, size: int = 16, gray: bool = False) -> Any:
 
 def pooled_pixels(frames: Any, size: int = 16, gray: bool = False) -> np.ndarray:
     """:func:`pool_frames` of numpy frames, as numpy: (T, H, W, 3) uint8 -> (T, size·size·C) float32."""
+    # deferred: torch on first use; importing this module stays light (torch-free)
     import torch
 
     return pool_frames(torch.from_numpy(np.asarray(frames)), size, gray).numpy()

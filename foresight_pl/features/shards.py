@@ -38,7 +38,9 @@ from typing import Any
 import numpy as np
 
 from foresight_pl.data.io import write_json_atomic
+from foresight_pl.data.remote import file_size, is_url, join, read_bytes
 from foresight_pl.data.schema import EpisodeFacts
+from foresight_pl.data.shards import iter_raw_samples
 from foresight_pl.errors import DataError
 from foresight_pl.features.kinds import FLOAT16_MAX, KINDS, RECORD_KEYS, STORAGE_DTYPE
 
@@ -253,6 +255,7 @@ class FeatureShardWriter:
         self._shard: FeatureShard | None = None
 
     def _open_shard(self) -> None:
+        # deferred: webdataset on first use; importing this module stays light (torch-free)
         import webdataset as wds
 
         name = f"{self.prefix}-{len(self.index.shards):06d}.tar"
@@ -379,8 +382,6 @@ def merge_feature_indexes(directory: str | Path) -> FeatureIndex:
 
 def read_feature_index(directory: str | Path) -> FeatureIndex:
     """Read `<dir>/index.json` (a directory or a URL); DataError if missing or malformed."""
-    from foresight_pl.data.remote import is_url, join, read_bytes
-
     path = join(directory, INDEX_FILE)
     missing = f"feature directory {directory}: no {INDEX_FILE} (write or merge the feature shards first)"
     if not is_url(path) and not path.is_file():
@@ -422,8 +423,6 @@ def iter_feature_episodes(
     `dtype`}. A requested id that is not in the index, a shard missing the requested kind, or an array
     whose shape disagrees with the index raise DataError naming shard, episode and kind.
     """
-    from foresight_pl.data.remote import file_size, is_url, join
-
     directory = directory if is_url(directory) else Path(directory)  # a URL is streamed like a local file
     index = read_feature_index(directory)
     kinds = _check_kinds(index, kinds, str(directory))
@@ -455,8 +454,6 @@ def _read_members(path: str | Path, wanted: set[str]) -> dict[str, dict[str, byt
 
     A truncated or corrupt feature shard raises DataError naming the shard and the last complete key.
     """
-    from foresight_pl.data.shards import iter_raw_samples
-
     out: dict[str, dict[str, bytes]] = {}
     for sample in iter_raw_samples(path):
         if sample["__key__"] in wanted:

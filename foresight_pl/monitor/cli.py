@@ -79,6 +79,7 @@ def _outcome(label: int, alarm: int | None) -> str:
 
 def replay_main(args: Namespace) -> int:
     """Replay one episode and print per-call lines and/or the summary."""
+    # deferred: loaded when the command runs, so its --help stays fast
     from foresight_pl.data.remote import join
     from foresight_pl.data.shards import iter_episodes, read_index
 
@@ -91,6 +92,7 @@ def replay_main(args: Namespace) -> int:
             f"episode {args.episode!r} is not in {join(args.shards, 'index.json')} "
             f"(it lists {len(ids)} episodes: {shown})"
         )
+    # deferred: torch only when the verb runs, so its --help stays fast
     import torch
 
     from foresight_pl.monitor.failure_monitor import FailureMonitor
@@ -155,6 +157,7 @@ def replay_main(args: Namespace) -> int:
         f"{per['encoder']:.2f}, predictor {per['predictor']:.2f}, head {per['head']:.2f} ms"
     )
     if args.figure:
+        # deferred: loaded when the command runs, so its --help stays fast
         from foresight_pl.evaluation.figures import plot_score_curve
 
         thresholds = np.array([s.threshold for s in steps])

@@ -25,14 +25,17 @@ from typing import Any
 
 import numpy as np
 import torch
+import yaml
 
 from foresight_pl.backbones.base import Backbone
-from foresight_pl.backbones.checkpoints import check_state_dict
+from foresight_pl.backbones.checkpoints import check_state_dict, read_checkpoint
 from foresight_pl.conformal.functional import Band
 from foresight_pl.detectors.base import DetectorHead
+from foresight_pl.detectors.mean_head import MeanOfHeads
 from foresight_pl.detectors.smoothing import check_smoothing, smooth_step
 from foresight_pl.errors import CheckpointError, ConfigError, DataError, ForesightError
 from foresight_pl.features.kinds import FEATURE_KINDS, FRAME_KINDS, ONLINE_KINDS, kind_parts
+from foresight_pl.predictor.tokens import build_backbone_from_config
 
 ON_NONFINITE = ("raise", "alarm")  # what a NaN / infinite score does (docs/monitor.md#non-finite-scores)
 COMPONENTS = ("encoder", "predictor", "head")
@@ -276,6 +279,7 @@ class FailureMonitor:
         else:
             head, trained_smoothing = _mean_of_members(detector_ckpt, bands, alpha)
             payload, detector_ckpt = None, ", ".join(str(p) for p in detector_ckpt)
+        # deferred: Lightning only to read checkpoints; this module runs without it
         from foresight_pl.conformal.callback import BandSet, load_bands
 
         band: Band | None = None
@@ -553,13 +557,9 @@ class FailureMonitor:
 
 
 def _backbone_from_spec(spec: Backbone | Mapping[str, Any] | str | Path, where: str) -> Backbone:
-    from foresight_pl.predictor.tokens import build_backbone_from_config
-
     if isinstance(spec, Backbone):
         return spec
     if isinstance(spec, (str, Path)):
-        import yaml
-
         try:
             config = yaml.safe_load(Path(spec).read_text())
         except (OSError, yaml.YAMLError) as err:
@@ -587,7 +587,7 @@ def load_backbone(
         if backbone is None:
             raise ConfigError("FailureMonitor: give a predictor checkpoint, or a backbone to use as it is")
         return _backbone_from_spec(backbone, "backbone")
-    from foresight_pl.backbones.checkpoints import read_checkpoint
+    # deferred: Lightning only to read checkpoints; this module runs without it
     from foresight_pl.predictor.module import ACPredictorModule
 
     path = Path(predictor_ckpt)
@@ -630,6 +630,7 @@ def load_backbone(
 
 
 def _refuse_nonfinite(state: Mapping[str, Any], path: Path, what: str) -> None:
+    # deferred: Lightning only to read checkpoints; this module runs without it
     from foresight_pl.io.checkpoints import nonfinite_tensors
 
     bad = nonfinite_tensors(state)
@@ -644,8 +645,6 @@ def _mean_of_members(
     paths: Sequence[str | Path], bands: str | Path | None, alpha: float | None
 ) -> tuple[DetectorHead, float | None]:
     """The member heads of several detector checkpoints as one MeanOfHeads, and their shared score smoothing."""
-    from foresight_pl.detectors.mean_head import MeanOfHeads
-
     paths = list(paths)
     if not paths:
         raise ConfigError("FailureMonitor: expected one or more detector checkpoints, found an empty list")
@@ -673,6 +672,7 @@ def load_detector(detector_ckpt: str | Path) -> tuple[DetectorHead, dict[str, An
 
 def load_detector_module(detector_ckpt: str | Path) -> Any:
     """A FailureDetectorModule from its checkpoint (head built, bands read); CheckpointError if unusable."""
+    # deferred: Lightning, torchmetrics only to read checkpoints; this module runs without it
     from foresight_pl.detectors.module import FailureDetectorModule
     from foresight_pl.io.checkpoints import read_lightning_checkpoint
 

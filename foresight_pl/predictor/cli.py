@@ -5,13 +5,15 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
+import yaml
+
 from foresight_pl.errors import ConfigError
 from foresight_pl.predictor.tokens import build_backbone_from_config, cache_tokens
 
 
 def cache_tokens_main(argv: Sequence[str] = ()) -> int:
     """`foresight cache-tokens`: precompute the frozen encoder's tokens of a rollout shard directory."""
-    import yaml
+    # deferred: jsonargparse only when the verb runs, so its --help stays fast
     from jsonargparse import ArgumentParser
 
     parser = ArgumentParser(

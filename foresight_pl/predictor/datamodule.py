@@ -27,7 +27,10 @@ import torch
 import webdataset as wds
 from lightning.pytorch import LightningDataModule
 
+from foresight_pl.data.remote import exists, is_url, join, read_bytes
 from foresight_pl.data.schema import ShardIndex, parse_key
+from foresight_pl.data.shards import check_shard_files, decode_call, iter_raw_samples, not_in_index, read_index
+from foresight_pl.data.splits import Splits, make_splits
 from foresight_pl.errors import ConfigError, DataError
 
 log = logging.getLogger(__name__)
@@ -111,8 +114,6 @@ class EpisodePlan:
 
 def make_plan(shard_dir: str | Path, index: ShardIndex, episodes: Sequence[str]) -> EpisodePlan:
     """Shards and call counts of `episodes`, read from the shard index (no shard is opened)."""
-    from foresight_pl.data.remote import is_url, join
-
     shard_dir = shard_dir if is_url(shard_dir) else Path(shard_dir)
     wanted = set(episodes)
     num_calls = {rec.episode_id: int(rec.num_calls) for rec in index.episodes if rec.episode_id in wanted}
@@ -167,8 +168,6 @@ def expand_shards(shards: Iterable[dict[str, Any]]) -> Iterator[dict[str, Any]]:
     Uses the data package's strict tar reader (foresight_pl.data.shards.iter_raw_samples): it reports a
     truncated shard by name and parses headers about 6x faster than tarfile, which dominated loading.
     """
-    from foresight_pl.data.shards import iter_raw_samples
-
     for item in shards:
         yield from iter_raw_samples(item["url"])
 
@@ -187,8 +186,6 @@ class KeepEpisodes:
     def __call__(self, sample: dict[str, Any]) -> bool:
         episode_id = parse_key(sample["__key__"])[0]
         if self.known is not None and episode_id not in self.known:
-            from foresight_pl.data.shards import not_in_index
-
             raise not_in_index(sample, episode_id)
         return episode_id in self.episodes
 
@@ -225,8 +222,6 @@ class DecodeRolloutCall:
         self.index = index
 
     def __call__(self, sample: dict[str, Any]) -> dict[str, Any]:
-        from foresight_pl.data.shards import decode_call
-
         call = dict(decode_call(sample, self.index, decode_views=False))  # the predictor sees frame.* only
         call["url"] = sample.get("__url__")
         return call
@@ -375,7 +370,6 @@ class RolloutDataModule(LightningDataModule):
         seed: int = 0,
     ) -> None:
         super().__init__()
-        from foresight_pl.data.remote import is_url, join
 
         # a URL (http(s), s3, gs, any fsspec URL) stays a string: Path would fold its '//'
         self.shard_dir: Any = shards if is_url(shards) else Path(shards)
@@ -398,8 +392,6 @@ class RolloutDataModule(LightningDataModule):
         self.tokens_info: dict[str, Any] | None = self._read_tokens_info()
         self.use_tokens = self.tokens_info is not None
         if not self.use_tokens:
-            from foresight_pl.data.shards import check_shard_files
-
             check_shard_files(self.shard_dir, self.index)  # a tar that differs from its index is never read
         self.action_dim = int(self.index.action_dim)
         self.chunk_len = int(self.index.chunk_len)
@@ -451,13 +443,9 @@ class RolloutDataModule(LightningDataModule):
             raise ConfigError(f"train_parts {self.train_parts} and val_parts {self.val_parts} overlap")
 
     def _read_index(self) -> ShardIndex:
-        from foresight_pl.data.shards import read_index
-
         return read_index(self.shard_dir)  # DataError naming index.json when it is missing or bad
 
     def _read_tokens_info(self) -> dict[str, Any] | None:
-        from foresight_pl.data.remote import exists, is_url, join, read_bytes
-
         path = join(self.shard_dir, TOKENS_FILE)
         if is_url(path):
             return json.loads(read_bytes(path)) if exists(path) else None
@@ -465,8 +453,6 @@ class RolloutDataModule(LightningDataModule):
 
     def check_compatible(self, *, action_dim: int | None, chunk_len: int | None, where: str) -> None:
         """Raise ConfigError when the configured action width or chunk length differ from the shards'."""
-        from foresight_pl.data.remote import join
-
         index_path = join(self.shard_dir, "index.json")
         if action_dim is not None and int(action_dim) != self.action_dim:
             raise ConfigError(
@@ -480,9 +466,6 @@ class RolloutDataModule(LightningDataModule):
             )
 
     def _split_episodes(self) -> tuple[list[str], list[str]]:
-        from foresight_pl.data.remote import exists, is_url, read_bytes
-        from foresight_pl.data.splits import Splits, make_splits
-
         if is_url(self.split_file) and exists(self.split_file):
             splits = Splits.from_text(read_bytes(self.split_file), str(self.split_file))
         elif not is_url(self.split_file) and self.split_file.is_file():

@@ -20,6 +20,7 @@ from torch import nn
 
 from foresight_pl.backbones.base import Backbone
 from foresight_pl.errors import CheckpointError, ConfigError
+from foresight_pl.io.checkpoints import safe_load
 from foresight_pl.io.digest import state_dict_digest, tensors_digest
 from foresight_pl.predictor.losses import copy_last_losses, encode_targets, predictor_losses
 from foresight_pl.predictor.schedule import ScheduleFactor, weight_decay_groups
@@ -131,8 +132,6 @@ class ACPredictorModule(LightningModule):
         """Copy the trained weights from a Lightning checkpoint of this module, checking every key: the
         `backbone.predictor.*` tensors for a backbone with a `predictor` module, else every declared trainable
         parameter (`parameter_groups`)."""
-        from foresight_pl.io.checkpoints import safe_load
-
         ckpt = safe_load(path, "init_from predictor checkpoint")  # weights_only=True: cannot run code
         state = ckpt.get("state_dict") if isinstance(ckpt, dict) else None
         if state is None:

@@ -15,8 +15,10 @@ import torch
 
 from foresight_pl.backbones.base import Backbone
 from foresight_pl.data.io import write_json_atomic
+from foresight_pl.data.shards import decode_call, iter_raw_samples, read_index
 from foresight_pl.errors import ConfigError
 from foresight_pl.io.digest import state_dict_digest, tensors_digest
+from foresight_pl.registry import resolve_class_paths
 
 
 def trainable_digest(backbone: Backbone) -> str:
@@ -33,6 +35,7 @@ TOKENS_FORMAT = "foresight-tokens"
 
 def build_backbone_from_config(config: dict[str, Any]) -> Backbone:
     """Instantiate model.init_args.backbone of a predictor config (class_path/init_args), after its seed."""
+    # deferred: jsonargparse on first use; importing this module stays light
     from jsonargparse import ArgumentParser
     from lightning.pytorch import seed_everything
 
@@ -40,7 +43,6 @@ def build_backbone_from_config(config: dict[str, Any]) -> Backbone:
         spec = config["model"]["init_args"]["backbone"]
     except (KeyError, TypeError):
         raise ConfigError("the config has no model.init_args.backbone (is it a configs/predictor/ file?)") from None
-    from foresight_pl.registry import resolve_class_paths
 
     spec = resolve_class_paths(spec)  # `class_path: cosmos_ac` -> the plugin's dotted class path
     parser = ArgumentParser(exit_on_error=False)
@@ -71,9 +73,9 @@ def cache_tokens(
     the source's index.json (same shards and episodes), its splits.json, and ``tokens.json`` recording the
     encoder's digest so a model with another encoder refuses to train on it.
     """
+    # deferred: webdataset on first use; importing this module stays light
     import webdataset as wds
 
-    from foresight_pl.data.shards import decode_call, iter_raw_samples, read_index
     from foresight_pl.predictor.datamodule import TOKENS_FILE
 
     src, out = Path(shards), Path(out_dir)

@@ -59,6 +59,7 @@ def _episode(i: int, n: int, cams: list[str], size: tuple[int, int], action_dim:
 
 def encode_mp4(path: Path, frames: np.ndarray, fps: int) -> None:
     """Write uint8 (N, H, W, 3) frames as an h264 mp4 (yuv420p, crf 12, key frame every 8 frames)."""
+    # deferred: the optional extra foresight-pl[lerobot]
     import av
 
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -117,6 +118,7 @@ def _rows(ep: SourceEpisode, fps: int, start_index: int, label: str) -> dict[str
 
 
 def _write_parquet(path: Path, rows: dict[str, list]) -> None:
+    # deferred: the optional extra foresight-pl[lerobot]
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -244,6 +246,7 @@ def write_hdf5(
     and done 1 at the end of successes), "dones" (only the done flag), "success" (a per-demo attribute, no
     rewards or dones) or "none".
     """
+    # deferred: the optional extra foresight-pl[hdf5]
     import h5py
 
     libero = style == "libero"

@@ -18,6 +18,7 @@ class ForesightCLI(LightningCLI):
 
     def before_instantiate_classes(self) -> None:
         """Resolve `auto` dimensions (action_dim, chunk_len, state_dim, exec_horizon, img_size) from data.shards."""
+        # deferred: loaded when the command runs, so its --help stays fast
         from foresight_pl.data.auto_dims import resolve_config_auto
 
         resolve_config_auto(self.config[self.subcommand] if self.subcommand else self.config)
@@ -38,6 +39,7 @@ class ForesightCLI(LightningCLI):
         subcommand = self.config.get("subcommand")
         ckpt_path = self.config[subcommand].get("ckpt_path") if subcommand else None
         if ckpt_path and str(ckpt_path) not in _LIGHTNING_CKPT_ALIASES:
+            # deferred: loaded when the command runs, so its --help stays fast
             from foresight_pl.io.checkpoints import read_lightning_checkpoint
 
             read_lightning_checkpoint(ckpt_path, "--ckpt_path checkpoint")
@@ -82,6 +84,7 @@ def run_lightning_cli(args: list[str]) -> ForesightCLI:
     the registries before jsonargparse sees the config, and a misspelt name or dotted path fails with a
     "did you mean" (foresight_pl.registry.resolve_cli_args).
     """
+    # deferred: loaded when the command runs, so its --help stays fast
     from foresight_pl.registry import resolve_cli_args
 
     resolved = resolve_cli_args(list(args))

@@ -76,10 +76,12 @@ def run_converter(args: argparse.Namespace, writer_kwargs: dict[str, Any]) -> Sh
         "progress": not args.no_progress,
     }
     if args.format == "lerobot":
+        # deferred: loaded when the command runs, so its --help stays fast
         from foresight_pl.data.convert.lerobot import LeRobotOptions, convert_lerobot
 
         opts = LeRobotOptions(**common, action_key=args.action_key, state_key=args.state_key or None)
         return convert_lerobot(args.src, args.out, opts, dataset=args.dataset, **writer_kwargs)
+    # deferred: loaded when the command runs, so its --help stays fast
     from foresight_pl.data.convert.hdf5 import HDF5Options, convert_hdf5, write_preview
 
     hopts = HDF5Options(**common, state_keys=args.state_key, flip=args.flip, use_dones=not args.no_dones)

@@ -163,6 +163,7 @@ def natural_key(name: str) -> tuple[Any, ...]:
 
 def progress(items: Iterable[Any], total: int | None, desc: str, enabled: bool = True) -> Iterator[Any]:
     """A tqdm progress bar (episodes) on stderr over `items`."""
+    # deferred: tqdm on first use; importing this module stays light (torch-free)
     from tqdm.auto import tqdm
 
     yield from tqdm(items, total=total, desc=desc, unit="ep", disable=not enabled, dynamic_ncols=True)

@@ -149,6 +149,7 @@ def convert_npz(
 ) -> ShardIndex:
     """Convert a folder of .npz episodes into rollout shards + index.json (a tqdm bar if `progress`);
     raise DataError on bad input."""
+    # deferred: tqdm on first use; importing this module stays light (torch-free)
     from tqdm import tqdm
 
     name = dataset or Path(src).resolve().name

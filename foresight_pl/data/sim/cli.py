@@ -49,6 +49,7 @@ def add_sim_options(p: Any) -> None:
 
 def run_sim(args: argparse.Namespace, writer_kwargs: dict[str, Any]) -> int:
     """Run `foresight data sim` with parsed options."""
+    # deferred: loaded when the command runs, so its --help stays fast
     from foresight_pl.data.sim.generate import write_sim
 
     tasks = [t.strip() for t in args.task.split(",") if t.strip()] or [args.task]

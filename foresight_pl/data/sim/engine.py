@@ -7,10 +7,13 @@ import ctypes
 import math
 import os
 import sys
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from foresight_pl.errors import ConfigError
 
 # imported lazily by `connect` so that `foresight data --help` works without the `sim` extra
 TIME_STEP = 1.0 / 240.0  # physics step (s)
@@ -80,12 +83,11 @@ def _quiet_stdout():
 def _pb():
     try:
         with _quiet_stdout():
+            # deferred: the optional extra foresight-pl[sim]
             import pybullet
             import pybullet_data
             from pybullet_utils import bullet_client
     except ImportError as err:  # pragma: no cover - depends on the install
-        from foresight_pl.errors import ConfigError
-
         raise ConfigError(
             f"simulated rollouts need PyBullet: pip install 'foresight-pl[sim]' (or foresight demo --data "
             f"synthetic); import failed: {err}"
@@ -128,7 +130,6 @@ class World:
         with _quiet_stdout():
             self.c = bc.BulletClient(connection_mode=pb.DIRECT)
         self.c.setAdditionalSearchPath(data.getDataPath())
-        import tempfile
 
         cache = os.path.join(tempfile.gettempdir(), f"foresight-sim-{os.getuid()}")
         os.makedirs(cache, exist_ok=True)

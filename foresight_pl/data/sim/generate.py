@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import io
 import json
+import multiprocessing as mp
 import os
 import shutil
 from collections.abc import Iterator, Sequence
@@ -18,6 +19,8 @@ from typing import Any
 import numpy as np
 
 from foresight_pl.data.schema import INDEX_FILE, Episode, ShardIndex
+from foresight_pl.data.shards import write_rollout_shards
+from foresight_pl.data.sim.engine import World, require_pybullet
 from foresight_pl.data.sim.rollout import GENERATOR, SimConfig, simulate_episode
 from foresight_pl.errors import DataError
 
@@ -48,7 +51,6 @@ def config_of(cfgs: tuple[SimConfig, ...], index: int) -> SimConfig:
 
 def _init_worker(cfgs: tuple[SimConfig, ...]) -> None:
     global _WORLD, _CFGS
-    from foresight_pl.data.sim.engine import World
 
     _CFGS = cfgs
     _WORLD = World(cfgs[0].size, cfgs[0].camera, orient=cfgs[0].action == "pose")
@@ -169,12 +171,11 @@ def simulate_parts(
     overwrite: bool = False, progress: bool = True,
 ) -> tuple[Path, list[int]]:  # fmt: skip
     """Simulate the episodes missing from OUT/.sim-parts; returns the parts folder and the indices done now."""
-    from foresight_pl.data.sim.engine import require_pybullet
-
     cfgs = _as_tuple(cfg)
     require_pybullet()  # here, not in a worker process
     parts = _open_parts(Path(out), cfgs, seed, overwrite)
     todo = [i for i in range(episodes) if not _part_path(parts, i).is_file()]
+    # deferred: tqdm on first use; importing this module stays light (torch-free)
     from tqdm import tqdm
 
     name = "+".join(c.task for c in cfgs)
@@ -191,8 +192,6 @@ def simulate_parts(
         _init_worker(cfgs)
         results: Iterator = map(_work, jobs)
     else:
-        import multiprocessing as mp
-
         # spawn: a forked child would share the parent's state (and any threads torch started)
         pool = mp.get_context("spawn").Pool(min(workers, len(todo)), initializer=_init_worker, initargs=(cfgs,))
         results = pool.imap_unordered(_work, jobs)
@@ -224,8 +223,6 @@ def write_sim(
 ) -> ShardIndex:
     """Simulate `episodes` episodes of `cfg` (several configs: episode i uses cfg[i % len]) and write them as
     rollout shards (+ OUT/wrist with cfg.wrist); returns the index."""
-    from foresight_pl.data.shards import write_rollout_shards
-
     cfgs = _as_tuple(cfg)
     if episodes < 1:
         raise DataError(f"--episodes: expected at least 1, found {episodes}")
