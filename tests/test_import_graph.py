@@ -11,6 +11,7 @@ first fails too.
 from __future__ import annotations
 
 import ast
+import functools
 import itertools
 import json
 import subprocess
@@ -79,8 +80,10 @@ def _is_type_checking(node: ast.AST) -> bool:
     return isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test)
 
 
+@functools.cache
 def import_graph() -> tuple[dict[str, set[str]], dict[tuple[str, str], int]]:
-    """Edges module -> foresight_pl modules it imports anywhere, and the line of each edge's first import."""
+    """Edges module -> foresight_pl modules it imports anywhere, and the line of each edge's first import (cached:
+    read-only for the tests)."""
     modules = module_files()
     edges: dict[str, set[str]] = defaultdict(set)
     lines: dict[tuple[str, str], int] = {}
