@@ -146,8 +146,8 @@ def test_patience_stops_evaluation_fits_early(tmp_path, feats, one_thread):
 
 
 def test_pixel_feature_shards_hold_pooled_frames(tmp_path, tiny_rollouts):
-    from foresight_pl.baselines.pixels import write_pixel_features
     from foresight_pl.data.shards import iter_episodes
+    from foresight_pl.features.frame_shards import write_pixel_features
 
     index = write_pixel_features(tiny_rollouts, tmp_path / "px", size=8, gray=True)
     assert index.feature_dims == {"pixels": 64}
@@ -163,8 +163,8 @@ def test_pixel_feature_shards_hold_pooled_frames(tmp_path, tiny_rollouts):
 
 
 def test_calibrated_rollout_scores_keep_every_alarm_and_standardise_per_call():
+    from foresight_pl.conformal.calibration import calibrate_curves
     from foresight_pl.conformal.functional import first_alarm
-    from foresight_pl.evaluation.calibrated_scores import calibrate_curves
 
     rng = np.random.default_rng(0)
     succ = [rng.uniform(0.2, 0.6, size=n) for n in (5, 7, 7, 6)]

@@ -6,7 +6,9 @@ import numpy as np
 import pytest
 
 from foresight_pl.baselines import probes
+from foresight_pl.conformal.calibration import per_call_moments, standardise_curves
 from foresight_pl.errors import ConfigError, DataError
+from foresight_pl.features.pixels import pooled_pixels
 
 sk_lm = pytest.importorskip("sklearn.linear_model")
 sk_pre = pytest.importorskip("sklearn.preprocessing")
@@ -102,10 +104,10 @@ def test_per_call_probe_equals_a_weighted_sklearn_fit_on_all_calls():
 
 def test_per_call_standardisation_by_calibration_successes():
     curves = [np.array([1.0, 2.0, 3.0]), np.array([3.0, 4.0])]
-    mu, sigma = probes.per_call_moments(curves)
+    mu, sigma = per_call_moments(curves)
     np.testing.assert_allclose(mu, [2.0, 3.0, 3.0])
     np.testing.assert_allclose(sigma, [1.0, 1.0, 1e-8])
-    out = probes.standardise_curves([np.array([2.0, 5.0, 3.0, 3.5])], mu[:2], sigma[:2])[0]
+    out = standardise_curves([np.array([2.0, 5.0, 3.0, 3.5])], mu[:2], sigma[:2])[0]
     np.testing.assert_allclose(out, [0.0, 2.0, 0.0, 0.5])  # beyond the horizon: the last μ, σ
     tr, ytr = _episodes(seed=4)
     te, yte = _episodes(seed=5)
@@ -130,14 +132,14 @@ def test_probe_table_marks_which_probes_look_at_the_end():
 def test_pooled_pixels_are_block_means():
     rng = np.random.default_rng(0)
     frames = rng.integers(0, 256, size=(2, 32, 64, 3), dtype=np.uint8)
-    out = probes.pooled_pixels(frames, size=16)
+    out = pooled_pixels(frames, size=16)
     assert out.shape == (2, 16 * 16 * 3)
     ref = frames.astype(np.float64).reshape(2, 16, 2, 16, 4, 3).mean(axis=(2, 4)) / 255.0
     np.testing.assert_allclose(out, ref.reshape(2, -1), atol=1e-6)
-    gray = probes.pooled_pixels(frames, size=16, gray=True)
+    gray = pooled_pixels(frames, size=16, gray=True)
     np.testing.assert_allclose(gray, (ref @ np.array([0.299, 0.587, 0.114])).reshape(2, -1), atol=1e-6)
     with pytest.raises(DataError, match=r"\(T, H, W, 3\)"):
-        probes.pooled_pixels(frames[..., 0])
+        pooled_pixels(frames[..., 0])
 
 
 def test_bad_inputs_raise_named_errors():

@@ -28,6 +28,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from foresight_pl.conformal.calibration import per_call_moments, standardise_curves
 from foresight_pl.errors import ConfigError, DataError
 
 ProbeKind = Literal["fraction", "per_call_max", "per_call_std_max", "length"]
@@ -261,31 +262,6 @@ def per_call_probe(train: Sequence[Any], train_labels: Any, test: Sequence[Any],
     return [model.predict_proba(e) for e in _episodes(test, "per_call_probe test")]
 
 
-def per_call_moments(curves: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """μ_t and σ_t (ddof 0) over the curves that reach call t: K × (T_k,) -> (T_max,), (T_max,).
-
-    σ_t below 1e-8 is raised to 1e-8 (a single curve, or identical values) so standardising never divides by 0.
-    """
-    if not curves:
-        raise DataError("per_call_moments: expected at least one calibration success, found none")
-    longest = max(len(c) for c in curves)
-    stacked = np.full((len(curves), longest), np.nan)
-    for i, c in enumerate(curves):
-        stacked[i, : len(c)] = c
-    mu = np.nanmean(stacked, axis=0)
-    sigma = np.maximum(np.nanstd(stacked, axis=0), 1e-8)
-    return mu, sigma
-
-
-def standardise_curves(curves: Sequence[np.ndarray], mu: np.ndarray, sigma: np.ndarray) -> list[np.ndarray]:
-    """(s_t − μ_t) / σ_t, holding the last μ, σ beyond the calibrated horizon: M × (T_j,) -> M × (T_j,)."""
-    out = []
-    for c in curves:
-        idx = np.minimum(np.arange(len(c)), len(mu) - 1)
-        out.append((np.asarray(c, dtype=np.float64) - mu[idx]) / sigma[idx])
-    return out
-
-
 def per_call_standardised_probe(
     train: Sequence[Any],
     train_labels: Any,
@@ -327,36 +303,3 @@ def run_probe(
     if not calib_successes:
         raise DataError(f"probe {name!r} needs calibration successes, found none")
     return per_call_standardised_probe(train, train_labels, calib_successes, test, C=C)
-
-
-# -- pooled pixels ---------------------------------------------------------------------------------------
-
-
-def pool_frames(frames: Any, size: int = 16, gray: bool = False) -> Any:
-    """Average-pooled frames in [0, 1], flattened, as a torch tensor on the frames' device: (T, H, W, 3) uint8
-    -> (T, size·size·C) float32, C = 1 (gray) or 3.
-
-    Pooling is area averaging over a size × size grid (exact block means when H and W are multiples of size);
-    gray uses the ITU-R 601 luma weights. The online monitor calls it on the device frame of each step.
-    """
-    import torch
-    import torch.nn.functional as F
-
-    shape = tuple(frames.shape)
-    if len(shape) != 4 or shape[-1] != 3 or shape[0] == 0:
-        raise DataError(f"pooled_pixels: expected frames (T, H, W, 3), found shape {shape}")
-    if size < 1 or size > min(shape[1], shape[2]):
-        raise ConfigError(f"pooled_pixels: size must be in 1..{min(shape[1], shape[2])}, found {size}")
-    x = (frames.to(torch.float32) / 255.0).permute(0, 3, 1, 2)  # (T, 3, H, W)
-    if gray:
-        weights = torch.tensor([0.299, 0.587, 0.114], device=x.device).view(1, 3, 1, 1)
-        x = (x * weights).sum(1, keepdim=True)
-    pooled = F.adaptive_avg_pool2d(x, size)  # (T, C, size, size)
-    return pooled.permute(0, 2, 3, 1).reshape(shape[0], -1)
-
-
-def pooled_pixels(frames: Any, size: int = 16, gray: bool = False) -> np.ndarray:
-    """:func:`pool_frames` of numpy frames, as numpy: (T, H, W, 3) uint8 -> (T, size·size·C) float32."""
-    import torch
-
-    return pool_frames(torch.from_numpy(np.asarray(frames)), size, gray).numpy()

@@ -9,8 +9,7 @@ from typing import Any, Literal
 from foresight_pl.conformal.alphas import PAPER_ALPHAS, check_alphas
 from foresight_pl.conformal.functional import SCHEMES
 from foresight_pl.errors import ConfigError
-
-FEATURE_KINDS = ("predicted", "hidden", "policy", "pixels", "edges")
+from foresight_pl.features.kinds import kind_parts
 
 
 @dataclass
@@ -72,6 +71,7 @@ class BaselineConfig:
         """The name used in tables, figures and the scores file."""
         if self.label:
             return self.label
+        # deferred: torch on first use; importing this module stays light (torch-free)
         from foresight_pl.baselines.methods import display_name
 
         return f"{display_name(self.name)} ({self.features})"
@@ -105,7 +105,7 @@ class DetectorTrainingConfig:
     rollout_score: Literal["raw", "calibrated"] = "raw"
     """raw: scores s_t as the head gives them (paper); calibrated: z_t = (s_t − μ_t)/σ_t over the calibration
     successes at call t, bands transformed alike (alarms unchanged, ROC-AUC of max_t z_t); see
-    evaluation/calibrated_scores.py."""
+    conformal/calibration.py."""
     batch_size: int = 32
     """Episodes per batch (padded to the longest with a mask)."""
     lr: float = 1e-4
@@ -196,17 +196,16 @@ class EvalConfig:
             )
         if self.band_scheme not in SCHEMES:
             raise ConfigError(f"evaluate config: `band_scheme` must be split or jackknife, found {self.band_scheme!r}")
-        from foresight_pl.baselines.runner import check_baseline_config
+        # Deferred: the baseline runner pulls in torch and Lightning; `foresight evaluate --help` parses configs only.
+        from foresight_pl.evaluation.baseline_runner import check_baseline_config
 
         for b in self.baselines:
             check_baseline_config(b, self.features if self.predictor.mode == "checkpoint" else None, self.rollouts)
         labels = [m.label for m in self.methods] + [b.method_label for b in self.baselines]
         if len(set(labels)) != len(labels):
             raise ConfigError(f"evaluate config: method names must be unique, found {labels}")
-        from foresight_pl.features.kinds import kind_parts
-
         for m in self.methods:
-            kind_parts(m.features, f"evaluate config: method {m.label!r} features", FEATURE_KINDS)
+            kind_parts(m.features, f"evaluate config: method {m.label!r} features")
         unknown = [m for m in self.figure_methods or [] if m not in labels]
         if unknown:
             raise ConfigError(f"evaluate config: figure_methods {unknown} are not among the methods {labels}")
@@ -305,6 +304,7 @@ def check_detector(det: DetectorTrainingConfig, where: str) -> None:
 
 def build_parser():
     """The jsonargparse parser of `foresight evaluate` (config file + dotted overrides)."""
+    # deferred: jsonargparse on first use; importing this module stays light (torch-free)
     from jsonargparse import ActionConfigFile, ArgumentParser
 
     parser = ArgumentParser(
@@ -319,6 +319,7 @@ def build_parser():
 
 def parse_eval_config(argv: list[str]) -> EvalConfig:
     """Parse `--config file.yaml` plus overrides into a validated EvalConfig; bad input raises ConfigError."""
+    # deferred: jsonargparse on first use; importing this module stays light (torch-free)
     from jsonargparse import ArgumentError
 
     parser = build_parser()

@@ -1,27 +1,24 @@
 """The token cache: precompute the frozen encoder's targets of a rollout shard directory once.
 
-Also the encoder digest (`state_dict_digest`) that ties a cache, a predictor-only checkpoint and a
-configured encoder together, and building a predictor config's backbone without a Trainer.
+Also the digest of what training changes (`trainable_digest`, over foresight_pl.io.digest), which ties a
+cache, a predictor-only checkpoint and a configured encoder together, and building a predictor config's
+backbone without a Trainer.
 """
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-from torch import nn
 
 from foresight_pl.backbones.base import Backbone
 from foresight_pl.data.io import write_json_atomic
+from foresight_pl.data.shards import decode_call, iter_raw_samples, read_index
 from foresight_pl.errors import ConfigError
-
-
-def state_dict_digest(module: nn.Module) -> str:
-    """SHA-1 over the names, shapes, dtypes and bytes of a module's state dict (order-independent of devices)."""
-    return tensors_digest(module.state_dict())
+from foresight_pl.io.digest import state_dict_digest, tensors_digest
+from foresight_pl.registry import resolve_class_paths
 
 
 def trainable_digest(backbone: Backbone) -> str:
@@ -33,23 +30,12 @@ def trainable_digest(backbone: Backbone) -> str:
     return tensors_digest({n: p for g in backbone.parameter_groups() for n, p in g["params"]})
 
 
-def tensors_digest(tensors: dict[str, torch.Tensor]) -> str:
-    """SHA-1 over the names, shapes, dtypes and bytes of named tensors (order- and device-independent)."""
-    digest = hashlib.sha1()
-    for name, tensor in sorted(tensors.items()):
-        t = tensor.detach().cpu().contiguous()
-        digest.update(f"{name}:{tuple(t.shape)}:{t.dtype}".encode())
-        # bf16 has no numpy dtype: hash the raw bytes through a same-width integer view.
-        raw = t.view(torch.int16) if t.dtype in (torch.bfloat16, torch.float16) else t
-        digest.update(raw.numpy().tobytes())
-    return digest.hexdigest()
-
-
 TOKENS_FORMAT = "foresight-tokens"
 
 
 def build_backbone_from_config(config: dict[str, Any]) -> Backbone:
     """Instantiate model.init_args.backbone of a predictor config (class_path/init_args), after its seed."""
+    # deferred: jsonargparse on first use; importing this module stays light
     from jsonargparse import ArgumentParser
     from lightning.pytorch import seed_everything
 
@@ -57,7 +43,6 @@ def build_backbone_from_config(config: dict[str, Any]) -> Backbone:
         spec = config["model"]["init_args"]["backbone"]
     except (KeyError, TypeError):
         raise ConfigError("the config has no model.init_args.backbone (is it a configs/predictor/ file?)") from None
-    from foresight_pl.registry import resolve_class_paths
 
     spec = resolve_class_paths(spec)  # `class_path: cosmos_ac` -> the plugin's dotted class path
     parser = ArgumentParser(exit_on_error=False)
@@ -88,9 +73,9 @@ def cache_tokens(
     the source's index.json (same shards and episodes), its splits.json, and ``tokens.json`` recording the
     encoder's digest so a model with another encoder refuses to train on it.
     """
+    # deferred: webdataset on first use; importing this module stays light
     import webdataset as wds
 
-    from foresight_pl.data.shards import decode_call, iter_raw_samples, read_index
     from foresight_pl.predictor.datamodule import TOKENS_FILE
 
     src, out = Path(shards), Path(out_dir)
