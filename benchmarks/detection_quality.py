@@ -17,7 +17,8 @@ other kind the config's methods read (cpu_small: z + pixels, edges, pixels + edg
   tested on the test fold;
 * every head on every kind through the evaluation protocol itself (run_evaluation, so the numbers are
   what `foresight evaluate` gives with the same configs);
-* one table: ROC-AUC (rollout max score) mean ± std over folds, BalAcc at the α selected over folds,
+* one table: ROC-AUC (rollout max score) mean ± std over folds, the same over the first 25 / 50 / 75 % of
+  each rollout's calls (early detection), BalAcc at the α selected over folds,
   whether the method could run online, and per kind the ratio best head / mid-call probe; with two or more
   cross-fitted rows in one protocol run, a "selected (out of fold)" row: per fold the row with the best
   out-of-fold ROC-AUC (foresight_pl.evaluation.selection), chosen without the test fold.
@@ -308,15 +309,20 @@ def ratios(rows: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
 def table_markdown(report: dict[str, Any]) -> str:
     """The side-by-side table and the ratio lines."""
     title = f"## Detection quality{': ' + report['name'] if report['name'] else ''}"
-    header = "| method | features | online | ROC-AUC (mean ± std, folds) | BalAcc at α | α |"
-    lines = [title, "", header, "|---|---|---|---|---|---|"]
+    from foresight_pl.evaluation.report import EARLY_AUROC
+
+    early = "".join(f" first {round(100 * f)} % |" for f in EARLY_AUROC.values())
+    header = f"| method | features | online | ROC-AUC (mean ± std, folds) |{early} BalAcc at α | α |"
+    lines = [title, "", header, "|" + "---|" * (6 + len(EARLY_AUROC))]
     for r in report["rows"]:
         # probe "name/kind" -> name, head "head/kind" -> head, the selected row keeps its whole label
         names = {"probe": r["method"].rsplit("/", 1)[0], "selected": r["method"]}
         name = names.get(r["type"], r["method"].split("/")[0])
         lines.append(
             f"| {name} | {r['kind']} | {'yes' if r['online'] else 'no (end)'} | "
-            f"{_fmt(*_stat(r['summary'], 'auroc'))} | {_fmt(*_stat(r['summary'], 'bal_acc'))} | {r['alpha']} |"
+            f"{_fmt(*_stat(r['summary'], 'auroc'))} |"
+            + "".join(f" {_fmt(*_stat(r['summary'], key))} |" for key in EARLY_AUROC)
+            + f" {_fmt(*_stat(r['summary'], 'bal_acc'))} | {r['alpha']} |"
         )
     lines += ["", "| features | best head | its ROC-AUC | mid-call probe | ratio | its BalAcc |", "|" + "---|" * 6]
     for kind, q in report["ratios"].items():
@@ -324,7 +330,8 @@ def table_markdown(report: dict[str, Any]) -> str:
         ratio = "–" if q["ratio"] is None else f"{q['ratio']:.3f}"
         bal = "–" if q["best_head_bal_acc"] is None else f"{q['best_head_bal_acc']:.3f}"
         lines.append(f"| {kind} | {q['best_head']} | {q['best_head_auroc']:.3f} | {mid} | {ratio} | {bal} |")
-    lines += ["", f"{report['seconds']:.0f} s; overrides: {' '.join(report['overrides']) or 'none'}; "
+    lines += ["", "first f %: ROC-AUC of each rollout's max score over its first ⌈f·T⌉ calls (early detection).",
+              "", f"{report['seconds']:.0f} s; overrides: {' '.join(report['overrides']) or 'none'}; "
               f"probes: C={report['probe_C']} on {report['probe_parts']}."]  # fmt: skip
     return "\n".join(lines) + "\n"
 

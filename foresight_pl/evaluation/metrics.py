@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from fractions import Fraction
 from typing import Any, Literal
 
 import numpy as np
@@ -135,6 +136,29 @@ def rollout_roc_auc(
     seqs = _trajectories(scores)
     limits = _limits(seqs, mode, tasks)
     return roc_auc(labels, max_scores(seqs, limits))
+
+
+#: Early detection: ROC-AUC of the per-rollout max over the first ⌈f·T⌉ calls, for each of these f.
+EARLY_FRACTIONS = (0.25, 0.5, 0.75)
+
+
+def prefix_length(num_calls: int, fraction: float) -> int:
+    """Calls in the first `fraction` of a rollout of T calls: ⌈f·T⌉ (T = 50: 13, 25, 38 for 25/50/75 %).
+
+    Rounded up, so every rollout keeps at least one call and f = 1 is the whole rollout; computed on the
+    exact rational value of f, so 0.1 · 30 is 3, not 4.
+    """
+    if not 0.0 < fraction <= 1.0:
+        raise DataError(f"prefix fraction: expected a value in (0, 1], found {fraction}")
+    if num_calls < 1:
+        raise DataError(f"prefix length: a rollout needs at least one call, found {num_calls}")
+    return math.ceil(Fraction(fraction).limit_denominator(10**6) * int(num_calls))
+
+
+def prefix_roc_auc(scores: Sequence[Any], labels: Any, fraction: float) -> float:
+    """ROC-AUC of each rollout's max score over its first ⌈f·T_i⌉ calls: N × (T_i,), (N,) -> float."""
+    seqs = _trajectories(scores)
+    return roc_auc(labels, max_scores(seqs, [prefix_length(len(s), fraction) for s in seqs]))
 
 
 def _limits(seqs: list[np.ndarray], mode: str, tasks: Sequence[str] | None) -> list[int] | None:

@@ -2,7 +2,8 @@
 
 Every number of a report is a function of the scores file (`scores.jsonl`, see records.py) alone:
 `recompute_results(scores.jsonl)` gives back results.json exactly. Per method and fold it computes the
-ROC-AUC of the per-rollout max score and, for every α of the sweep, the threshold metrics of that fold's
+ROC-AUC of the per-rollout max score (over the whole rollout, and over its first 25 / 50 / 75 % of calls:
+early detection) and, for every α of the sweep, the threshold metrics of that fold's
 band (metrics.band_metrics); the operating α is the one with the best balanced accuracy averaged over
 folds (alpha.select_alpha); the table shows mean ± std over folds (std with ddof=0, folds whose test set
 lacks a class left out) of ROC-AUC and, at the chosen α, balanced accuracy, TPR, TNR, F1, detection time and
@@ -42,6 +43,8 @@ ALPHA_METRICS = (
     "share_flagged",
     "share_flagged_before_onset",
 )
+#: Early detection (metrics.prefix_roc_auc): summary key -> fraction of each rollout's calls (⌈f·T⌉).
+EARLY_AUROC = {f"auroc_first{round(100 * f)}": f for f in metrics.EARLY_FRACTIONS}
 #: Columns of results.md: (key, header). ROC-AUC and the chosen α are added around them.
 TABLE_COLUMNS = (
     ("bal_acc", "BalAcc"),
@@ -124,6 +127,7 @@ def fold_metrics(
         "n_failures": int(labels.sum()),
         "auroc": metrics.roc_auc(labels, metrics.max_scores(scores)),
         "auroc_early": metrics.roc_auc(labels, metrics.max_scores(scores, limits)),
+        **{key: metrics.prefix_roc_auc(scores, labels, f) for key, f in EARLY_AUROC.items()},
         "per_alpha": per_alpha,
     }
 
@@ -185,6 +189,7 @@ def _over_folds(fold_rows: list[dict[str, Any]]) -> dict[str, Any]:
     summary = {
         "auroc": summarize([f["auroc"] for f in fold_rows]),
         "auroc_early": summarize([f["auroc_early"] for f in fold_rows]),
+        **{key: summarize([f.get(key) for f in fold_rows]) for key in EARLY_AUROC},
         **{k: at_chosen[k] for k in ALPHA_METRICS},
     }
     return {
@@ -258,7 +263,8 @@ def results_markdown(results: dict[str, Any], title: str = "Failure-detection re
     """The main table (a row per method; mean ± std over folds; chosen α) plus the hidden-vs-predicted table."""
     methods = results["methods"]
     best_auc, best_bal = _best(methods, "auroc"), _best(methods, "bal_acc")
-    header = ["Method", "ROC-AUC", "α", *(h for _, h in TABLE_COLUMNS)]
+    early = [f"first {round(100 * f)} %" for f in EARLY_AUROC.values()]
+    header = ["Method", "ROC-AUC", *early, "α", *(h for _, h in TABLE_COLUMNS)]
     lines = [f"# {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for m in methods:
         s = m["summary"]
@@ -266,7 +272,7 @@ def results_markdown(results: dict[str, Any], title: str = "Failure-detection re
         bal = _fmt(s["bal_acc"])
         if m["method"] == best_auc:
             auc = f"**{auc}**"
-        cells = [m["method"], auc, f"{m['chosen_alpha']:.2f}"]
+        cells = [m["method"], auc, *(_fmt(s.get(key)) for key in EARLY_AUROC), f"{m['chosen_alpha']:.2f}"]
         for key, _ in TABLE_COLUMNS:
             if key == "bal_acc":
                 cells.append(f"**{bal}**" if m["method"] == best_bal else bal)
@@ -277,7 +283,8 @@ def results_markdown(results: dict[str, Any], title: str = "Failure-detection re
     lines += [
         "",
         f"Mean ± std (ddof 0) over {n_folds} test folds; {methods[0]['n_episodes']} test rollouts per method. "
-        "ROC-AUC: per-rollout max score over the whole rollout. α: chosen by the best balanced accuracy averaged "
+        "ROC-AUC: per-rollout max score over the whole rollout; first f %: over each rollout's first ⌈f·T⌉ "
+        "calls (early detection). α: chosen by the best balanced accuracy averaged "
         "over folds; BalAcc = (TPR + TNR)/2, TPR, TNR, detection times and onset delay at that α. "
         "T-det: mean over all failures of first alarm / the longest rollout of calibration ∪ test "
         "(SAFE; undetected = 1). "
@@ -331,7 +338,7 @@ def _ablation_lines(methods: list[dict]) -> list[str]:
     return lines
 
 
-CSV_FIELDS = ("auroc", "auroc_early", *ALPHA_METRICS)
+CSV_FIELDS = ("auroc", "auroc_early", *EARLY_AUROC, *ALPHA_METRICS)
 
 
 def write_results(results: dict[str, Any], out_dir: str | Path) -> dict[str, Path]:
@@ -353,12 +360,13 @@ def write_results(results: dict[str, Any], out_dir: str | Path) -> dict[str, Pat
     keys = ("tpr", "tnr", "fpr", "bal_acc", "f1", "det_time", "detect_time_steps", "mean_delay", "share_flagged")
     with paths["sweep"].open("w", newline="") as fh:
         writer = csv.writer(fh)
-        writer.writerow(["method", "fold", "alpha", "n_test", "n_failures", "auroc", *keys])
+        writer.writerow(["method", "fold", "alpha", "n_test", "n_failures", "auroc", *EARLY_AUROC, *keys])
         for m in results["methods"]:
             for f in m["folds"]:
                 for r in f["per_alpha"]:
                     writer.writerow([m["method"], f["fold"], r["alpha"], f["n_test"], f["n_failures"],
-                                     _csv(f["auroc"]), *(_csv(r.get(k)) for k in keys)])  # fmt: skip
+                                     _csv(f["auroc"]), *(_csv(f.get(k)) for k in EARLY_AUROC),
+                                     *(_csv(r.get(k)) for k in keys)])  # fmt: skip
     paths["md"].write_text(results_markdown(results))
     return paths
 
