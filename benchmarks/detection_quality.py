@@ -16,7 +16,8 @@ other kind the config's methods read (cpu_small: z + pixels, edges, pixels + edg
   bands fitted on the calib successes exactly as the heads' (ConformalCalibration's fit_bands settings),
   tested on the test fold;
 * every head on every kind through the evaluation protocol itself (run_evaluation, so the numbers are
-  what `foresight evaluate` gives with the same configs);
+  what `foresight evaluate` gives with the same configs), and the config's baselines (e.g. surprise,
+  FAIL-Detect) once, on the same splits;
 * one table: ROC-AUC (rollout max score) mean ± std over folds, the same over the first 25 / 50 / 75 % of
   each rollout's calls (early detection), BalAcc at the α selected over folds,
   whether the method could run online, and per kind the ratio best head / mid-call probe; with two or more
@@ -255,11 +256,13 @@ def main(argv: list[str] | None = None) -> int:
         groups: dict[Path, list[str]] = {}
         for kind in kinds:
             groups.setdefault(dirs[kind], []).append(kind)
-        for d, group_kinds in groups.items():
+        for g, (d, group_kinds) in enumerate(groups.items()):
             from foresight_pl.evaluation.config import MethodConfig
 
             gcfg = parse_eval_config([*cfg_args, "--output_dir", str(out / f"heads-{'-'.join(group_kinds)}")])
             gcfg.features = str(d)
+            if g:  # the config's baselines (surprise, FAIL-Detect, ...) run once, in the first protocol run
+                gcfg.baselines = []
             templates = {(h, k): method_template(cfg, h, k) for k in group_kinds for h in heads}
             gcfg.methods = [
                 MethodConfig(head=h, features=k, head_args=dict(t.head_args), detector=dict(t.detector))
@@ -267,10 +270,14 @@ def main(argv: list[str] | None = None) -> int:
             ]
             gcfg.figure_methods = None
             res = run_evaluation(gcfg.validate())
+            baseline_kinds = {b.method_label: b.features for b in gcfg.baselines}  # validated: auto resolved
+            online = {r["method"]: r.get("online", True) for r in res.run["runs"]}
             for m in res.results["methods"]:
-                kind = m["method"].partition("/")[2]
-                rows.append({"method": m["method"], "kind": kind, "type": "head", "online": True,
-                             "summary": m["summary"], "alpha": m["chosen_alpha"]})  # fmt: skip
+                is_baseline = m["method"] in baseline_kinds
+                kind = baseline_kinds[m["method"]] if is_baseline else m["method"].partition("/")[2]
+                rows.append({"method": m["method"], "kind": kind, "type": "baseline" if is_baseline else "head",
+                             "online": online.get(m["method"], True), "summary": m["summary"],
+                             "alpha": m["chosen_alpha"]})  # fmt: skip
             sel = res.results.get("selected")  # per fold the row with the best out-of-fold ROC-AUC (selection.py)
             if sel is not None:
                 picks = ",".join(f["method"].partition("/")[2] for f in sel["folds"])
@@ -315,8 +322,8 @@ def table_markdown(report: dict[str, Any]) -> str:
     header = f"| method | features | online | ROC-AUC (mean ± std, folds) |{early} BalAcc at α | α |"
     lines = [title, "", header, "|" + "---|" * (6 + len(EARLY_AUROC))]
     for r in report["rows"]:
-        # probe "name/kind" -> name, head "head/kind" -> head, the selected row keeps its whole label
-        names = {"probe": r["method"].rsplit("/", 1)[0], "selected": r["method"]}
+        # probe "name/kind" -> name, head "head/kind" -> head, the selected row and baselines keep their label
+        names = {"probe": r["method"].rsplit("/", 1)[0], "selected": r["method"], "baseline": r["method"]}
         name = names.get(r["type"], r["method"].split("/")[0])
         lines.append(
             f"| {name} | {r['kind']} | {'yes' if r['online'] else 'no (end)'} | "

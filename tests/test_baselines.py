@@ -183,6 +183,7 @@ SMALL = {
     },
     "rnd": {"hidden_dim": 16, "out_dim": 8, "epochs": 3, "lr": 1e-3},
     "gauge": {"hidden_dim": 8, "epochs": 3},
+    "surprise": {},
     "probe_25": {},
     "probe_50": {},
     "probe_100": {},
@@ -244,12 +245,14 @@ def test_success_only_methods_never_train_on_a_failure(evaluated):
     runs = json.loads((evaluated.out / "run.json").read_text())["runs"]
     success_only = {r["method"] for r in runs if r.get("success_only")}
     assert {"FAIL-Detect logpZO (policy)", "FAIL-Detect RND-OtAt (policy)", "RND (policy)", "Gauge-style (policy)",
-            "RND max-CP"} == success_only  # fmt: skip
+            "RND max-CP", "Surprise (predicted+hidden)"} == success_only  # fmt: skip
     for r in runs:
         if r["method"] in success_only:
             successes = [e for e in split.episodes(r["fold"], "train") if int(e[2:]) % 2 == 0]  # label = parity
             assert r["n_trained_on_failures"] == 0, r["method"]
-            assert r["n_trained_on"] == r["n_train"] == len(successes), r["method"]
+            assert r["n_train"] == len(successes), r["method"]
+            # surprise trains nothing: it reads no training episode (its profile is the calib successes')
+            assert r["n_trained_on"] == (0 if r["method"].startswith("Surprise") else r["n_train"]), r["method"]
         elif r["method"].startswith(("SAFE", "Probe", "Per-call")):  # supervised: both classes
             assert r["n_trained_on_failures"] > 0, r["method"]
     episodes, _ = read_scores(evaluated.out / "scores.jsonl")

@@ -29,6 +29,7 @@ methods:
     features: pixels+edges
     head_kwargs: {num_bins: 8}
     detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, cross_fit: 5, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
+baselines: []                      # the heads only (cpu_small's surprise rows: `foresight evaluate` on cpu_small)
 detector:
   max_epochs: 40                   # epochs per fit at most (cpu_small: 60); the best val/auroc epoch is kept
   patience: 10                     # stop after 10 epochs without a better val/auroc (cpu_small: 15)

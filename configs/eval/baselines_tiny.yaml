@@ -48,6 +48,10 @@ baselines:                          # name: registry key; features: auto = polic
   - {name: rnd, features: hidden, args: {hidden_dim: 128, out_dim: 64, epochs: 100, lr: 1.0e-3}}
   # Gauge-style: success-only Gaussian world model on z_h, running-max surprise, constant CP threshold.
   - {name: gauge, features: hidden, args: {hidden_dim: 64, epochs: 60}}
+  # Surprise: the world model's own error ‖z_p(t−1) − z_h(t)‖²/D, scored by its departure from the calib successes'
+  # per-call mean and std (direction both: |z|; above / below: one sign; auto: the sign with the better train + val
+  # ROC-AUC), success-only, nothing trained; reads predicted+hidden (auto resolves to it).
+  - {name: surprise, features: predicted+hidden, args: {direction: both}}
   # Reference probes (logistic regression; the fraction probes read a call located by the episode length:
   # not online). C: inverse L2 strength.
   - {name: probe_25, features: hidden, args: {C: 1.0}}

@@ -68,6 +68,13 @@ methods:                            # heads × feature kinds ("a+b": concatenate
     features: pixels+edges
     head_args: {num_bins: 8}
     detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, cross_fit: 5, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
+baselines:                          # methods beside the heads, same splits and band settings (docs/baselines.md)
+  # surprise: the world model's own error e_t = mean_d (z_p(t−1) − z_h(t))², scored by its departure from the calib
+  # successes' per-call mean and std, |z| (direction: both); raw error can be LOWER on failures (successes move
+  # objects, failures often stall; issue 31), so the departure, not the size, is the score. Nothing is trained.
+  - {name: surprise, features: predicted+hidden, args: {direction: both}}
+  # ... one-sided, the sign (above | below) chosen by the train + val rollouts' ROC-AUC, never by the test fold
+  - {name: surprise, features: predicted+hidden, args: {direction: auto}, label: Surprise auto (predicted+hidden)}
 detector:                           # training of every detector (FailureDetectorModule + FeatureDataModule)
   max_epochs: 60                    # upper bound; patience below ends most fits earlier
   patience: 15                      # stop after 15 epochs without a better val/auroc (the best epoch is kept)

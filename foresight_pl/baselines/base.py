@@ -92,6 +92,9 @@ class Baseline:
         """Per-call failure scores: E episodes -> E arrays (T_i,)."""
         raise NotImplementedError
 
+    def save(self, run_dir: Any, bands: Sequence[Any]) -> None:
+        """Hook after calibration: write what the online monitor needs into the fold's run folder (most: nothing)."""
+
 
 def _check_predictors(key: str, predictors: str) -> None:
     if predictors not in ("success", "success_failure"):

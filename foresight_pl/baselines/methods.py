@@ -1,7 +1,7 @@
 """The baseline registry (name -> class and preset) and the reference-probe wrapper.
 
 Methods live one family per module: safe.py (SAFE-MLP, SAFE-LSTM), logpzo.py (FAIL-Detect logpZO), rnd.py
-(RND, RND-OtAt, SAFE RND), gauge.py (Gauge-style); the probes' maths is probes.py.
+(RND, RND-OtAt, SAFE RND), gauge.py (Gauge-style), surprise.py (Surprise); the probes' maths is probes.py.
 """
 
 from __future__ import annotations
@@ -16,11 +16,13 @@ from foresight_pl.baselines.gauge import GaugeStyleBaseline
 from foresight_pl.baselines.logpzo import LogpZOBaseline
 from foresight_pl.baselines.rnd import RNDBaseline
 from foresight_pl.baselines.safe import SAFE_LR_GRID, SAFE_REG_GRID, SafeLSTMBaseline, SafeMLPBaseline
+from foresight_pl.baselines.surprise import SurpriseBaseline
 from foresight_pl.errors import ConfigError
 
 __all__ = [
     "BASELINES", "SAFE_LR_GRID", "SAFE_REG_GRID", "Baseline", "GaugeStyleBaseline", "LogpZOBaseline",
-    "ProbeBaseline", "RNDBaseline", "SafeLSTMBaseline", "SafeMLPBaseline", "create_baseline", "display_name",
+    "ProbeBaseline", "RNDBaseline", "SafeLSTMBaseline", "SafeMLPBaseline", "SurpriseBaseline", "create_baseline",
+    "display_name",
 ]  # fmt: skip
 
 
@@ -90,6 +92,7 @@ BASELINES: dict[str, tuple[type[Baseline], dict[str, Any], str]] = {
         "SAFE RND",
     ),
     "gauge": (GaugeStyleBaseline, {}, "Gauge-style"),
+    "surprise": (SurpriseBaseline, {}, "Surprise"),
     "probe_25": (ProbeBaseline, {"probe": "early-call probe (25 %)"}, "Probe @25 % (not online)"),
     "probe_50": (ProbeBaseline, {"probe": "mid-call probe (50 %)"}, "Probe @50 % (not online)"),
     "probe_100": (ProbeBaseline, {"probe": "last-call probe (100 %)"}, "Probe @100 % (not online)"),

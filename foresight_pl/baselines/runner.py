@@ -49,9 +49,17 @@ def resolve_auto_features(features_dir: str | Path | None, rollouts: str | Path 
 
 def check_baseline_config(b: Any, features_dir: str | Path | None = None, rollouts: str | Path | None = None) -> None:
     """ConfigError for an unknown baseline name or calibration; resolves features `auto` (in place)."""
-    from foresight_pl.baselines.methods import check_baseline_name
+    from foresight_pl.baselines.methods import BASELINES, check_baseline_name
 
     check_baseline_name(b.name)
+    required = getattr(BASELINES[b.name][0], "features", None)  # a method that reads one kind (surprise)
+    if required and b.features not in (AUTO, required):
+        raise ConfigError(
+            f"baseline {b.name!r} reads features {required!r}: set `features: {required}` (or auto), found "
+            f"{b.features!r} (hidden is the default when none is given)"
+        )
+    if required:
+        b.features = required
     if b.features == AUTO:
         b.features = resolve_auto_features(features_dir, rollouts) or AUTO
     if b.calibration is not None and b.calibration not in CALIBRATIONS:
@@ -71,12 +79,13 @@ def _episodes(cfg: Any, b: Any, fold: int, features_dir: Path, splits_file: Path
     kind = "policy" if b.features == AUTO and "policy" in index.feature_dims else b.features
     kind = "hidden" if kind == AUTO else kind
     from_rollouts = kind == PIXELS and PIXELS not in index.feature_dims
-    if not from_rollouts and kind not in index.feature_dims:
+    parts = kind.split("+")  # a combined kind ("predicted+hidden") is read as the per-call concatenation
+    if not from_rollouts and not set(parts) <= set(index.feature_dims):
         raise DataError(
             f"baseline {b.method_label!r}: feature kind {kind!r} is not in {features_dir}, which holds "
             f"{index.kinds}{' (pixels can also be pooled from the rollout frames)' if kind != PIXELS else ''}"
         )
-    if not from_rollouts and kind not in KINDS:
+    if not from_rollouts and not set(parts) <= set(KINDS):
         raise ConfigError(f"baseline {b.method_label!r}: feature kind {kind!r} is not readable; expected {KINDS}")
     dm = FeatureDataModule(
         str(features_dir), str(splits_file), round=fold, kind=index.kinds[0] if from_rollouts else kind
@@ -170,6 +179,7 @@ def run_baseline_fold(cfg: Any, b: Any, fold: int, features_dir: Path, splits_fi
         succ = [s for s, y in zip(calib_scores, calib_labels) if y == 0]
         calibration = b.calibration or method.calibration
         bands = _bands(cfg, label, fold, calibration, succ)
+        method.save(run_dir, bands)  # e.g. surprise.json for the online monitor
         t0 = time.perf_counter()
         test_scores = method.score(parts["test"])
         score_s = time.perf_counter() - t0

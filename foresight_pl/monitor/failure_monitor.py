@@ -46,7 +46,8 @@ class MonitorStep:
 
     Attributes:
         t: index of this call in the episode (0-based).
-        score: failure score s_t = sigmoid(logit) in [0, 1].
+        score: failure score s_t = sigmoid(logit) in [0, 1]; a head with ``emits_scores`` (SurpriseHead) gives
+            s_t itself.
         threshold: δ_t of the band (its last value beyond the calibrated horizon; +inf without a band).
         crossed: s_t ≥ δ_t at this call (not latched).
         alarm: the latched alarm: True from the first crossing on.
@@ -468,7 +469,7 @@ class FailureMonitor:
             t2 = time.perf_counter()
             timings["predictor"] = t2 - t1
         logit, head_state = self.head.step(x.to(self.dtype), self._head_state)
-        score = smooth_step(float(torch.sigmoid(logit.float())[0]), self._smoothed, self.score_smoothing)
+        score = smooth_step(self._score_of(logit), self._smoothed, self.score_smoothing)
         nonfinite = not math.isfinite(score)
         if nonfinite and self.on_nonfinite == "raise":
             raise DataError(
@@ -505,6 +506,10 @@ class FailureMonitor:
             alarm=self._first_alarm is not None,
             first_alarm_call=self._first_alarm,
         )
+
+    def _score_of(self, logit: torch.Tensor) -> float:
+        # A head that emits scores (surprise: unbounded departures, banded as they are) skips the sigmoid.
+        return float(logit[0]) if getattr(self.head, "emits_scores", False) else float(torch.sigmoid(logit.float())[0])
 
     def run_episode(
         self, frames: Any, chunks: Any, states: Any = None, episode_id: str | None = None
@@ -557,7 +562,7 @@ class FailureMonitor:
         with torch.no_grad():
             for x in features.to(device=self.device, dtype=self.dtype):
                 logit, self._head_state = self.head.step(x[None], self._head_state)
-                score = float(torch.sigmoid(logit.float())[0])
+                score = self._score_of(logit)
                 self._smoothed = smooth_step(score, self._smoothed, self.score_smoothing)
                 self._t += 1
 
