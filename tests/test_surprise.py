@@ -257,3 +257,42 @@ def test_load_surprise_refuses_bad_files(tmp_path):
     with pytest.raises(ConfigError, match="σ > 0"):
         SurpriseHead(2, [1.0], [0.0], "both")
     assert Path(p).is_file()
+
+
+def test_monitor_replay_cli_scores_a_surprise_json(tiny_rollouts, tmp_path, capsys):
+    from foresight_pl.cli import main as foresight
+    from foresight_pl.data.shards import iter_episodes
+    from foresight_pl.features.latents import extract_episode_features
+    from foresight_pl.monitor.failure_monitor import load_backbone
+    from foresight_pl.predictor.module import ACPredictorModule
+    from foresight_pl.predictor.tokens import build_backbone_from_config
+
+    # A real predictor checkpoint of the tiny config (random weights: surprise needs no trained predictor here)
+    config = Path(__file__).resolve().parents[1] / "configs/predictor/tiny.yaml"
+    torch.manual_seed(0)
+    ckpt = tmp_path / "predictor.ckpt"
+    module = ACPredictorModule(build_backbone_from_config(yaml.safe_load(config.read_text())))
+    torch.save({"state_dict": module.state_dict()}, ckpt)
+    backbone = load_backbone(ckpt, str(config))
+    eps = sorted(iter_episodes(tiny_rollouts), key=lambda e: e.num_calls)[:3]  # the shortest one is replayed
+    with torch.no_grad():  # the calibration profile from the first 16 calls of two episodes (held beyond)
+        feats = {e.episode_id: extract_episode_features(backbone, e.frames[:n], e.chunks[:n])
+                 for e, n in zip(eps, (None, 16, 16))}  # fmt: skip
+    x = {k: torch.cat([f["predicted"], f["hidden"]], 1) for k, f in feats.items()}
+    m = SurpriseBaseline(x[eps[0].episode_id].shape[1], direction="above")
+    m.fit([])
+    m.set_calibration([{"episode_id": e.episode_id, "label": 0, "x": x[e.episode_id]} for e in eps[1:]])
+    ref = m.score([{"episode_id": eps[0].episode_id, "x": x[eps[0].episode_id]}])[0]
+    profile = {**m.profile(), "bands": {"0.1": [float(np.quantile(ref, 0.7))] * 3}}
+    path = tmp_path / PROFILE_FILE
+    path.write_text(json.dumps(profile))
+    argv = ["monitor", "replay", "--predictor", str(ckpt), "--backbone-config", str(config), "--detector", str(path),
+            "--shards", str(tiny_rollouts), "--episode", eps[0].episode_id, "--alpha", "0.1"]  # fmt: skip
+    assert foresight(argv) == 0
+    out = capsys.readouterr().out
+    assert "SurpriseHead on predicted+hidden features" in out
+    rows = [line.split() for line in out.splitlines() if line.split() and line.split()[0].isdigit()]
+    online = np.array([float(r[1]) for r in rows])
+    np.testing.assert_allclose(online, ref, atol=2e-4)  # printed to 4 decimals
+    first = next(int(r[0]) for r in rows if "ALARM" in " ".join(r))
+    assert first == int(np.flatnonzero(ref >= profile["bands"]["0.1"][0])[0])

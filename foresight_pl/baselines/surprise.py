@@ -275,3 +275,22 @@ def load_surprise(path: str | Path, alpha: float | None = None) -> tuple[Surpris
     if not match:
         raise DataError(f"{p}: no band at α = {alpha}; calibrated α: {sorted(float(k) for k in bands)}")
     return head, np.array([float(v) for v in bands[match[0]]], dtype=np.float64)
+
+
+def surprise_monitor(
+    predictor_ckpt: str | Path | None,
+    profile: str | Path,
+    alpha: float | None = 0.1,
+    *,
+    backbone: Any = None,
+    **monitor_kwargs: Any,
+) -> Any:
+    """A FailureMonitor scoring surprise: the AC predictor checkpoint (or ``backbone``) + a fold's ``surprise.json``.
+
+    ``monitor_kwargs`` go to :class:`FailureMonitor` (device, dtype, frame_size, record_timings, on_nonfinite).
+    """
+    from foresight_pl.monitor.failure_monitor import FailureMonitor, load_backbone
+
+    head, delta = load_surprise(profile, alpha)
+    bb = load_backbone(predictor_ckpt, backbone)
+    return FailureMonitor(bb, head, delta, feature_kind=FEATURES, **monitor_kwargs)

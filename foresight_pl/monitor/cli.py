@@ -26,7 +26,8 @@ def _parser() -> ArgumentParser:
     rp.add_argument(
         "--detector", required=True, nargs="+",
         help="detector checkpoint with bands (FailureDetectorModule); several: the member checkpoints of a "
-        "cross-fitted / ensembled evaluation fold, scores averaged (needs --bands: that fold's bands.json)",
+        "cross-fitted / ensembled evaluation fold, scores averaged (needs --bands: that fold's bands.json); "
+        "or a fold's surprise.json (the surprise baseline: its profile and bands)",
     )  # fmt: skip
     rp.add_argument("--shards", required=True, help="rollout-shard directory or URL (index.json + *.tar)")
     rp.add_argument("--episode", required=True, help="episode id to replay (see `foresight data inspect`)")
@@ -101,23 +102,32 @@ def replay_main(args: Namespace) -> int:
         torch.set_num_threads(args.threads)
     if not 0.0 < args.alpha < 1.0 or math.isnan(args.alpha):
         raise ConfigError(f"--alpha: expected a significance level strictly between 0 and 1, found {args.alpha}")
-    monitor = FailureMonitor.from_checkpoints(
-        args.predictor,
-        args.detector[0] if len(args.detector) == 1 else args.detector,
-        alpha=args.alpha,
-        backbone=args.backbone_config,
-        bands=args.bands,
-        device=args.device,
-        dtype=getattr(torch, args.dtype),
-        frame_size=tuple(index.image_size),
-        record_timings=True,
-        on_nonfinite=args.on_nonfinite,
-        pixel_size=args.pixel_size,
-        edge_grid=args.edge_grid,
-    )
+    if len(args.detector) == 1 and str(args.detector[0]).endswith(".json"):  # a surprise.json (baselines/surprise.py)
+        from foresight_pl.baselines.surprise import surprise_monitor
+
+        monitor = surprise_monitor(
+            args.predictor, args.detector[0], args.alpha, backbone=args.backbone_config, device=args.device,
+            dtype=getattr(torch, args.dtype), frame_size=tuple(index.image_size), record_timings=True,
+            on_nonfinite=args.on_nonfinite,
+        )  # fmt: skip
+    else:
+        monitor = FailureMonitor.from_checkpoints(
+            args.predictor,
+            args.detector[0] if len(args.detector) == 1 else args.detector,
+            alpha=args.alpha,
+            backbone=args.backbone_config,
+            bands=args.bands,
+            device=args.device,
+            dtype=getattr(torch, args.dtype),
+            frame_size=tuple(index.image_size),
+            record_timings=True,
+            on_nonfinite=args.on_nonfinite,
+            pixel_size=args.pixel_size,
+            edge_grid=args.edge_grid,
+        )
     episode = next(iter_episodes(args.shards, [args.episode]))
     band = monitor.band
-    horizon = band.horizon if band is not None else 0
+    horizon = band.horizon if band is not None else (0 if monitor.delta is None else monitor.delta.size)
     print(
         f"episode {episode.episode_id}: task {episode.task}, policy {episode.policy}, label {episode.label} "
         f"({'failure' if episode.label else 'success'}), {episode.num_calls} calls; detector "
