@@ -296,3 +296,12 @@ def test_monitor_replay_cli_scores_a_surprise_json(tiny_rollouts, tmp_path, caps
     np.testing.assert_allclose(online, ref, atol=2e-4)  # printed to 4 decimals
     first = next(int(r[0]) for r in rows if "ALARM" in " ".join(r))
     assert first == int(np.flatnonzero(ref >= profile["bands"]["0.1"][0])[0])
+
+
+def test_the_head_keeps_its_profile_in_float64_under_a_float32_monitor():
+    # σ at its 1e-8 floor: a μ rounded to float32 would move z by ~10; the head keeps μ, σ in float64.
+    mu, sigma = np.array([2.5000001]), np.array([1e-8])
+    head = SurpriseHead(1, mu, sigma, "both").to(dtype=torch.float32)
+    x = torch.tensor([[[0.0, 0.0], [0.0, 1.5811388]]], dtype=torch.float64)  # e_1 = 1.5811388² ≈ 2.5
+    ref = surprise_scores(x[0].numpy(), mu, sigma, "both")
+    np.testing.assert_allclose(head(x)[0].numpy(), ref, rtol=1e-12)

@@ -194,7 +194,8 @@ class SurpriseHead(DetectorHead):
     """Surprise as a streaming head: x_t = [z_p(t), z_h(t)] -> s_t; state = (t, z_p(t−1)).
 
     ``emits_scores``: its outputs are the scores themselves (no sigmoid), so FailureMonitor compares them with
-    the band as they are. Arithmetic in float64 whatever the module's dtype, as the offline scores.
+    the band as they are. Arithmetic in float64 whatever the module's dtype (μ, σ are kept in float64), as the
+    offline scores.
     """
 
     name = "surprise"
@@ -213,8 +214,9 @@ class SurpriseHead(DetectorHead):
         self.latent_dim = int(latent_dim)
         self.input_dim = 2 * self.latent_dim
         self.direction = direction
-        self.register_buffer("mu", mu_t)
-        self.register_buffer("sigma", sigma_t)
+        # Plain float64 attributes, not buffers: FailureMonitor's .to(dtype=float32) must not round μ, σ (with σ
+        # at its 1e-8 floor a rounded μ would move z by ~10); moved to the input's device when used.
+        self.mu, self.sigma = mu_t, sigma_t
 
     @classmethod
     def from_profile(cls, profile: Mapping[str, Any]) -> SurpriseHead:
@@ -224,8 +226,10 @@ class SurpriseHead(DetectorHead):
         return cls(int(profile["latent_dim"]), profile["mu"], profile["sigma"], str(profile["direction"]))
 
     def _dep(self, e: torch.Tensor, t: torch.Tensor | int) -> torch.Tensor:
+        if self.mu.device != e.device:
+            self.mu, self.sigma = self.mu.to(e.device), self.sigma.to(e.device)
         idx = torch.clamp(torch.as_tensor(t, device=e.device) - 1, max=self.mu.numel() - 1)
-        z = (e - self.mu.double()[idx]) / self.sigma.double()[idx]
+        z = (e - self.mu[idx]) / self.sigma[idx]
         if self.direction == "both":
             return z.abs()
         return torch.clamp(z if self.direction == "above" else -z, min=0.0)
