@@ -24,7 +24,7 @@ import foresight_pl
 PACKAGE = Path(foresight_pl.__file__).resolve().parent
 
 #: Layer of each top-level part of foresight_pl: a module may import its own layer's or a lower one's.
-#: Side by side (same rank, never importing each other): detectors and baselines; the bottom row.
+#: Side by side (same rank, never importing each other): evaluation and testing; the bottom row.
 LAYERS = {
     "errors": 0,
     "io": 1,
@@ -36,20 +36,22 @@ LAYERS = {
     "predictor": 4,
     "features": 5,
     "detectors": 6,
-    "baselines": 6,
-    "testing": 7,
-    "evaluation": 7,
-    "monitor": 8,
-    "serve": 9,
-    "demo": 10,
-    "cli": 10,
-    "__main__": 11,
+    "baselines": 7,
+    "testing": 8,
+    "evaluation": 8,
+    "monitor": 9,
+    "serve": 10,
+    "demo": 11,
+    "cli": 11,
+    "__main__": 12,
 }
 #: Upward imports the rule allows, each with its reason.
 ALLOWED_UPWARD = {
     # The one ROC computation: SAFE-style baselines select their epoch by the validation ROC-AUC exactly as
     # the report computes it (evaluation/metrics.py is numpy maths that imports nothing above conformal/).
     ("foresight_pl.baselines.base", "foresight_pl.evaluation.metrics"),
+    # Surprise's `auto` direction is chosen on train + val by that same ROC-AUC.
+    ("foresight_pl.baselines.surprise", "foresight_pl.evaluation.metrics"),
 }
 
 
