@@ -121,7 +121,7 @@ def run_probes(features: Path, kind: str, splits_file: Path, cfg, probe_parts: l
 
 
 def head_templates(cfg) -> dict[str, Any]:
-    """head name -> the config's first method with that head (its head_args and detector overrides)."""
+    """head name -> the config's first method with that head (its head_kwargs and detector overrides)."""
     found: dict[str, Any] = {}
     for m in cfg.methods:
         found.setdefault(m.head, m)
@@ -261,7 +261,7 @@ def main(argv: list[str] | None = None) -> int:
             gcfg.features = str(d)
             templates = {(h, k): method_template(cfg, h, k) for k in group_kinds for h in heads}
             gcfg.methods = [
-                MethodConfig(head=h, features=k, head_args=dict(t.head_args), detector=dict(t.detector))
+                MethodConfig(head=h, features=k, head_kwargs=dict(t.head_kwargs), detector=dict(t.detector))
                 for (h, k), t in templates.items()
             ]
             gcfg.figure_methods = None

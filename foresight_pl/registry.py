@@ -218,7 +218,7 @@ def _resolve_arg(key: str, value: str) -> str:
 
     import yaml
 
-    if key == "--config" and Path(value).is_file():
+    if key == "--config" and "\n" not in value and len(value) < 4096 and Path(value).is_file():  # not YAML text
         raw = yaml.safe_load(Path(value).read_text())
         resolved = resolve_class_paths(raw)
         return value if resolved == raw else yaml.safe_dump(resolved, sort_keys=False)

@@ -22,7 +22,7 @@ def test_evaluate_fits_bands_with_the_configured_settings_on_smoothed_scores(tmp
 
     features, splits = feature_set("bandset", num_episodes=96, dim=5, seed=4)
     method = MethodConfig(
-        head="binned_linear", features="hidden", head_args={"num_bins": 2},
+        head="binned_linear", features="hidden", head_kwargs={"num_bins": 2},
         detector={"module_args": {"score_smoothing": 0.5}},
     )  # fmt: skip
     cfg = EvalConfig(
@@ -65,7 +65,7 @@ def test_evaluate_band_scheme_jackknife_reaches_every_band(tmp_path, feature_set
     features, splits = feature_set("bandjk", num_episodes=96, dim=5, seed=5)
     cfg = EvalConfig(
         features=str(features), splits=str(splits), output_dir=str(tmp_path / "eval"), folds=[0], alphas=[0.2, 0.5],
-        methods=[MethodConfig(head="binned_linear", features="hidden", head_args={"num_bins": 2})], figures=False,
+        methods=[MethodConfig(head="binned_linear", features="hidden", head_kwargs={"num_bins": 2})], figures=False,
         progress=False, modulation="std", band_scheme="jackknife",
         detector=DetectorTrainingConfig(max_epochs=2, batch_size=8, lr=1e-2, num_threads=1),
     )  # fmt: skip

@@ -228,7 +228,7 @@ def evaluated(data):
     baselines.append({"name": "probe_max", "features": "pixels", "args": {"pixels_grid": 2}})
     baselines.append({"name": "rnd", "features": "hidden", "calibration": "max", "label": "RND max-CP",
                       "args": SMALL["rnd"]})  # fmt: skip
-    methods = [{"head": "mlp", "features": "hidden", "head_args": {"hidden_dim": 8}}]
+    methods = [{"head": "mlp", "features": "hidden", "head_kwargs": {"hidden_dim": 8}}]
     path = root / "all.yaml"
     path.write_text(yaml.safe_dump(_cfg(root, splits_file, baselines, methods) | {"folds": [0]}))
     printed = io.StringIO()

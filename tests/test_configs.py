@@ -8,6 +8,7 @@ import pytest
 import yaml
 
 from foresight_pl.cli import main
+from foresight_pl.trainer.config_base import load_config
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 # folder -> the verb that reads its files; demo/ files are overlays on the tiny config of their stage.
@@ -60,4 +61,4 @@ def test_config_parses_with_print_config(path, capsys):
     out, err = capsys.readouterr()
     assert code in (0, None), err[-2000:]
     resolved = yaml.safe_load(out)
-    _same(yaml.safe_load(path.read_text()), resolved, path.name)
+    _same(load_config(path), resolved, path.name)  # a `base:` file's keys under the file's own

@@ -84,7 +84,8 @@ def test_evaluate_stage_from_prepared_features(tmp_path, capsys):
     assert run["config"]["detector"]["max_epochs"] == 1
     assert (run["config"]["modulation"], run["config"]["split_fraction"]) == ("std", 0.5)
     for m in run["config"]["methods"]:
-        assert m["head_args"] == {"num_bins": 8} if m["head"] == "binned_linear" else m["head_args"]["hidden_dim"] == 64
+        kwargs = m["head_kwargs"]
+        assert kwargs == {"num_bins": 8} if m["head"] == "binned_linear" else kwargs["hidden_dim"] == 64
         # binned_linear alone is scored by the smoothed per-call probability (cpu_small's small-data choice)
         smoothing = m["detector"].get("module_args", {}).get("score_smoothing")
         assert smoothing == (0.3 if m["head"] == "binned_linear" else None)

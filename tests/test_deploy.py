@@ -17,7 +17,7 @@ def _config(*binned_linear: tuple[str, str]) -> str:
     rows = "".join(
         f"""  - head: binned_linear
     features: {kind}
-    head_args: {{num_bins: 4}}
+    head_kwargs: {{num_bins: 4}}
     detector: {{batch_size: 4096, weight_decay: 1.0e-4, max_epochs: 3, patience: 2, {extra},
                module_args: {{optimizer: lbfgs}}}}
 """
@@ -25,7 +25,7 @@ def _config(*binned_linear: tuple[str, str]) -> str:
     )
     return (
         "alphas: [0.2, 0.5]\nband_scheme: jackknife\nmethods:\n" + rows
-        + "  - {head: mlp, features: predicted, head_args: {hidden_dim: 8}}\ndetector: {num_threads: 1}\n"
+        + "  - {head: mlp, features: predicted, head_kwargs: {hidden_dim: 8}}\ndetector: {num_threads: 1}\n"
     )  # fmt: skip
 
 

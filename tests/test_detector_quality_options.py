@@ -129,7 +129,7 @@ def test_patience_stops_evaluation_fits_early(tmp_path, feats, one_thread):
     features, splits = feats
     cfg = EvalConfig(
         features=str(features), splits=str(splits), output_dir=str(tmp_path / "eval"), folds=[0],
-        alphas=[0.2, 0.5], methods=[MethodConfig(head="mlp", features="predicted", head_args={"hidden_dim": 8})],
+        alphas=[0.2, 0.5], methods=[MethodConfig(head="mlp", features="predicted", head_kwargs={"hidden_dim": 8})],
         detector=DetectorTrainingConfig(max_epochs=60, patience=2, batch_size=8, lr=1e-2, num_threads=1),
         figures=False, progress=False,
     )  # fmt: skip
@@ -222,7 +222,7 @@ def test_refit_on_val_trains_on_train_and_val_for_the_selected_epochs(tmp_path, 
     def run(refit: bool, out: str) -> dict:
         cfg = EvalConfig(
             features=str(features), splits=str(splits), output_dir=str(tmp_path / out), folds=[0], alphas=[0.2, 0.5],
-            methods=[MethodConfig(head="mlp", features="predicted", head_args={"hidden_dim": 8})],
+            methods=[MethodConfig(head="mlp", features="predicted", head_kwargs={"hidden_dim": 8})],
             detector=DetectorTrainingConfig(max_epochs=8, batch_size=8, lr=1e-2, num_threads=1, refit_on_val=refit),
             figures=False, progress=False,
         )  # fmt: skip

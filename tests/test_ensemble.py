@@ -67,7 +67,7 @@ def test_ensemble_evaluation_averages_members_selected_on_their_own_parts(tmp_pa
     features, splits_path = feature_set("ensemble", num_episodes=48, dim=6, seed=0)
     cfg = EvalConfig(
         features=str(features), splits=str(splits_path), output_dir=str(tmp_path / "eval"), folds=[0],
-        alphas=[0.2, 0.5], methods=[MethodConfig(head="mlp", features="predicted", head_args={"hidden_dim": 8})],
+        alphas=[0.2, 0.5], methods=[MethodConfig(head="mlp", features="predicted", head_kwargs={"hidden_dim": 8})],
         detector=DetectorTrainingConfig(max_epochs=4, batch_size=8, lr=1e-2, num_threads=1, ensemble=3),
         figures=False, progress=False,
     )  # fmt: skip
@@ -145,7 +145,7 @@ def test_cross_fit_evaluation_calibrates_on_every_pool_success_out_of_fold(tmp_p
     cfg = EvalConfig(
         features=str(features), splits=str(splits_path), output_dir=str(tmp_path / "eval"), folds=[0],
         alphas=[0.2, 0.5], band_scheme="jackknife",
-        methods=[MethodConfig(head="mlp", features="predicted", head_args={"hidden_dim": 8})],
+        methods=[MethodConfig(head="mlp", features="predicted", head_kwargs={"hidden_dim": 8})],
         detector=DetectorTrainingConfig(
             max_epochs=3, batch_size=8, lr=1e-2, num_threads=1, cross_fit=4, refit_on_val=True
         ),
@@ -259,7 +259,7 @@ def test_train_only_episodes_train_every_member_and_never_select_or_calibrate(tm
     cfg = EvalConfig(
         features=str(tmp_path / "f"), splits=str(splits_path), output_dir=str(tmp_path / "eval"), folds=[0],
         alphas=[0.2], band_scheme="jackknife",
-        methods=[MethodConfig(head="mlp", features="predicted", head_args={"hidden_dim": 8})],
+        methods=[MethodConfig(head="mlp", features="predicted", head_kwargs={"hidden_dim": 8})],
         detector=DetectorTrainingConfig(max_epochs=2, batch_size=8, lr=1e-2, num_threads=1, cross_fit=3),
         figures=False, progress=False,
     )  # fmt: skip
@@ -298,7 +298,7 @@ def test_train_only_weight_reaches_the_fit(tmp_path, one_thread):
     splits_path = splits.to_path(tmp_path / "splits.json")
     cfg = EvalConfig(
         features=str(tmp_path / "f"), splits=str(splits_path), output_dir=str(tmp_path / "eval"), folds=[1],
-        alphas=[0.2], methods=[MethodConfig(head="mlp", features="predicted", head_args={"hidden_dim": 4})],
+        alphas=[0.2], methods=[MethodConfig(head="mlp", features="predicted", head_kwargs={"hidden_dim": 4})],
         detector=DetectorTrainingConfig(max_epochs=1, batch_size=8, num_threads=1, train_only_weight=0.25),
         figures=False, progress=False,
     )  # fmt: skip

@@ -60,8 +60,8 @@ def _config(tmp_path: Path, features: Path, splits: Path, **extra) -> Path:
         "output_dir": str(tmp_path / "eval"),
         "alphas": [0.1, 0.2, 0.3, 0.5],
         "methods": [
-            {"head": "mlp", "features": "predicted", "head_args": {"hidden_dim": 16}},
-            {"head": "transformer", "features": "hidden", "head_args": {"hidden_dim": 16, "num_heads": 2,
+            {"head": "mlp", "features": "predicted", "head_kwargs": {"hidden_dim": 16}},
+            {"head": "transformer", "features": "hidden", "head_kwargs": {"hidden_dim": 16, "num_heads": 2,
                                                                           "ff_dim": 32}},
         ],
         "detector": {"max_epochs": 3, "batch_size": 8, "lr": 1e-2, "num_threads": 1},

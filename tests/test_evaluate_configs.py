@@ -72,7 +72,7 @@ def test_few_hundred_rollouts_overlay_changes_only_what_it_says():
         assert det.module_args.get("score_smoothing") is None  # the raw per-call score at this size
         if m.head == "binned_linear":  # 16 bins on z, 8 beside the 768 pooled-pixel inputs
             frame = {"pixels", "edges"} & set(m.features.split("+"))
-            assert m.head_args == {"num_bins": 8 if frame else 16}
+            assert m.head_kwargs == {"num_bins": 8 if frame else 16}
             assert det.module_args["optimizer"] == "lbfgs"
     # the rest of cpu_small is untouched
     # the band: cpu_small's std / 0.5, with the split again (the jackknife helps only with ~10 successes)
@@ -162,11 +162,11 @@ def test_detection_quality_benchmark_runs_each_kind_with_the_configs_own_setting
          "--config", str(ROOT / "configs/eval/overlays/few_hundred_rollouts.yaml")]
     )  # fmt: skip
     template = bench.method_template
-    bins = {k: template(cfg, "binned_linear", k).head_args["num_bins"] for k in ("hidden", "hidden+pixels")}
+    bins = {k: template(cfg, "binned_linear", k).head_kwargs["num_bins"] for k in ("hidden", "hidden+pixels")}
     assert bins == {"hidden": 16, "hidden+pixels": 8}  # the overlay's own row for each kind
-    assert bench.method_template(cfg, "binned_linear", "pixels").head_args == {"num_bins": 8}
+    assert bench.method_template(cfg, "binned_linear", "pixels").head_kwargs == {"num_bins": 8}
     unlisted = bench.method_template(cfg, "binned_linear", "predicted+hidden")
-    assert unlisted.features == "predicted" and unlisted.head_args == {"num_bins": 16}  # the head's first row
+    assert unlisted.features == "predicted" and unlisted.head_kwargs == {"num_bins": 16}  # the head's first row
     assert bench.method_template(cfg, "my_head", "hidden").head == "my_head"  # a head the config lacks: plain
     # the probes learn from what the heads learn from: calib too once a head is cross-fitted (cpu_small)
     small = parse_eval_config(["--config", str(ROOT / "configs/eval/cpu_small.yaml")])
@@ -187,7 +187,7 @@ def test_success_deviation_overlay_changes_only_the_binned_linear_read_out():
     for m, b in zip(cfg.methods, base.methods):
         det, bdet = cfg.method_detector(m), base.method_detector(b)
         if m.head == "binned_linear":
-            assert m.head_args == {**b.head_args, "success_deviation": True}
+            assert m.head_kwargs == {**b.head_kwargs, "success_deviation": True}
             assert det.weight_decay == 1e-3 and bdet.weight_decay == 1e-4
             assert {**vars(det), "weight_decay": 0} == {**vars(bdet), "weight_decay": 0}  # cross_fit, refit, lbfgs kept
         else:

@@ -141,9 +141,9 @@ def test_evaluate_trains_each_method_with_its_own_detector_settings(tmp_path, fe
 
     features, splits = feats
     methods = [
-        MethodConfig(head="binned_linear", features="hidden", name="adam", head_args={"num_bins": 2}),
+        MethodConfig(head="binned_linear", features="hidden", name="adam", head_kwargs={"num_bins": 2}),
         MethodConfig(
-            head="binned_linear", features="hidden", name="lbfgs", head_args={"num_bins": 2},
+            head="binned_linear", features="hidden", name="lbfgs", head_kwargs={"num_bins": 2},
             detector={"batch_size": 1000, "weight_decay": 1e-3, "max_epochs": 3, "module_args": {"optimizer": "lbfgs"}},
         ),
     ]  # fmt: skip

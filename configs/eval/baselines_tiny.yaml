@@ -11,12 +11,12 @@ folds: [0, 1, 2]                    # rounds to run; round r trains/calibrates o
 alphas: [0.02, 0.05, 0.10, 0.15, 0.20, 0.25, 0.30, 0.35, 0.40, 0.45, 0.50, 0.60, 0.70, 0.80, 0.90]  # paper grid
 quantile: finite_sample             # band quantile: finite_sample (⌈(n+1)(1−α)⌉-th, guarantee) | linear (reference code)
 methods:                            # the Foresight heads (as configs/demo/eval.yaml: width 64)
-  - {head: mlp, features: predicted, head_args: {hidden_dim: 64}}          # per-call MLP on z_p
-  - {head: lstm, features: predicted, head_args: {hidden_dim: 64}}         # LSTM on z_p
-  - {head: transformer, features: predicted, head_args: {hidden_dim: 64, ff_dim: 256}}  # the paper's method
-  - {head: mlp, features: hidden, head_args: {hidden_dim: 64}}             # ablation: the same heads on z_h
-  - {head: lstm, features: hidden, head_args: {hidden_dim: 64}}
-  - {head: transformer, features: hidden, head_args: {hidden_dim: 64, ff_dim: 256}}
+  - {head: mlp, features: predicted, head_kwargs: {hidden_dim: 64}}          # per-call MLP on z_p
+  - {head: lstm, features: predicted, head_kwargs: {hidden_dim: 64}}         # LSTM on z_p
+  - {head: transformer, features: predicted, head_kwargs: {hidden_dim: 64, ff_dim: 256}}  # the paper's method
+  - {head: mlp, features: hidden, head_kwargs: {hidden_dim: 64}}             # ablation: the same heads on z_h
+  - {head: lstm, features: hidden, head_kwargs: {hidden_dim: 64}}
+  - {head: transformer, features: hidden, head_kwargs: {hidden_dim: 64, ff_dim: 256}}
 baselines:                          # name: registry key; features: auto = policy if the shards carry it, else hidden
   # SAFE-MLP: per-call MLP, cumulative score; official: hidden 256, 1000 epochs, lr 1e-3, batch 512 (sweep: true
   # runs SAFE's lr × λ_reg grid, picked by val ROC-AUC); here width 64, 150 epochs, val every 10 epochs.

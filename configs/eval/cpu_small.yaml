@@ -14,13 +14,10 @@ quantile: finite_sample             # band quantile: finite_sample (⌈(n+1)(1�
 modulation: std                     # band width σ_t: std (pointwise std over set A) | tfunc (reference); docs/quality.md round 5
 split_fraction: 0.5                 # with band_scheme split: calib successes giving μ_t, σ_t (set A; the rest give q̂); 0.3 = reference
 band_scheme: jackknife              # every calib success gives μ_t, σ_t and a leave-one-out score (docs/conformal.md; quality.md round 7) | split (paper)
-methods:                            # heads × feature kinds ("a+b": concatenated per call), identical splits; width 64
-  - {head: mlp, features: predicted, head_args: {hidden_dim: 64}}
-  - {head: lstm, features: predicted, head_args: {hidden_dim: 64}}
-  - {head: transformer, features: predicted, head_args: {hidden_dim: 64, ff_dim: 256}}
-  - {head: mlp, features: hidden, head_args: {hidden_dim: 64}}
-  - {head: lstm, features: hidden, head_args: {hidden_dim: 64}}
-  - {head: transformer, features: hidden, head_args: {hidden_dim: 64, ff_dim: 256}}
+head_defaults:                      # per head, what each of its methods below starts from (a method's own keys override)
+  mlp: {head_kwargs: {hidden_dim: 64}}                     # width 64 for every Adam head
+  lstm: {head_kwargs: {hidden_dim: 64}}
+  transformer: {head_kwargs: {hidden_dim: 64, ff_dim: 256}}
   # binned_linear: a linear read-out per 1/8 of a rollout (docs/quality.md: best on the sim data), fitted to the
   # optimum of its convex loss by full-batch L-BFGS (all training episodes in one batch, L2 λ 1e-4), then refitted
   # on train + val for the selected epoch count; its score is the causal average s̃_t = 0.3·s_t + 0.7·s̃_{t−1} of
@@ -28,46 +25,40 @@ methods:                            # heads × feature kinds ("a+b": concatenate
   # few hundred rollouts configs/eval/overlays/few_hundred_rollouts.yaml turns it off). It is cross-fitted in 5
   # parts (cross_fit: 5; docs/evaluation.md): every non-test rollout calibrates the band once, scored by the one
   # member that never saw it, so the band rests on ~50 successes instead of the calib part's ~12 (docs/quality.md
-  # round 8: BalAcc up on 13 of 15 cells at 150 rollouts). The `detector:` keys override the shared ones below
-  # for it only.
-  - head: binned_linear
-    features: predicted
-    head_args: {num_bins: 8}
-    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, cross_fit: 5, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
-  - head: binned_linear
-    features: hidden
-    head_args: {num_bins: 8}
-    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, cross_fit: 5, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
+  # round 8: BalAcc up on 13 of 15 cells at 150 rollouts).
+  binned_linear:
+    head_kwargs: {num_bins: 8}      # 8 read-outs per rollout
+    detector:                       # overrides of the shared `detector` below, for binned_linear only
+      batch_size: 4096              # every training episode in one batch (full-batch L-BFGS)
+      weight_decay: 1.0e-4          # L2 λ of the convex read-out
+      patience: 8                   # L-BFGS epochs converge fast
+      refit_on_val: true            # refit on train + val for the selected epoch count
+      cross_fit: 5                  # cross-fitted calibration in 5 parts
+      module_args: {optimizer: lbfgs, score_smoothing: 0.3}  # merged over the shared module_args
+methods:                            # heads × feature kinds ("a+b": concatenated per call), identical splits
+  - {head: mlp, features: predicted}
+  - {head: lstm, features: predicted}
+  - {head: transformer, features: predicted}
+  - {head: mlp, features: hidden}
+  - {head: lstm, features: hidden}
+  - {head: transformer, features: hidden}
+  - {head: binned_linear, features: predicted}
+  - {head: binned_linear, features: hidden}
   # the same head on the 8 x 8 pooled frame alone (features from configs/extract/cpu_small.yaml, which writes
   # `pixels`): a reference input, not the world model; docs/quality.md round 7: the best ROC-AUC at 150 sim
   # rollouts on two of three tasks (on the third z is better)
-  - head: binned_linear
-    features: pixels
-    head_args: {num_bins: 8}
-    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, cross_fit: 5, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
+  - {head: binned_linear, features: pixels}
   # ... and on z_p / z_h beside the pooled frame (docs/quality.md round 6: BalAcc ≥ 0.85 on every sim task from
   # ~600 rollouts, level with z alone at 150)
-  - head: binned_linear
-    features: predicted+pixels
-    head_args: {num_bins: 8}
-    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, cross_fit: 5, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
-  - head: binned_linear
-    features: hidden+pixels
-    head_args: {num_bins: 8}
-    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, cross_fit: 5, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
+  - {head: binned_linear, features: predicted+pixels}
+  - {head: binned_linear, features: hidden+pixels}
   # ... and on the frame's colour edges (`edges`: the colour structure tensor averaged over 8 x 8 cells, which
   # configs/extract/cpu_small.yaml writes; docs/quality.md round 11: a cube in a bin of another colour changes
   # hue where one in its own bin changes brightness, which cell means blur away), alone and beside the pooled
   # frame: at 150 sim rollouts bins 0.80 -> 0.94 (BalAcc 0.76 -> 0.90); stack 0.925, upright 0.942, level with the
   # pooled frame there
-  - head: binned_linear
-    features: edges
-    head_args: {num_bins: 8}
-    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, cross_fit: 5, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
-  - head: binned_linear
-    features: pixels+edges
-    head_args: {num_bins: 8}
-    detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, cross_fit: 5, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
+  - {head: binned_linear, features: edges}
+  - {head: binned_linear, features: pixels+edges}
 detector:                           # training of every detector (FailureDetectorModule + FeatureDataModule)
   max_epochs: 60                    # upper bound; patience below ends most fits earlier
   patience: 15                      # stop after 15 epochs without a better val/auroc (the best epoch is kept)

@@ -7,69 +7,24 @@
 # SmolVLA (50-action chunks) pass --model.init_args.backbone.init_args.chunk_len=50. A wrong value stops
 # the run before training with a ConfigError naming both numbers.
 #   foresight fit --config configs/predictor/real_reactorx.yaml --data.shards DIR [--data.round R]
-seed_everything: 0                 # same predictor init on every rank and every run
-trainer:
-  accelerator: gpu                 # cuda; "cpu" works but a ViT-g encoder is far too slow there
-  devices: 2                       # the paper uses 2 GPUs for the real-robot data
-  strategy: ddp                    # one process per GPU; shards are split by rank
-  precision: bf16-mixed            # bf16 autocast with fp32 weights, as V-JEPA 2-AC trains
-  max_epochs: 200                  # paper: 200 epochs in total (the cosine reaches 0 at the last step)
-  gradient_clip_val: 1.0           # clip the global gradient norm at 1 (V-JEPA 2 recipes clip near 1)
-  log_every_n_steps: 10            # how often step losses and the LR are written
-  check_val_every_n_epoch: 5       # held-out loss every 5 epochs
-  num_sanity_val_steps: 1          # one validation batch before training catches data errors early
+base: paper_base.yaml              # the shared recipe; the keys below override it (docs/predictor.md)
+trainer:                           # overrides of the base, key by key (lists such as callbacks are replaced)
   default_root_dir: runs/predictor/real_reactorx   # where logs and checkpoints go
-  logger:
-    class_path: lightning.pytorch.loggers.CSVLogger   # metrics.csv under save_dir/name/version_N
-    init_args:
+  logger:                          # the base's CSVLogger
+    init_args:                     # its arguments
       save_dir: runs/predictor/real_reactorx   # the logger's directory
-      name: logs                       # metrics in save_dir/logs/version_N/metrics.csv
-  callbacks:
-    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
-      init_args:
-        monitor: val/loss          # keep the checkpoint with the lowest held-out loss ...
-        mode: min                  # lower val/loss is better
-        save_top_k: 1              # keep one best checkpoint
-        save_last: true            # ... and last.ckpt, which --ckpt_path resumes from
-        filename: best             # best.ckpt
-model:
-  class_path: foresight_pl.predictor.module.ACPredictorModule
-  init_args:
-    backbone:
-      class_path: foresight_pl.backbones.vjepa2.backbone.VJEPA2Backbone
-      init_args:
-        preset: vit_giant          # ViT-g/16 encoder, 1408-D tokens, 256 per 256x256 frame (frozen)
-        checkpoint: checkpoints/vjepa2-ac-vitg.pt   # encoder weights (its "encoder" key); paper's start point
-        checkpoint_key: encoder    # what the hub loads
-        predictor_preset: ac_vitg  # 24 layers, width 1024, 16 heads (305 M parameters with ViT-g)
-        predictor_checkpoint: null # null: predictor trained from scratch, as in the paper
+model:                             # the base's ACPredictorModule
+  init_args:                       # its arguments
+    backbone:                      # the base's V-JEPA 2 backbone
+      init_args:                   # its arguments
         action_dim: 7              # ReactorX joint/gripper actions (checked against the shards' index.json)
         chunk_len: 100             # ACT actions per chunk (checked against the shards' index.json)
-        action_token: flatten      # one action token = Linear over the whole 100x7 chunk
-        use_state: false           # no proprioception token (the detector watches images + actions)
-        context_len: 8             # window of 8 policy calls, as at extraction time
-        img_size: 256              # frames are resized/cropped to 256x256
         activation_checkpointing: false  # batch 16 per GPU fits without recomputation
-        encode_batch_frames: 512   # encode at most 512 frames at once (bounds encoder activation memory)
-    rollout_steps: 2               # n of the autoregressive rollout loss
     lr: 5.0e-5                     # peak learning rate (paper, real robots)
     start_lr: 5.0e-6               # learning rate at step 0 (linear warm-up to lr)
-    final_lr: 0.0                  # cosine annealing to 0
-    warmup_epochs: 10              # paper: 10 warm-up epochs (converted to steps from the loader length)
-    weight_decay: 0.04             # on weight matrices; biases and norms get none
-    betas: [0.9, 0.999]            # AdamW betas
-    eps: 1.0e-8                    # AdamW epsilon
-    save_encoder: false            # checkpoints hold only the predictor (the encoder comes from `checkpoint`)
-data:
-  class_path: foresight_pl.predictor.datamodule.RolloutDataModule
-  init_args:
+data:                              # the base's RolloutDataModule
+  init_args:                       # its arguments
     shards: data/real_reactorx/rollouts   # rollout shards (index.json + *.tar); override with --data.shards
-    clip_len: 8                    # K consecutive policy calls per training clip
-    stride: null                   # null = clip_len: non-overlapping windows (plus one clip ending at the last call)
     batch_size: 16                 # clips per GPU: 2 x 16 = the paper's effective batch of 32
     num_workers: 4                 # decode + preprocess workers per GPU
-    round: 0                       # cross-validation round: fold 0 is the test set and is never read
-    train_parts: [train, calib]    # all non-test episodes but the held-out ones (DESIGN §3.3)
-    val_parts: [val]               # held-out episodes for the validation loss, each clip once
-    short_episodes: error          # an episode shorter than clip_len stops the run with its id ("skip" to leave it out)
     shuffle_buffer: 256            # clips in each worker's shuffle buffer (the data sets are small)

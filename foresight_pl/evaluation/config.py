@@ -2,15 +2,20 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields, replace
+import dataclasses
+import itertools
+import typing
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
 from foresight_pl.conformal.alphas import PAPER_ALPHAS, check_alphas
 from foresight_pl.conformal.functional import SCHEMES
 from foresight_pl.errors import ConfigError
+from foresight_pl.evaluation.options import check_config_tree, check_keys, check_typed, parameters
 
 FEATURE_KINDS = ("predicted", "hidden", "policy", "pixels", "edges")
+HEAD_DEFAULT_KEYS = ("head_kwargs", "detector")  # what `head_defaults[head]` may set for that head's methods
 
 
 @dataclass
@@ -27,22 +32,11 @@ class MethodConfig:
     """Row label in the results table; defaults to `<head>/<features>`."""
     head_kwargs: dict[str, Any] = field(default_factory=dict)
     """Keyword arguments of the head besides input_dim (e.g. hidden_dim, num_layers, dropout): the same
-    name and meaning as FailureDetectorModule's `head_kwargs`."""
-    head_args: dict[str, Any] = field(default_factory=dict)
-    """Older name of `head_kwargs`, still accepted (give one of the two)."""
+    name and meaning as FailureDetectorModule's `head_kwargs`; merged key by key over `head_defaults[head]`."""
     detector: dict[str, Any] = field(default_factory=dict)
     """This method's overrides of the shared `detector` settings, same keys (e.g. {batch_size: 4096,
-    weight_decay: 1.0e-4, module_args: {optimizer: lbfgs}}); module_args are merged key by key."""
-
-    def __post_init__(self) -> None:
-        if self.head_args and self.head_kwargs and self.head_args != self.head_kwargs:
-            raise ConfigError(
-                f"evaluate method {self.label!r}: give head_kwargs or its older name head_args, not both "
-                f"(found head_kwargs={self.head_kwargs}, head_args={self.head_args})"
-            )
-        merged = dict(self.head_kwargs or self.head_args)
-        # Both attributes hold the merged arguments, so either name reads the same.
-        self.head_kwargs, self.head_args = merged, dict(merged)
+    weight_decay: 1.0e-4, module_args: {optimizer: lbfgs}}); merged key by key over `head_defaults[head]`, and
+    module_args merged key by key at every level."""
 
     @property
     def label(self) -> str:
@@ -170,6 +164,9 @@ class EvalConfig:
     """split: sets A / B (the paper, finite-sample guarantee); jackknife: leave-one-out, all successes in both."""
     detector: DetectorTrainingConfig = field(default_factory=DetectorTrainingConfig)
     """Detector training settings shared by every method."""
+    head_defaults: dict[str, dict[str, Any]] = field(default_factory=dict)
+    """Per head name, what every method of that head starts from: {head_kwargs: {...}, detector: {...}} (the
+    method's own keys override them key by key; docs/evaluation.md). A later --config replaces the whole table."""
     predictor: PredictorConfig = field(default_factory=PredictorConfig)
     """Source of the features (given checkpoint or per-fold retraining)."""
     figures: bool = True
@@ -184,9 +181,12 @@ class EvalConfig:
         return method_detector(self.detector, method)
 
     def validate(self) -> EvalConfig:
-        """Check values that the types alone do not; raises ConfigError."""
+        """Apply `head_defaults` to the methods and check every value, typed keys first; raises ConfigError."""
         if not self.features:
             raise ConfigError("evaluate config: `features` (feature-shard directory) is required, found nothing")
+        check_head_defaults(self.head_defaults)
+        self.methods = [with_head_defaults(m, self.head_defaults) for m in self.methods]
+        check_methods(self)
         if not self.methods and not self.baselines:
             raise ConfigError("evaluate config: `methods` or `baselines` must list at least one method, found none")
         self.alphas = list(check_alphas(self.alphas, "evaluate config `alphas`"))
@@ -237,36 +237,66 @@ class EvalConfig:
         )
 
 
+def with_head_defaults(method: MethodConfig, defaults: dict[str, dict[str, Any]]) -> MethodConfig:
+    """A method with its head's `head_defaults` under its own head_kwargs / detector keys."""
+    base = defaults.get(method.head, {})
+    head_kwargs = {**base.get("head_kwargs", {}), **method.head_kwargs}
+    return replace(method, head_kwargs=head_kwargs, detector=merge_overrides(base.get("detector", {}), method.detector))
+
+
+def check_head_defaults(defaults: dict[str, dict[str, Any]]) -> None:
+    """Every `head_defaults` name a registered head (did-you-mean), every entry {head_kwargs, detector} mappings."""
+    from foresight_pl.registry import DETECTORS
+
+    for head, entry in defaults.items():
+        DETECTORS.get(head)  # a misspelt head name would apply to no method: refuse it
+        where = f"evaluate config: head_defaults.{head}"
+        if not isinstance(entry, dict):
+            raise ConfigError(f"{where}: expected a mapping with keys {list(HEAD_DEFAULT_KEYS)}, found {entry!r}")
+        check_keys(entry, HEAD_DEFAULT_KEYS, where)
+        for key, value in entry.items():
+            if not isinstance(value, dict):
+                raise ConfigError(f"{where}.{key}: expected a mapping, found {value!r}")
+
+
+def merge_overrides(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    """Detector settings `over` on top of `base`, key by key, module_args merged key by key too."""
+    merged = {**base, **over}
+    if isinstance(base.get("module_args"), dict) and isinstance(over.get("module_args"), dict):
+        merged["module_args"] = {**base["module_args"], **over["module_args"]}
+    return merged
+
+
 def method_detector(shared: DetectorTrainingConfig, method: MethodConfig) -> DetectorTrainingConfig:
     """Shared detector settings with one method's `detector` overrides on top (module_args merged by key)."""
-    annotations = {f.name: str(f.type) for f in fields(DetectorTrainingConfig)}
-    unknown = sorted(set(method.detector) - set(annotations))
-    if unknown:
-        raise ConfigError(
-            f"evaluate method {method.label!r}: detector overrides {unknown} are not detector settings; "
-            f"expected some of {sorted(annotations)}"
-        )
-    over = dict(method.detector)
-    for key, value in over.items():
-        expected = annotations[key].split(" |")[0]  # "int | None" -> "int"; None is fine where the type says so
-        if not _override_fits(expected, value, nullable="None" in annotations[key]):
-            raise ConfigError(f"evaluate method {method.label!r}: detector.{key} expected {expected}, found {value!r}")
-    if "module_args" in over:
-        over["module_args"] = {**shared.module_args, **over["module_args"]}
-    return replace(shared, **over)
+    check_typed(method.detector, _detector_fields(), f"evaluate method {method.label!r}: detector")
+    return replace(shared, **merge_overrides(dataclasses.asdict(shared), method.detector))
 
 
-def _override_fits(expected: str, value: Any, nullable: bool) -> bool:
-    """Whether an override value fits its field's annotation (bool, numbers, dicts; strings are checked where used)."""
-    if value is None:
-        return nullable
-    if expected == "bool":
-        return isinstance(value, bool)
-    if expected in ("int", "float"):
-        return isinstance(value, (int, float)) and not isinstance(value, bool)
-    if expected.startswith("dict"):
-        return isinstance(value, dict)
-    return True
+def _detector_fields() -> dict[str, Any]:
+    """Field name -> type hint of DetectorTrainingConfig (what a method's `detector` may override)."""
+    return typing.get_type_hints(DetectorTrainingConfig)
+
+
+def module_parameters() -> dict[str, Any]:
+    """FailureDetectorModule's keyword arguments that `module_args` may set, with their type hints."""
+    from foresight_pl.detectors.module import FailureDetectorModule
+
+    # head and head_kwargs come from the method, input_dim from the data, lr / weight_decay from `detector`.
+    return parameters(FailureDetectorModule, skip=("head", "head_kwargs", "input_dim", "lr", "weight_decay")) or {}
+
+
+def check_methods(cfg: EvalConfig) -> None:
+    """Every method's head registered, head_kwargs its head's parameters, detector / module_args typed keys."""
+    from foresight_pl.registry import DETECTORS
+
+    module_params = module_parameters()
+    check_typed(cfg.detector.module_args, module_params, "evaluate config: detector.module_args")
+    for m in cfg.methods:
+        where = f"evaluate method {m.label!r}"
+        check_typed(m.head_kwargs, parameters(DETECTORS.get(m.head), skip=("input_dim",)), f"{where}: head_kwargs")
+        det = method_detector(cfg.detector, m)
+        check_typed(det.module_args, module_params, f"{where}: detector.module_args")
 
 
 def check_detector(det: DetectorTrainingConfig, where: str) -> None:
@@ -321,12 +351,15 @@ def parse_eval_config(argv: list[str]) -> EvalConfig:
     """Parse `--config file.yaml` plus overrides into a validated EvalConfig; bad input raises ConfigError."""
     from jsonargparse import ArgumentError
 
+    for path in _config_files(argv):
+        check_config_tree(_read_yaml(path), EvalConfig, f"evaluate config {path}")
     parser = build_parser()
     try:
         ns = parser.parse_args(argv)
         init = parser.instantiate_classes(ns)
     except (ArgumentError, ValueError, TypeError) as err:
-        raise ConfigError(f"foresight evaluate: invalid configuration: {err}") from err
+        message = " ".join(line.strip() for line in str(err).splitlines() if line.strip())  # the CLI prints one line
+        raise ConfigError(f"foresight evaluate: invalid configuration: {message}") from err
     values = {k: v for k, v in vars(init).items() if k != "config" and k != "__path__"}
     return EvalConfig(**values).validate()
 
@@ -337,3 +370,20 @@ def load_eval_config(path: str | Path, **overrides: Any) -> EvalConfig:
     for key, value in overrides.items():
         argv += [f"--{key}", str(value)]
     return parse_eval_config(argv)
+
+
+def _config_files(argv: list[str]) -> list[str]:
+    """The `--config` arguments of argv that are files (jsonargparse also takes YAML text there)."""
+    paths = [v for k, v in itertools.pairwise(argv) if k == "--config"]
+    paths += [a.split("=", 1)[1] for a in argv if a.startswith("--config=")]
+    return [p for p in paths if "\n" not in p and Path(p).is_file()]
+
+
+def _read_yaml(path: str) -> Any:
+    """A config file's raw YAML (its keys are checked before jsonargparse, which names no close match)."""
+    import yaml
+
+    try:
+        return yaml.safe_load(Path(path).read_text())
+    except yaml.YAMLError as err:
+        raise ConfigError(f"evaluate config {path}: not valid YAML ({' '.join(str(err).split())})") from None

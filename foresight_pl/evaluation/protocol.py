@@ -405,7 +405,7 @@ def _fit_detector(
     )
     module = FailureDetectorModule(
         head=method.head,
-        head_kwargs=dict(method.head_args),
+        head_kwargs=dict(method.head_kwargs),
         lr=det.lr,
         weight_decay=det.weight_decay,
         **det.module_args,

@@ -18,13 +18,14 @@ from typing import Any
 import yaml
 
 from foresight_pl.errors import ConfigError, DataError
+from foresight_pl.trainer.config_base import load_config
 
 
 def _load_yaml(path: str, what: str) -> dict[str, Any]:
     p = Path(path)
     if not p.is_file():
         raise ConfigError(f"evaluate config: predictor.{what} {path!r} does not exist")
-    data = yaml.safe_load(p.read_text())
+    data = load_config(p)  # with its `base:` file merged under it, as `foresight fit` reads it
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a YAML mapping, found {type(data).__name__}")
     return data

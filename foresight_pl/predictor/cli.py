@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from pathlib import Path
 
 from foresight_pl.errors import ConfigError
 from foresight_pl.predictor.tokens import build_backbone_from_config, cache_tokens
@@ -11,7 +10,6 @@ from foresight_pl.predictor.tokens import build_backbone_from_config, cache_toke
 
 def cache_tokens_main(argv: Sequence[str] = ()) -> int:
     """`foresight cache-tokens`: precompute the frozen encoder's tokens of a rollout shard directory."""
-    import yaml
     from jsonargparse import ArgumentParser
 
     parser = ArgumentParser(
@@ -26,10 +24,11 @@ def cache_tokens_main(argv: Sequence[str] = ()) -> int:
     parser.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda (default cpu)")
     parser.add_argument("--overwrite", action="store_true", help="write into a non-empty --out")
     args = parser.parse_args(list(argv))
-    try:
-        config = yaml.safe_load(Path(args.config).read_text())
-    except (OSError, yaml.YAMLError) as err:
-        raise ConfigError(f"cannot read config {args.config}: {err}") from err
+    from foresight_pl.trainer.config_base import load_config
+
+    config = load_config(args.config)  # with its `base:` file merged under it, as `foresight fit` reads it
+    if not isinstance(config, dict):
+        raise ConfigError(f"config {args.config}: expected a YAML mapping, found {config!r}")
     shards = args.shards or (config.get("data") or {}).get("init_args", {}).get("shards")
     if not shards:
         raise ConfigError("no rollout shards given: pass --shards or set data.init_args.shards in the config")

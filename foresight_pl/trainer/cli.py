@@ -78,13 +78,15 @@ _LIGHTNING_CKPT_ALIASES = {"last", "best", "hpc", "registry"}
 def run_lightning_cli(args: list[str]) -> ForesightCLI:
     """Parse `args` (verb first) and run it: models and data modules are chosen by class_path.
 
+    A config file with a top-level `base: FILE` is merged on top of that file first (trainer/config_base.py).
     A class_path may be a plugin's entry-point name (`class_path: cosmos_ac`): names are resolved through
     the registries before jsonargparse sees the config, and a misspelt name or dotted path fails with a
     "did you mean" (foresight_pl.registry.resolve_cli_args).
     """
     from foresight_pl.registry import resolve_cli_args
+    from foresight_pl.trainer.config_base import expand_config_bases
 
-    resolved = resolve_cli_args(list(args))
+    resolved = resolve_cli_args(expand_config_bases(list(args)))
     with warnings.catch_warnings():
         # Sub-commands such as `extract` rewrite their argv into a Lightning verb on purpose.
         warnings.filterwarnings("ignore", message=".*LightningCLI's args parameter is intended.*")
