@@ -41,21 +41,33 @@ def _usage() -> str:
 
 
 def plugins_main(argv: Sequence[str] = ()) -> int:
-    """Print group -> name -> distribution==version -> object path for every plugin."""
+    """Print group -> name -> distribution==version -> object path for every plugin, each loaded and checked."""
     from jsonargparse import ArgumentParser
 
-    from foresight_pl.registry import plugin_table
+    from foresight_pl.errors import PluginError
+    from foresight_pl.registry import BACKBONES, DETECTORS
 
     ArgumentParser(prog="foresight plugins", description=plugins_main.__doc__).parse_args(list(argv))
-    rows = plugin_table()
+    problems: dict[tuple[str, str], str] = {}
+    rows = []
+    for registry in (BACKBONES, DETECTORS):
+        problems.update({(registry.group, n): why for n, why in registry.problems().items()})
+        rows += registry.infos()
     group = None
     for row in rows:
         if row.group != group:
             group = row.group
             print(group)
-        print(f"  {row.name:<14} {row.distribution}=={row.version:<10} {row.value}")
+        why = problems.get((row.group, row.name))
+        mark = why.split(":", 1)[0].upper() if why else "ok"
+        print(f"  {row.name:<14} {mark:<10} {row.distribution}=={row.version:<10} {row.value}")
+    for (group, name), why in problems.items():
+        print(f"{group} {name}: {why}", file=sys.stderr)
     if not rows:
         print("no plugins registered (is foresight-pl installed with `pip install -e .`?)")
+    if problems:
+        names = ", ".join(f"{n} ({why.split(':', 1)[0]})" for (_, n), why in problems.items())
+        raise PluginError(f"foresight plugins: {len(problems)} plugin problem(s): {names}; details above")
     return 0
 
 

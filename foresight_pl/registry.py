@@ -62,6 +62,21 @@ class Registry:
                 )
         return rows
 
+    def problems(self) -> dict[str, str]:
+        """name -> what is wrong (duplicate, broken import, wrong type) for every registered plugin that fails."""
+        found: dict[str, str] = {}
+        for name, eps in sorted(self._entry_points().items()):
+            origins = sorted({f"{ep.dist.name if ep.dist else '?'} ({ep.value})" for ep in eps})
+            if len(origins) > 1:
+                found[name] = f"duplicate: registered by {', '.join(origins)}"
+                continue
+            try:
+                self.get(name)
+            except PluginError as err:
+                text = str(err)
+                found[name] = ("wrong type: " if "must be a subclass" in text else "broken: ") + text
+        return found
+
     def _base(self) -> type:
         module_name, _, attr = self._base_path.partition(":")
         module = __import__(module_name, fromlist=[attr])
@@ -178,15 +193,24 @@ def resolve_class_path(value: str, registries: tuple[Registry, ...] | None = Non
     )
 
 
-def resolve_class_paths(config: Any) -> Any:
-    """A copy of a parsed config (dicts / lists) with every `class_path` resolved by :func:`resolve_class_path`."""
+def _registries_for(key: str | None) -> tuple[Registry, ...] | None:
+    """The registries a class_path under `key` may name: a `backbone` only backbones; elsewhere any (None)."""
+    return (BACKBONES,) if key is not None and key.rsplit(".", 1)[-1] == "backbone" else None
+
+
+def resolve_class_paths(config: Any, key: str | None = None) -> Any:
+    """A copy of a parsed config (dicts / lists) with every `class_path` resolved by :func:`resolve_class_path`.
+
+    `key` is the name the mapping sits under: a class_path under `backbone` is looked up (and its
+    "did you mean" drawn) among backbones only.
+    """
     if isinstance(config, dict):
-        out = {k: resolve_class_paths(v) for k, v in config.items()}
+        out = {k: resolve_class_paths(v, k) for k, v in config.items()}
         if isinstance(out.get("class_path"), str):
-            out["class_path"] = resolve_class_path(out["class_path"])
+            out["class_path"] = resolve_class_path(out["class_path"], _registries_for(key))
         return out
     if isinstance(config, list):
-        return [resolve_class_paths(v) for v in config]
+        return [resolve_class_paths(v, key) for v in config]
     return config
 
 
@@ -222,8 +246,15 @@ def _resolve_arg(key: str, value: str) -> str:
         raw = yaml.safe_load(Path(value).read_text())
         resolved = resolve_class_paths(raw)
         return value if resolved == raw else yaml.safe_dump(resolved, sort_keys=False)
+    if value.strip() in NONE_VALUES:
+        return value  # jsonargparse's None (`--model.init_args.backbone null`), not a plugin name
     if (key.endswith(".class_path") or key.endswith(".backbone")) and value.replace("_", "").replace("-", "").replace(
         ".", ""
     ).isalnum():
-        return resolve_class_path(value)
+        owner = key.removesuffix(".class_path").lstrip("-")
+        return resolve_class_path(value, _registries_for(owner))
     return value
+
+
+# What jsonargparse reads as None on the command line (YAML's null spellings and Python's None).
+NONE_VALUES = frozenset({"null", "Null", "NULL", "~", "None"})

@@ -145,3 +145,91 @@ def test_cli_args_resolve_names_in_config_files_and_overrides(tmp_path):
         "--trainer.max_epochs",
         "2",
     ]
+
+
+def test_plugins_marks_broken_duplicate_and_wrong_type_entries_and_exits_2(tmp_path):
+    """Real entry points: two fake distributions on PYTHONPATH, seen by the console script's importlib.metadata."""
+    import os
+    import subprocess
+    import sys
+
+    _fake_distribution(
+        tmp_path,
+        "fake_plugin_a",
+        f"""
+        [{BACKBONE_GROUP}]
+        fake-ok = fake_plugin_a:FakeBackbone
+        fake-dup = fake_plugin_a:FakeBackbone
+        fake-broken = fake_plugin_missing:Thing
+        [{DETECTOR_GROUP}]
+        fake-wrong = fake_plugin_a:NotAHead
+        """,
+        """
+        from foresight_pl.backbones.base import Backbone
+
+        class FakeBackbone(Backbone):
+            feature_dim, action_dim, context_len = 3, 2, 1
+            def encode(self, frames): return frames
+            def predict(self, tokens, chunks, states=None): return tokens
+
+        class NotAHead:
+            pass
+        """,
+    )
+    _fake_distribution(
+        tmp_path, "fake_plugin_b", f"[{BACKBONE_GROUP}]\nfake-dup = fake_plugin_b:Other\n", "Other = 1\n"
+    )
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")])}
+    exe = Path(sys.executable).with_name("foresight")
+    result = subprocess.run([str(exe), "plugins"], capture_output=True, text=True, timeout=300, env=env)
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr[-2000:]
+    rows = {line.split()[0]: line.split()[1] for line in result.stdout.splitlines() if line.startswith("  ")}
+    assert rows["fake-ok"] == "ok" and rows["vjepa2"] == "ok" and rows["mlp"] == "ok"
+    assert (rows["fake-broken"], rows["fake-wrong"], rows["fake-dup"]) == ("BROKEN", "WRONG", "DUPLICATE")
+    dup_rows = [line for line in result.stdout.splitlines() if line.split()[:1] == ["fake-dup"]]
+    assert len(dup_rows) == 2  # both registrations listed, both marked
+    error = [line for line in result.stderr.splitlines() if line.startswith("foresight: error:")]
+    assert len(error) == 1 and "3 plugin problem(s)" in error[0]
+    assert (
+        "fake-broken (broken)" in error[0]
+        and "fake-wrong (wrong type)" in error[0]
+        and "fake-dup (duplicate)" in error[0]
+    )
+    assert "fake_plugin_a (fake_plugin_a:FakeBackbone), fake_plugin_b (fake_plugin_b:Other)" in result.stderr
+
+
+def test_backbone_did_you_mean_offers_backbones_only():
+    from foresight_pl.registry import resolve_class_paths, resolve_cli_args
+
+    # 'lstn' is one letter from the head 'lstm' and far from every backbone: no head may be suggested
+    for attempt in (
+        lambda: resolve_cli_args(["--model.init_args.backbone", "lstn"]),
+        lambda: resolve_cli_args(["--model.init_args.backbone.class_path=lstn"]),
+        lambda: resolve_class_paths({"model": {"init_args": {"backbone": {"class_path": "lstn"}}}}),
+    ):
+        with pytest.raises(PluginError) as err:
+            attempt()
+        assert "lstm" not in str(err.value) and "mlp" not in str(err.value) and "vjepa2" in str(err.value)
+        assert "'foresight_pl.backbones'" in str(err.value) and "foresight_pl.detectors" not in str(err.value)
+    with pytest.raises(PluginError, match=r"Did you mean 'vjepa2'\?"):
+        resolve_cli_args(["--model.init_args.backbone", "vjepa"])
+
+
+def test_null_backbone_on_the_command_line_is_none_not_a_plugin_name():
+    """`--model.init_args.backbone null` (jsonargparse's None) through the console script: the extract config's
+    backbone becomes None (rebuilt from the checkpoint), as configs/extract/cpu_small.yaml writes it."""
+    import subprocess
+    import sys
+
+    import yaml
+
+    from foresight_pl.registry import resolve_cli_args
+
+    args = ["--model.init_args.backbone=null", "--x.backbone", "None", "--y.backbone.class_path", "~"]
+    assert resolve_cli_args(args) == args
+    exe = Path(sys.executable).with_name("foresight")
+    config = Path(__file__).resolve().parents[1] / "configs/extract/tiny.yaml"
+    cmd = [str(exe), "extract", "--config", str(config), "--model.init_args.backbone", "null", "--print_config"]
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert yaml.safe_load(result.stdout)["model"]["init_args"]["backbone"] is None

@@ -59,7 +59,7 @@ def build_backbone_from_config(config: dict[str, Any]) -> Backbone:
         raise ConfigError("the config has no model.init_args.backbone (is it a configs/predictor/ file?)") from None
     from foresight_pl.registry import resolve_class_paths
 
-    spec = resolve_class_paths(spec)  # `class_path: cosmos_ac` -> the plugin's dotted class path
+    spec = resolve_class_paths(spec, "backbone")  # `class_path: cosmos_ac` -> the plugin's dotted class path
     parser = ArgumentParser(exit_on_error=False)
     parser.add_argument("--backbone", type=Backbone)
     namespace = parser.parse_object({"backbone": spec})
