@@ -91,3 +91,59 @@ class _BadWorker(_Leaky):
 def test_contract_catches_a_worker_preprocessor_that_differs_from_preprocess():
     with pytest.raises(AssertionError, match="worker_preprocessor differs"):
         check_backbone_contract(_BadWorker())
+
+
+def _predictor_inits() -> tuple[str, ...]:
+    """Every predictor_init VJEPA2Backbone ships (the Literal of its signature)."""
+    import typing
+
+    from foresight_pl.backbones.vjepa2.backbone import VJEPA2Backbone
+
+    inits = typing.get_args(typing.get_type_hints(VJEPA2Backbone.__init__)["predictor_init"])
+    assert set(inits) >= {"random", "copy_last"}
+    return inits
+
+
+@pytest.mark.parametrize("init", _predictor_inits())
+def test_every_shipped_predictor_init_meets_the_contract(init):
+    from foresight_pl.backbones.vjepa2.backbone import VJEPA2Backbone
+
+    torch.manual_seed(0)
+    # copy_last needs the predictor as wide as the encoder (96, 3 heads), as configs/predictor/cpu_small.yaml has it
+    wide = {"predictor_width": 96, "predictor_heads": 3} if init == "copy_last" else {}
+    bb = VJEPA2Backbone(preset="tiny", predictor_preset="tiny", action_dim=4, chunk_len=3, use_state=True,
+                        state_dim=5, context_len=4, predictor_init=init, **wide)  # fmt: skip
+    before = {k: v.clone() for k, v in bb.state_dict().items()}
+    leaks = check_backbone_contract(bb)
+    assert leaks and max(leaks.values()) <= 1e-5
+    # the one gradient step the check may take is undone: the caller's weights are unchanged
+    assert all(torch.equal(v, before[k]) for k, v in bb.state_dict().items())
+
+
+class _CopyLast(_Leaky):
+    """Predicts the last frame plus a zero-initialised read-out of the chunk: blind to the chunk until trained."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        torch.nn.init.zeros_(self.head.weight)
+        torch.nn.init.zeros_(self.head.bias)
+
+    def predict(self, tokens, chunks, states=None):
+        return tokens + self.head(torch.tanh(chunks[:, :, 0]))[:, :, None]
+
+
+class _Blind(_Leaky):
+    """Never reads its chunks (its trainable part sees only the tokens): not action-conditioned at all."""
+
+    def predict(self, tokens, chunks, states=None):
+        return tokens + self.head.weight.sum() * 0 + self.head(torch.zeros_like(chunks[:, :, 0]))[:, :, None]
+
+
+def test_a_predictor_blind_to_the_chunk_only_at_init_passes_and_one_that_never_sees_it_fails():
+    bb = _CopyLast()
+    moved = bb.predict(torch.zeros(1, 2, 1, 4), torch.ones(1, 2, 1, 2))
+    assert torch.equal(moved, torch.zeros(1, 2, 1, 4))  # at init the chunk changes nothing
+    check_backbone_contract(bb)
+    with pytest.raises(AssertionError, match="ignores chunk 0, also after one gradient step"):
+        check_backbone_contract(_Blind())
+    check_backbone_contract(_Blind(), chunk_sensitivity=False)  # the explicit waiver

@@ -114,25 +114,16 @@ class Backbone(nn.Module, ABC):
         params = [(n, p) for n, p in self.named_parameters() if p.requires_grad and id(p) not in encoder]
         return [{"name": "predictor", "params": params}] if params else []
 
-    def training_losses(
-        self,
-        batch: dict[str, Any] | torch.Tensor,
-        chunks: torch.Tensor | None = None,
-        states: torch.Tensor | None = None,
-        *,
-        rollout_steps: int = 2,
-    ) -> dict[str, torch.Tensor]:
-        """The training objective: batch {"tokens" (B, K, N, D), "chunks" (B, K, Hc, A), "states" | None} ->
-        {"loss" (backpropagated), other 0-d entries (logged as train/<key>, val/<key>), ...}.
+    def training_losses(self, batch: dict[str, Any], *, rollout_steps: int = 2) -> dict[str, torch.Tensor]:
+        """The training objective: batch {"tokens" (B, K, N, D), "chunks" (B, K, Hc, A), "states" (B, K, S) | None,
+        "key"} -> {"loss" (backpropagated), other 0-d entries (logged as train/<key>, val/<key>), ...}.
 
         Default: the V-JEPA 2-AC objective (teacher-forcing + rollout L1) with ``predict`` as the step function:
-        {"loss", "loss_tf", "loss_ar", "loss_ar_steps" (R,)}. (tokens, chunks, states) positionally work too.
+        {"loss", "loss_tf", "loss_ar", "loss_ar_steps" (R,)}.
         """
-        if isinstance(batch, dict):
-            tokens, chunks, states = batch["tokens"], batch["chunks"], batch.get("states")
-        else:
-            tokens = batch
-        return default_training_losses(self, tokens, chunks, states, rollout_steps=rollout_steps)
+        return default_training_losses(
+            self, batch["tokens"], batch["chunks"], batch.get("states"), rollout_steps=rollout_steps
+        )
 
     def worker_preprocessor(self) -> Callable[[np.ndarray], torch.Tensor] | None:
         """A small picklable callable uint8 (K, H, W, 3) -> model input (K, 3, H', W') for loader workers (no

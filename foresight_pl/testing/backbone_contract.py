@@ -9,7 +9,9 @@ of preprocessed frames agree, a `worker_preprocessor` equals `preprocess`); that
 (no gradients, eval mode even under train()) and outside every parameter group; that
 `training_losses(batch)` returns a finite scalar "loss" whose gradient reaches every declared parameter
 group; causality (the encoding and the prediction of step k do not change when frames, chunks or states
-after k change, while they do change with step k's own chunk); and, for `stochastic` backbones, that
+after k change, while step k's own chunk can change them: at the given weights, or after one gradient step
+of training_losses for an init that starts blind to the chunk such as copy-last; `chunk_sensitivity=False`
+waives it); and, for `stochastic` backbones, that
 predict without a generator is a fixed function of its inputs while two generators give two samples.
 Failures raise AssertionError with a message saying which property broke.
 """
@@ -58,10 +60,55 @@ def _check_parameter_groups(bb: Backbone) -> list[dict]:
     return groups
 
 
+def _chunk_effect(bb: Backbone, tokens: torch.Tensor, chunks: torch.Tensor, states: torch.Tensor | None) -> float:
+    """How far the prediction of step 0 moves when chunk 0 moves by 1: (B, K, N, D) inputs -> max |change|."""
+    moved = chunks.clone()
+    moved[:, 0] += 1.0
+    return _maxdiff(bb.predict(tokens, moved, states)[:, 0], bb.predict(tokens, chunks, states)[:, 0])
+
+
+def _chunk_effect_after_one_step(
+    bb: Backbone,
+    groups: list[dict],
+    clip: dict,
+    rollout: int,
+    tokens: torch.Tensor,
+    chunks: torch.Tensor,
+    states: torch.Tensor | None,
+) -> float:
+    """:func:`_chunk_effect` after one Adam step (lr 1e-3) on training_losses; the weights are restored after."""
+    params = [p for g in groups for _, p in g["params"]]
+    saved = [p.detach().clone() for p in params]
+    optimiser = torch.optim.Adam(params, lr=1e-3)
+    try:
+        bb.train()
+        bb.training_losses(clip, rollout_steps=rollout)["loss"].backward()
+        optimiser.step()
+        bb.eval()
+        with torch.no_grad():
+            return _chunk_effect(bb, tokens, chunks, states)
+    finally:
+        with torch.no_grad():
+            for p, value in zip(params, saved, strict=True):
+                p.copy_(value)
+        bb.zero_grad(set_to_none=True)
+        bb.eval()
+
+
 def check_backbone_contract(
-    backbone: Backbone, *, batch: int = 2, steps: int | None = None, seed: int = 0, atol: float = 1e-5
+    backbone: Backbone,
+    *,
+    batch: int = 2,
+    steps: int | None = None,
+    seed: int = 0,
+    atol: float = 1e-5,
+    chunk_sensitivity: bool = True,
 ) -> dict[str, float]:
-    """Assert the Backbone contract on `backbone`; returns the measured causality leak per check (all <= atol)."""
+    """Assert the Backbone contract on `backbone`; returns the measured causality leak per check (all <= atol).
+
+    chunk_sensitivity=False waives the check that chunk 0 can change the prediction of step 0 (at the given
+    weights or after one gradient step): only for a predictor that ignores its actions by design.
+    """
     bb = backbone
     _check_attributes(bb)
     k = steps if steps is not None else max(2, min(bb.context_len, 3))
@@ -143,11 +190,18 @@ def check_backbone_contract(
             leak = _maxdiff(pred2[:, : step + 1], pred[:, : step + 1])
             assert leak <= atol, f"predict of step {step} changed by {leak:.3g} when later inputs changed"
             leaks[f"step{step}"] = max(leak, leak_enc)
-        # Sensitivity: the prediction of step 0 must depend on chunk 0 (a constant predictor is not causal).
-        chunks3 = chunks.clone()
-        chunks3[:, 0] += 1.0
-        moved = _maxdiff(bb.predict(tokens, chunks3, states)[:, 0], pred[:, 0])
-        assert moved > atol, "the prediction of step 0 ignores chunk 0"
+        # Sensitivity: the prediction of step 0 must be able to depend on chunk 0 (a predictor that can never
+        # see its actions is not action-conditioned). An init that ignores the chunk on purpose (copy-last:
+        # a zero output projection) passes once one gradient step of training_losses has made it see it.
+        if chunk_sensitivity:
+            moved = _chunk_effect(bb, tokens, chunks, states)
+            if moved <= atol:
+                with torch.enable_grad():
+                    moved = _chunk_effect_after_one_step(bb, groups, clip, rollout, tokens, chunks, states)
+            assert moved > atol, (
+                "the prediction of step 0 ignores chunk 0, also after one gradient step of training_losses "
+                "(a predictor that ignores its actions on purpose passes chunk_sensitivity=False)"
+            )
 
         # -- stochastic predictors: fixed seed without a generator, fresh samples with one ----------------
         if getattr(bb, "stochastic", False):
