@@ -147,3 +147,45 @@ def test_a_predictor_blind_to_the_chunk_only_at_init_passes_and_one_that_never_s
     with pytest.raises(AssertionError, match="ignores chunk 0, also after one gradient step"):
         check_backbone_contract(_Blind())
     check_backbone_contract(_Blind(), chunk_sensitivity=False)  # the explicit waiver
+
+
+class _WithStates(_Leaky):
+    """A plugin-style backbone that declares states (state_dim) and reads them, with no `use_state` attribute."""
+
+    def __init__(self, action_dim: int = 2, chunk_len: int = 1) -> None:
+        super().__init__()
+        self.action_dim, self.chunk_len, self.state_dim = action_dim, chunk_len, 3
+        self.head = torch.nn.Linear(action_dim + 3, 4)
+
+    def predict(self, tokens, chunks, states=None):
+        return tokens + self.head(torch.cat([chunks[:, :, 0], states], -1))[:, :, None]
+
+
+def test_a_backbone_that_declares_states_but_gets_none_is_an_error(tiny_rollouts):
+    from types import SimpleNamespace
+
+    from foresight_pl.backbones.base import check_states
+    from foresight_pl.data.schema import ShardIndex
+    from foresight_pl.errors import ConfigError
+    from foresight_pl.predictor.datamodule import RolloutDataModule
+    from foresight_pl.predictor.module import ACPredictorModule
+
+    assert not hasattr(_WithStates(), "use_state")  # the declaration is state_dim alone
+    index = ShardIndex.from_path(tiny_rollouts)
+    module = ACPredictorModule(_WithStates(index.action_dim, index.chunk_len))
+    # before any step: the data module would not load states (the trainer stands in for its one attribute)
+    module._trainer = SimpleNamespace(datamodule=RolloutDataModule(str(tiny_rollouts), use_state=False))
+    with pytest.raises(ConfigError, match=r"declares state_dim=3.*set data.init_args.use_state: true"):
+        module.setup("fit")
+    module._trainer = SimpleNamespace(datamodule=RolloutDataModule(str(tiny_rollouts), use_state=True))
+    module.setup("fit")  # states loaded: fine
+    module._trainer = None
+    # ... and in the step itself (a token cache, a hand-made loader): no silent training without states
+    tokens, chunks = torch.randn(2, 3, 1, 4), torch.randn(2, 3, index.chunk_len, index.action_dim)
+    with pytest.raises(ConfigError, match="predictor training: _WithStates declares state_dim=3"):
+        module.losses({"tokens": tokens, "chunks": chunks, "states": None})
+    out, _ = module.losses({"tokens": tokens, "chunks": chunks, "states": torch.randn(2, 3, 3)})
+    assert torch.isfinite(out["loss"])
+    with pytest.raises(ConfigError, match="feature extraction"):
+        check_states(_WithStates(), None, "feature extraction")
+    check_states(_Leaky(), None, "feature extraction")  # state_dim None: states not needed

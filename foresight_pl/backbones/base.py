@@ -33,7 +33,8 @@ class Backbone(nn.Module, ABC):
         feature_dim: width D of the tokens and of the pooled features returned by :meth:`features`.
         action_dim: width A of one action in a chunk.
         chunk_len: number Hc of actions in one chunk.
-        state_dim: width S of the proprioceptive state, or None if the backbone ignores states.
+        state_dim: width S of the proprioceptive state, or None if the backbone ignores states. Not None
+            declares that it conditions on states: training and extraction then refuse data without them.
         context_len: number K of policy calls the predictor is meant to see at once (the window).
         image_size: (H, W) of the preprocessed frames :meth:`encode` expects.
         tokens_per_frame: number N of tokens one frame is encoded to.
@@ -178,6 +179,18 @@ class Backbone(nn.Module, ABC):
             sub.update({f"encoder.{k}": v for k, v in self.encoder.state_dict().items()})
         self.restore_frozen_state(sub, ckpt.get("frozen_digest"), str(path))
         load_into(self, sub, path, "backbone (saved by `foresight fit`)")
+
+
+def check_states(backbone: Backbone | Any, states: Any, where: str) -> None:
+    """A backbone that declares `state_dim` must get states (B, K, S): ConfigError naming `where` otherwise."""
+    from foresight_pl.errors import ConfigError
+
+    if getattr(backbone, "state_dim", None) is not None and states is None:
+        raise ConfigError(
+            f"{where}: {type(backbone).__name__} declares state_dim={backbone.state_dim} (it conditions on "
+            "proprioceptive states) but got no states; load them (data.init_args.use_state: true, rollouts with "
+            "state.npy) or build the backbone with state_dim None"
+        )
 
 
 def default_training_losses(

@@ -8,13 +8,19 @@ values are what `config.yaml` and checkpoints record.
 
 from __future__ import annotations
 
-from typing import Any
+import types
+import typing
+from typing import Any, Literal
 
 from foresight_pl.data.schema import ShardIndex
 from foresight_pl.errors import ConfigError
 
 AUTO = "auto"
 AUTO_KEYS = ("action_dim", "chunk_len", "state_dim", "exec_horizon", "img_size")
+
+#: The type of a parameter that may be `auto` in a config (`action_dim: AutoInt = 4`): jsonargparse checks
+#: types before `auto` is resolved, so a parameter typed plain `int` refuses `auto` (check_auto_types says so).
+AutoInt = int | Literal["auto"]
 
 
 def auto_values(index: ShardIndex, where: str) -> dict[str, Any]:
@@ -119,3 +125,52 @@ def _assign(ns: Any, resolved: dict[str, Any]) -> None:
                     current[i] = v
         elif current != value:
             ns[key] = value
+
+
+def admits_auto(hint: Any) -> bool:
+    """Whether a parameter's type hint accepts the string 'auto' (Literal['auto'], str or Any, alone or in a union)."""
+    if hint is Any or hint is str:
+        return True
+    origin = typing.get_origin(hint)
+    if origin is Literal:
+        return AUTO in typing.get_args(hint)
+    if origin is typing.Union or origin is types.UnionType:
+        return any(admits_auto(a) for a in typing.get_args(hint))
+    return False
+
+
+def check_auto_types(config: Any, where: str = "config") -> None:
+    """ConfigError for an `auto` given to a class whose parameter is typed without 'auto' (e.g. `action_dim: int`).
+
+    Walks class_path / init_args mappings; classes that do not import are left to jsonargparse.
+    """
+    import importlib
+    import inspect
+
+    if isinstance(config, list):
+        for item in config:
+            check_auto_types(item, where)
+        return
+    if not isinstance(config, dict):
+        return
+    init = config.get("init_args")
+    path = config.get("class_path")
+    if isinstance(path, str) and "." in path and isinstance(init, dict):
+        autos = [k for k in AUTO_KEYS if init.get(k) == AUTO]
+        if autos:
+            module, _, name = path.rpartition(".")
+            try:
+                cls = getattr(importlib.import_module(module), name)
+                params = inspect.signature(cls.__init__).parameters
+                hints = typing.get_type_hints(cls.__init__)
+            except Exception:  # jsonargparse reports a class that does not import
+                hints, params = {}, {}
+            for key in autos:
+                if key in params and key in hints and not admits_auto(hints[key]):
+                    raise ConfigError(
+                        f"{where}: {path} takes {key}: {getattr(hints[key], '__name__', hints[key])}, which refuses "
+                        f"'auto'; type the parameter `int | Literal['auto']` (foresight_pl.data.auto_dims.AutoInt) "
+                        f"to read it from the shards' index.json, or give the number"
+                    )
+    for value in config.values():
+        check_auto_types(value, where)

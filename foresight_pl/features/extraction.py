@@ -22,7 +22,7 @@ import lightning.pytorch as pl
 from lightning.pytorch.callbacks import BasePredictionWriter
 from torch.utils.data import DataLoader, IterableDataset
 
-from foresight_pl.backbones.base import Backbone
+from foresight_pl.backbones.base import Backbone, check_states
 from foresight_pl.backbones.checkpoints import read_checkpoint
 from foresight_pl.data.shards import check_shard_files, iter_episodes, read_index
 from foresight_pl.errors import CheckpointError, ConfigError, DataError, ForesightError
@@ -221,6 +221,7 @@ class FeatureExtractor(pl.LightningModule):
     def predict_step(self, batch: dict[str, Any], batch_idx: int) -> dict[str, Any]:
         """One episode -> its record with "hidden" and "predicted" (T, D) float32 arrays ("pixels", "edges" if set)."""
         self.backbone.eval()
+        check_states(self.backbone, batch["states"], f"feature extraction of episode {batch.get('episode_id')!r}")
         feats = extract_episode_features(self.backbone, batch["frames"], batch["chunks"], batch["states"])
         record = {k: v for k, v in batch.items() if k not in ("frames", "chunks", "states")}
         record["num_calls"] = int(batch["frames"].shape[0])

@@ -18,7 +18,7 @@ import torch
 from lightning.pytorch import LightningModule
 from torch import nn
 
-from foresight_pl.backbones.base import Backbone
+from foresight_pl.backbones.base import Backbone, check_states
 from foresight_pl.errors import CheckpointError, ConfigError
 from foresight_pl.predictor.losses import copy_last_losses, encode_targets, predictor_losses
 from foresight_pl.predictor.schedule import ScheduleFactor, weight_decay_groups
@@ -221,10 +221,11 @@ class ACPredictorModule(LightningModule):
             chunk_len=getattr(self.backbone, "chunk_len", None),
             where=f"the model's backbone ({type(self.backbone).__name__})",
         )
-        if getattr(self.backbone, "use_state", False) and not getattr(dm, "use_state", False):
+        state_dim = getattr(self.backbone, "state_dim", None)  # the contract's declaration of states
+        if state_dim is not None and not getattr(dm, "use_state", False):
             raise ConfigError(
-                "the backbone conditions on states (use_state: true) but the data module does not "
-                "load them; set data.init_args.use_state: true"
+                f"the backbone ({type(self.backbone).__name__}) declares state_dim={state_dim}, so it conditions "
+                "on states, but the data module does not load them; set data.init_args.use_state: true"
             )
         if getattr(dm, "use_tokens", False):
             self._check_token_cache(dm.tokens_info, dm.shard_dir)
@@ -255,6 +256,7 @@ class ACPredictorModule(LightningModule):
         """The backbone's `training_losses` on the clip ({"loss", *loss_keys}), and its targets (B, K, N, D)."""
         targets = self.targets(batch)
         clip = {"tokens": targets, "chunks": batch["chunks"], "states": batch.get("states"), "key": batch.get("key")}
+        check_states(self.backbone, clip["states"], "predictor training")
         out = predictor_losses(self.backbone, clip, rollout_steps=self.rollout_steps)
         missing = [k for k in ("loss", *self._loss_keys()) if k not in out]
         if missing:

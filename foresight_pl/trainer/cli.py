@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import sys
 import warnings
 from collections.abc import Sequence
@@ -87,10 +88,30 @@ def run_lightning_cli(args: list[str]) -> ForesightCLI:
     from foresight_pl.trainer.config_base import expand_config_bases
 
     resolved = resolve_cli_args(expand_config_bases(list(args)))
+    _check_auto(resolved)
     with warnings.catch_warnings():
         # Sub-commands such as `extract` rewrite their argv into a Lightning verb on purpose.
         warnings.filterwarnings("ignore", message=".*LightningCLI's args parameter is intended.*")
         return _build(args if resolved == list(args) else resolved)
+
+
+def _check_auto(args: list[str]) -> None:
+    """Refuse, with the fix, an `auto` in a --config for a parameter whose type has no 'auto' (docs/plugins.md)."""
+    from pathlib import Path
+
+    import yaml
+
+    from foresight_pl.data.auto_dims import check_auto_types
+
+    for key, value in itertools.pairwise(args):
+        if key != "--config":
+            continue
+        is_file = "\n" not in value and len(value) < 4096 and Path(value).is_file()
+        try:
+            config = yaml.safe_load(Path(value).read_text() if is_file else value)
+        except (OSError, yaml.YAMLError):
+            continue  # jsonargparse reports an unreadable config
+        check_auto_types(config, f"config {value}" if is_file else "config")
 
 
 def _build(args: list[str]) -> ForesightCLI:

@@ -66,6 +66,13 @@ def has_base(path: str) -> bool:
     return isinstance(raw, dict) and BASE_KEY in raw
 
 
+def _merged_text(path: str) -> str:
+    """The merged YAML text of a config with a base, plugin names in class_path resolved (registry)."""
+    from foresight_pl.registry import resolve_class_paths
+
+    return yaml.safe_dump(resolve_class_paths(load_config(path)), sort_keys=False)
+
+
 def expand_config_bases(args: list[str]) -> list[str]:
     """CLI args with every `--config FILE` that has a `base:` replaced by the merged YAML text."""
     out: list[str] = []
@@ -73,11 +80,11 @@ def expand_config_bases(args: list[str]) -> list[str]:
     while i < len(args):
         arg = args[i]
         if arg == "--config" and i + 1 < len(args) and has_base(args[i + 1]):
-            out += [arg, yaml.safe_dump(load_config(args[i + 1]), sort_keys=False)]
+            out += [arg, _merged_text(args[i + 1])]
             i += 2
             continue
         if arg.startswith("--config=") and has_base(arg.split("=", 1)[1]):
-            arg = "--config=" + yaml.safe_dump(load_config(arg.split("=", 1)[1]), sort_keys=False)
+            arg = "--config=" + _merged_text(arg.split("=", 1)[1])
         out.append(arg)
         i += 1
     return out
