@@ -88,8 +88,25 @@ def test_module_args_typo_exits_2_naming_the_key_before_any_fit(tmp_path, featur
         ),
         ({"detecter": {"lr": 0.1}}, "unknown key 'detecter'. Did you mean 'detector'?"),
         ({"detector": {"module_args": {"lr": 0.1}}}, "module_args: unknown key 'lr'"),  # lr is detector.lr
+        (
+            {"baselines": [{"name": "safe_mlp", "args": {"hiden_dim": 8}}]},
+            "args: unknown key 'hiden_dim'. Did you mean",
+        ),
+        ({"baselines": [{"name": "safe_mlp", "args": {"epochs": 1.5}}]}, "args.epochs: expected int, found 1.5"),
     ],
-    ids=["literal", "bool", "head-key", "head-type", "override-key", "override-type", "method-key", "top-key", "lr"],
+    ids=[
+        "literal",
+        "bool",
+        "head-key",
+        "head-type",
+        "override-key",
+        "override-type",
+        "method-key",
+        "top-key",
+        "lr",
+        "baseline-key",
+        "baseline-type",
+    ],
 )
 def test_mistyped_keys_are_refused_by_name(tmp_path, features, extra, needle):
     with pytest.raises(ConfigError) as err:

@@ -287,7 +287,8 @@ def module_parameters() -> dict[str, Any]:
 
 
 def check_methods(cfg: EvalConfig) -> None:
-    """Every method's head registered, head_kwargs its head's parameters, detector / module_args typed keys."""
+    """Every method's head registered, head_kwargs its head's parameters, detector / module_args typed keys,
+    every baseline's args its class's parameters."""
     from foresight_pl.registry import DETECTORS
 
     module_params = module_parameters()
@@ -297,6 +298,14 @@ def check_methods(cfg: EvalConfig) -> None:
         check_typed(m.head_kwargs, parameters(DETECTORS.get(m.head), skip=("input_dim",)), f"{where}: head_kwargs")
         det = method_detector(cfg.detector, m)
         check_typed(det.module_args, module_params, f"{where}: detector.module_args")
+    from foresight_pl.baselines.methods import BASELINES, check_baseline_name
+
+    for b in cfg.baselines:
+        check_baseline_name(b.name)
+        params = parameters(BASELINES[b.name][0], skip=("input_dim", "seed"))
+        if params is not None:
+            params["pixels_grid"] = int  # read by the runner (frames pooled from the rollouts), not the class
+        check_typed(b.args, params, f"evaluate baseline {b.method_label!r}: args")
 
 
 def check_detector(det: DetectorTrainingConfig, where: str) -> None:
