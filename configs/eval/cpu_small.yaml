@@ -16,8 +16,8 @@ split_fraction: 0.5                 # with band_scheme split: calib successes gi
 band_scheme: jackknife              # every calib success gives μ_t, σ_t and a leave-one-out score (docs/conformal.md; quality.md round 7) | split (paper)
 head_defaults:                      # per head, what each of its methods below starts from (a method's own keys override)
   mlp: {head_kwargs: {hidden_dim: 64}}                     # width 64 for every Adam head
-  lstm: {head_kwargs: {hidden_dim: 64}}
-  transformer: {head_kwargs: {hidden_dim: 64, ff_dim: 256}}
+  lstm: {head_kwargs: {hidden_dim: 64}}                    # LSTM width 64
+  transformer: {head_kwargs: {hidden_dim: 64, ff_dim: 256}}  # width 64, feed-forward 256
   # binned_linear: a linear read-out per 1/8 of a rollout (docs/quality.md: best on the sim data), fitted to the
   # optimum of its convex loss by full-batch L-BFGS (all training episodes in one batch, L2 λ 1e-4), then refitted
   # on train + val for the selected epoch count; its score is the causal average s̃_t = 0.3·s_t + 0.7·s̃_{t−1} of

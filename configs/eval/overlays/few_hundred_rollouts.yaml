@@ -12,8 +12,8 @@
 # average (BalAcc +0.003, each task's best row +0.01-0.02) at 5x the fits (docs/quality.md round 8).
 head_defaults:                      # replaces cpu_small's whole table (a later --config replaces it, keys do not merge)
   mlp: {head_kwargs: {hidden_dim: 64}}                     # the Adam heads as in cpu_small
-  lstm: {head_kwargs: {hidden_dim: 64}}
-  transformer: {head_kwargs: {hidden_dim: 64, ff_dim: 256}}
+  lstm: {head_kwargs: {hidden_dim: 64}}                    # LSTM width 64
+  transformer: {head_kwargs: {hidden_dim: 64, ff_dim: 256}}  # width 64, feed-forward 256
   # binned_linear: L-BFGS + refit as in cpu_small, the raw per-call score (no smoothing), not cross-fitted
   binned_linear:
     head_kwargs: {num_bins: 8}      # 8 read-outs on the pooled-frame kinds; z_p / z_h get 16 below

@@ -8,8 +8,8 @@
 # "Selected without the test fold" row and `foresight deploy --method auto` choose among the rows of one run.
 head_defaults:                      # replaces cpu_small's whole table (a later --config replaces it, keys do not merge)
   mlp: {head_kwargs: {hidden_dim: 64}}                     # the Adam heads as in cpu_small
-  lstm: {head_kwargs: {hidden_dim: 64}}
-  transformer: {head_kwargs: {hidden_dim: 64, ff_dim: 256}}
+  lstm: {head_kwargs: {hidden_dim: 64}}                    # LSTM width 64
+  transformer: {head_kwargs: {hidden_dim: 64, ff_dim: 256}}  # width 64, feed-forward 256
   # binned_linear as in cpu_small (L-BFGS, refit, score smoothing 0.3, cross-fitted in 5 parts), with each
   # call's distance from the stage's training successes beside the features and L2 λ 1e-3 (1e-4 in cpu_small)
   binned_linear:
