@@ -189,3 +189,23 @@ def test_a_backbone_that_declares_states_but_gets_none_is_an_error(tiny_rollouts
     with pytest.raises(ConfigError, match="feature extraction"):
         check_states(_WithStates(), None, "feature extraction")
     check_states(_Leaky(), None, "feature extraction")  # state_dim None: states not needed
+
+
+def test_training_losses_has_one_signature_in_code_and_docs():
+    import inspect
+    import re
+    from pathlib import Path
+
+    sig = inspect.signature(Backbone.training_losses)
+    assert [(p.name, p.kind.name) for p in sig.parameters.values()] == [
+        ("self", "POSITIONAL_OR_KEYWORD"),
+        ("batch", "POSITIONAL_OR_KEYWORD"),
+        ("rollout_steps", "KEYWORD_ONLY"),
+    ]
+    assert sig.parameters["rollout_steps"].default == 2
+    docs = Path(__file__).resolve().parents[1] / "docs"
+    written = set()
+    for name in ("architecture.md", "plugins.md", "backbones.md"):
+        written |= set(re.findall(r"\btraining_losses\(([^)]*)\)", (docs / name).read_text()))
+    # the contract's call (batch, keyword rollout_steps), as a signature or as the short name `(batch)`
+    assert written <= {"batch", "batch, *, rollout_steps=2", "self, batch: dict, *, rollout_steps: int = 2"}, written
