@@ -120,13 +120,13 @@ def test_method_detector_overrides_merge_and_refuse_unknown_keys():
     assert det.module_args == {"standardize": True, "call_feature": False, "optimizer": "lbfgs"}
     assert shared.batch_size == 16 and "optimizer" not in shared.module_args  # the shared settings are untouched
     assert method_detector(shared, MethodConfig()) == shared
-    with pytest.raises(ConfigError, match=r"detector overrides \['batchsize'\] are not detector settings"):
+    with pytest.raises(ConfigError, match=r"detector: unknown key 'batchsize'\. Did you mean 'batch_size'\?"):
         method_detector(shared, MethodConfig(detector={"batchsize": 8}))
-    with pytest.raises(ConfigError, match=r"detector\.batch_size expected int, found 'big'"):
+    with pytest.raises(ConfigError, match=r"detector\.batch_size: expected int, found 'big'"):
         method_detector(shared, MethodConfig(detector={"batch_size": "big"}))
-    with pytest.raises(ConfigError, match=r"detector\.patience expected int, found '8'"):
+    with pytest.raises(ConfigError, match=r"detector\.patience: expected int \| None, found '8'"):
         method_detector(shared, MethodConfig(detector={"patience": "8"}))  # shared patience is None: still typed
-    with pytest.raises(ConfigError, match=r"detector\.refit_on_val expected bool, found 1"):
+    with pytest.raises(ConfigError, match=r"detector\.refit_on_val: expected bool, found 1"):
         method_detector(shared, MethodConfig(detector={"refit_on_val": 1}))
     unbounded = MethodConfig(detector={"patience": None})
     assert method_detector(DetectorTrainingConfig(patience=5), unbounded).patience is None
