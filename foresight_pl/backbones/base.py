@@ -38,7 +38,8 @@ class Backbone(nn.Module, ABC):
         feature_dim: width D of the tokens and of the pooled features returned by :meth:`features`.
         action_dim: width A of one action in a chunk.
         chunk_len: number Hc of actions in one chunk.
-        state_dim: width S of the proprioceptive state, or None if the backbone ignores states.
+        state_dim: width S of the proprioceptive state, or None if the backbone ignores states. Not None
+            declares that it conditions on states: training and extraction then refuse data without them.
         context_len: number K of policy calls the predictor is meant to see at once (the window).
         image_size: (H, W) of the preprocessed frames :meth:`encode` expects.
         tokens_per_frame: number N of tokens one frame is encoded to.
@@ -119,25 +120,16 @@ class Backbone(nn.Module, ABC):
         params = [(n, p) for n, p in self.named_parameters() if p.requires_grad and id(p) not in encoder]
         return [{"name": "predictor", "params": params}] if params else []
 
-    def training_losses(
-        self,
-        batch: dict[str, Any] | torch.Tensor,
-        chunks: torch.Tensor | None = None,
-        states: torch.Tensor | None = None,
-        *,
-        rollout_steps: int = 2,
-    ) -> dict[str, torch.Tensor]:
-        """The training objective: batch {"tokens" (B, K, N, D), "chunks" (B, K, Hc, A), "states" | None} ->
-        {"loss" (backpropagated), other 0-d entries (logged as train/<key>, val/<key>), ...}.
+    def training_losses(self, batch: dict[str, Any], *, rollout_steps: int = 2) -> dict[str, torch.Tensor]:
+        """The training objective: batch {"tokens" (B, K, N, D), "chunks" (B, K, Hc, A), "states" (B, K, S) | None,
+        "key"} -> {"loss" (backpropagated), other 0-d entries (logged as train/<key>, val/<key>), ...}.
 
         Default: the V-JEPA 2-AC objective (teacher-forcing + rollout L1) with ``predict`` as the step function:
-        {"loss", "loss_tf", "loss_ar", "loss_ar_steps" (R,)}. (tokens, chunks, states) positionally work too.
+        {"loss", "loss_tf", "loss_ar", "loss_ar_steps" (R,)}.
         """
-        if isinstance(batch, dict):
-            tokens, chunks, states = batch["tokens"], batch["chunks"], batch.get("states")
-        else:
-            tokens = batch
-        return default_training_losses(self, tokens, chunks, states, rollout_steps=rollout_steps)
+        return default_training_losses(
+            self, batch["tokens"], batch["chunks"], batch.get("states"), rollout_steps=rollout_steps
+        )
 
     def worker_preprocessor(self) -> Callable[[np.ndarray], torch.Tensor] | None:
         """A small picklable callable uint8 (K, H, W, 3) -> model input (K, 3, H', W') for loader workers (no
@@ -186,6 +178,18 @@ class Backbone(nn.Module, ABC):
             sub.update({f"encoder.{k}": v for k, v in self.encoder.state_dict().items()})
         self.restore_frozen_state(sub, ckpt.get("frozen_digest"), str(path))
         load_into(self, sub, path, "backbone (saved by `foresight fit`)")
+
+
+def check_states(backbone: Backbone | Any, states: Any, where: str) -> None:
+    """A backbone that declares `state_dim` must get states (B, K, S): ConfigError naming `where` otherwise."""
+    from foresight_pl.errors import ConfigError
+
+    if getattr(backbone, "state_dim", None) is not None and states is None:
+        raise ConfigError(
+            f"{where}: {type(backbone).__name__} declares state_dim={backbone.state_dim} (it conditions on "
+            "proprioceptive states) but got no states; load them (data.init_args.use_state: true, rollouts with "
+            "state.npy) or build the backbone with state_dim None"
+        )
 
 
 def default_training_losses(

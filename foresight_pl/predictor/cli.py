@@ -3,9 +3,6 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from pathlib import Path
-
-import yaml
 
 from foresight_pl.errors import ConfigError
 from foresight_pl.predictor.tokens import build_backbone_from_config, cache_tokens
@@ -28,10 +25,11 @@ def cache_tokens_main(argv: Sequence[str] = ()) -> int:
     parser.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda (default cpu)")
     parser.add_argument("--overwrite", action="store_true", help="write into a non-empty --out")
     args = parser.parse_args(list(argv))
-    try:
-        config = yaml.safe_load(Path(args.config).read_text())
-    except (OSError, yaml.YAMLError) as err:
-        raise ConfigError(f"cannot read config {args.config}: {err}") from err
+    from foresight_pl.trainer.config_base import load_config
+
+    config = load_config(args.config)  # with its `base:` file merged under it, as `foresight fit` reads it
+    if not isinstance(config, dict):
+        raise ConfigError(f"config {args.config}: expected a YAML mapping, found {config!r}")
     shards = args.shards or (config.get("data") or {}).get("init_args", {}).get("shards")
     if not shards:
         raise ConfigError("no rollout shards given: pass --shards or set data.init_args.shards in the config")
