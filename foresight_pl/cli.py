@@ -75,8 +75,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         cause = foresight_cause(err)
         if cause is None:
             raise
+        _close_progress_bars()
         print(f"foresight: error: {user_message(cause)}", file=sys.stderr)
         return 2
+
+
+def _close_progress_bars() -> None:
+    """Close every open tqdm bar, so the error line starts a line of its own (`^foresight: error:` matches)."""
+    tqdm = sys.modules.get("tqdm")  # only if a command imported it
+    for bar in list(getattr(getattr(tqdm, "tqdm", None), "_instances", ())):
+        bar.close()
 
 
 # torch's DataLoader re-raises a worker's exception as the same type with the message

@@ -17,6 +17,7 @@ from foresight_pl.data.remote import is_url, join
 from foresight_pl.data.schema import (
     IMAGE_FORMATS,
     INDEX_FILE,
+    INDEX_FORMAT,
     Call,
     CallMeta,
     Episode,
@@ -144,17 +145,41 @@ class _ShardSink:
             (self.out_dir / s.name).unlink(missing_ok=True)
 
 
-def prepare_out_dir(out_dir: str | os.PathLike, overwrite: bool) -> Path:
-    """Create `out_dir`; if it already holds a data set, refuse, or with overwrite remove its shards and index."""
-    out = Path(out_dir)
+_REPLACED = ("index.json", "splits.json")  # with the shards: what a new data set supersedes
+_CARRIED = ("wrist", "sim_settings.json", ".sim-parts")  # outputs of `data sim` kept across a swap (rewritten)
+
+
+def _owned_by_rollouts(p: Path) -> bool:
+    """Whether an entry of a rollout directory is one foresight writes there (shards, index, splits, sim's)."""
+    return bool(re.fullmatch(r"shard-\d+\.tar", p.name)) or p.name in (*_REPLACED, *_CARRIED, INDEX_FILE + ".tmp")
+
+
+def _old_data_set(out: Path) -> list[Path]:
+    """The shards, index and splits of a rollout data set in `out`; DataError if it holds another kind of data."""
     if out.exists() and not out.is_dir():
         raise DataError(f"{out}: expected a directory for the shards, found a file")
-    out.mkdir(parents=True, exist_ok=True)
-    old = sorted(out.glob("shard-*.tar")) + [p for p in (out / INDEX_FILE, out / "splits.json") if p.exists()]
+    index = out / INDEX_FILE
+    if index.is_file():
+        try:
+            fmt = json.loads(index.read_text()).get("format")
+        except (ValueError, AttributeError, UnicodeDecodeError):
+            fmt = "unreadable"
+        if fmt != INDEX_FORMAT:
+            raise DataError(
+                f"{out}: holds another kind of data set (index.json format {fmt!r}, expected {INDEX_FORMAT!r}); "
+                "rollouts are never written over it: choose another directory (nothing was changed)"
+            )
+    return sorted(out.glob("shard-*.tar")) + [out / n for n in _REPLACED if (out / n).exists()]
+
+
+def prepare_out_dir(out_dir: str | os.PathLike, overwrite: bool) -> Path:
+    """Create `out_dir`; refuse one that already holds a data set unless `overwrite` (then it is replaced whole,
+    by `write_rollout_shards`, only once the new one is complete)."""
+    out = Path(out_dir)
+    old = _old_data_set(out)
     if old and not overwrite:
         raise DataError(f"{out}: already holds a data set ({old[0].name}, ...); choose an empty directory or overwrite")
-    for p in old:
-        p.unlink()
+    out.mkdir(parents=True, exist_ok=True)
     return out
 
 
@@ -176,7 +201,8 @@ def write_rollout_shards(
 
     Episodes are validated, must agree on action dim, chunk length, image size, state and policy dims, and
     are never split across shards. Nothing is written to index.json until every episode is in; on error
-    the shards written so far are removed.
+    the shards written so far are removed. `overwrite` replaces an existing data set whole: the new one is
+    written beside it and swapped in when complete (io/staging.py), so a failed or killed run leaves the old.
     """
     if image_format not in IMAGE_FORMATS:
         raise DataError(f"image_format: expected one of {IMAGE_FORMATS}, found {image_format!r}")
@@ -185,6 +211,29 @@ def write_rollout_shards(
             f"shard limits: expected positive max_calls/max_bytes, found {max_calls_per_shard}/{max_bytes_per_shard}"
         )
     out = prepare_out_dir(out_dir, overwrite)
+    args = (dataset, max_calls_per_shard, max_bytes_per_shard, image_format, jpg_quality, schema)
+    if not _old_data_set(out):
+        return _write_shards(episodes, out, out, *args)
+    # --overwrite: the old data set stays whole until the new one is (written beside it, then swapped in)
+    from foresight_pl.io.staging import staged_replace
+
+    with staged_replace(out, _owned_by_rollouts, "a rollout data set", carry=_CARRIED) as stage:
+        index = _write_shards(episodes, stage, out, *args)
+    return index
+
+
+def _write_shards(
+    episodes: Iterable[Episode],
+    out: Path,
+    shown: Path,
+    dataset: str,
+    max_calls_per_shard: int,
+    max_bytes_per_shard: int,
+    image_format: str,
+    jpg_quality: int,
+    schema: dict[str, Any] | None,
+) -> ShardIndex:
+    """Write the shards and index.json into `out` (messages name `shown`, the directory the user asked for)."""
     sink = _ShardSink(out, max_calls_per_shard, max_bytes_per_shard)
     records: list[EpisodeRecord] = []
     seen: set[str] = set()
@@ -211,7 +260,7 @@ def write_rollout_shards(
                 )
             )
         if spec is None:
-            raise DataError(f"{out}: no episodes to write")
+            raise DataError(f"{shown}: no episodes to write")
         shards = sink.close()
     except BaseException:
         sink.abort()
@@ -229,8 +278,8 @@ def write_rollout_shards(
         views=spec["views"],
     )
     if schema is not None:
-        index.schema = check_data_schema(schema, index.action_dim, index.state_dim, f"{out / INDEX_FILE}: schema")
-    index.check_consistent(str(out / INDEX_FILE))
+        index.schema = check_data_schema(schema, index.action_dim, index.state_dim, f"{shown / INDEX_FILE}: schema")
+    index.check_consistent(str(shown / INDEX_FILE))
     index.to_path(out)
     return index
 

@@ -15,7 +15,8 @@ OUT/deploy.json: the input chosen on the user's own rollouts, without a test fol
 
 from __future__ import annotations
 
-import shutil
+import json
+import re
 import time
 from collections.abc import Sequence
 from dataclasses import replace
@@ -31,6 +32,7 @@ USAGE = (
     "--output_dir OUT [--train_only_tasks TASK,...] [--key value ...]"
 )
 AUTO = "auto"  # --method auto: every cross-fitted method, the best out-of-fold ROC-AUC named
+DEPLOY_FORMAT = "foresight-deployment"  # deploy.json's "format": how a re-deploy recognises its own OUT
 
 
 def find_method(cfg: EvalConfig, label: str) -> MethodConfig:
@@ -42,10 +44,62 @@ def find_method(cfg: EvalConfig, label: str) -> MethodConfig:
     raise ConfigError(f"foresight deploy: method {label!r} is not in the config, which lists {labels}")
 
 
+def is_deployment(path: Path) -> bool:
+    """Whether `path` is a directory `foresight deploy` wrote (its deploy.json says so)."""
+    try:
+        summary = json.loads((path / "deploy.json").read_text())
+    except (OSError, ValueError, UnicodeDecodeError):
+        return False
+    return isinstance(summary, dict) and summary.get("format") == DEPLOY_FORMAT
+
+
+def _owned_by(out: Path):
+    """The entries of OUT a new deployment may replace: all of them if OUT is a deployment, none otherwise."""
+    ours = is_deployment(out)
+    names = re.compile(r"(deploy|bands)\.json(\.tmp)?|member\d+")
+
+    def owned(p: Path) -> bool:
+        return ours and (bool(names.fullmatch(p.name)) or (p.is_dir() and is_deployment(p)))
+
+    return owned
+
+
+def _retarget(stage: Path, out: Path, summary: dict[str, Any]) -> dict[str, Any]:
+    """Rewrite the paths written under the temp directory `stage` to their final place `out` (JSON files and
+    the returned summary), so the swapped-in deployment names its own members."""
+    old, new = json.dumps(str(stage))[1:-1], json.dumps(str(out))[1:-1]
+    for f in stage.rglob("*.json"):
+        f.write_text(f.read_text().replace(old, new))
+    return json.loads(json.dumps(summary).replace(old, new))
+
+
+def _staged(cfg: EvalConfig, work) -> dict[str, Any]:
+    """Run `work(cfg_into_temp_dir)` and swap its directory in for OUT (io/staging.py): a directory deploy did not
+    write (a user's, the features) is refused untouched, and an interrupted deploy leaves the previous one."""
+    from foresight_pl.io.staging import staged_replace
+
+    out, features = Path(cfg.output_dir), Path(cfg.features)
+    if out.resolve() == features.resolve() or out.resolve() in features.resolve().parents:
+        raise ConfigError(
+            f"foresight deploy: --output_dir {out} holds the --features directory {features}; a deployment replaces "
+            "its directory whole: choose another --output_dir (nothing was changed)"
+        )
+    with staged_replace(out, _owned_by(out), "a deployment (deploy.json, bands.json, member*/)") as stage:
+        summary = work(replace(cfg, output_dir=str(stage)))
+        summary = _retarget(stage, out, summary)
+    return summary
+
+
 def deploy_detector(cfg: EvalConfig, label: str, train_only_tasks: Sequence[str] = ()) -> dict[str, Any]:
     """Cross-fit the method `label` on every episode of cfg.features; -> {"bands", "members", "n_*"} (paths).
 
-    train_only_tasks: tasks whose episodes every member trains on, outside the cross-fitted pool."""
+    train_only_tasks: tasks whose episodes every member trains on, outside the cross-fitted pool. OUT is
+    written beside itself and swapped in when complete."""
+    return _staged(cfg, lambda c: _deploy_one(c, label, train_only_tasks))
+
+
+def _deploy_one(cfg: EvalConfig, label: str, train_only_tasks: Sequence[str]) -> dict[str, Any]:
+    """deploy_detector's work, written straight into cfg.output_dir (a fresh directory)."""
     from foresight_pl.evaluation.ensemble import cross_fit_parts
     from foresight_pl.evaluation.protocol import (
         _cross_fit_scores,
@@ -79,9 +133,7 @@ def deploy_detector(cfg: EvalConfig, label: str, train_only_tasks: Sequence[str]
     ids = [e.episode_id for e in tested]
     labels = [int(e.label) for e in tested]
     out = Path(cfg.output_dir)
-    if out.exists():
-        shutil.rmtree(out)  # no stale member beside a new bands.json
-    out.mkdir(parents=True)
+    out.mkdir(parents=True, exist_ok=True)  # empty: the temp directory beside OUT
     start = time.perf_counter()
     parts = [
         {**p, "train": p["train"] + extra, "test": []}
@@ -97,6 +149,7 @@ def deploy_detector(cfg: EvalConfig, label: str, train_only_tasks: Sequence[str]
     pool = [it for m in members for it in m.fit.dm.episodes("calib")]
     bands_file = _write_member_bands(out, cfg, members, bands, pool, fold=None)
     summary = {
+        "format": DEPLOY_FORMAT,
         "method": label,
         "bands": str(bands_file),
         "members": [str(m.checkpoint) for m in members],
@@ -117,6 +170,11 @@ def deploy_auto(cfg: EvalConfig, train_only_tasks: Sequence[str] = ()) -> dict[s
 
     -> the selected method's summary plus "selected" (its label) and "candidates" [{method, oof_auroc, dir}];
     also written to OUT/deploy.json. Ties go to the label that sorts first (selection.pick_per_fold)."""
+    return _staged(cfg, lambda c: _deploy_auto_into(c, train_only_tasks))
+
+
+def _deploy_auto_into(cfg: EvalConfig, train_only_tasks: Sequence[str]) -> dict[str, Any]:
+    """deploy_auto's work, written straight into cfg.output_dir (a fresh directory)."""
     from foresight_pl.evaluation.protocol import _safe
     from foresight_pl.evaluation.selection import pick_per_fold
 
@@ -127,10 +185,8 @@ def deploy_auto(cfg: EvalConfig, train_only_tasks: Sequence[str] = ()) -> dict[s
             f"from, found {labels} among {[m.label for m in cfg.methods]}"
         )
     out = Path(cfg.output_dir)
-    if out.exists():
-        shutil.rmtree(out)  # no candidate of an earlier run beside the new ones
     summaries = {
-        label: deploy_detector(replace(cfg, output_dir=str(out / _safe(label))), label, train_only_tasks)
+        label: _deploy_one(replace(cfg, output_dir=str(out / _safe(label))), label, train_only_tasks)
         for label in labels
     }
     picks = pick_per_fold({label: {0: s["oof_auroc"]} for label, s in summaries.items()})

@@ -27,6 +27,7 @@ from foresight_pl.backbones.checkpoints import read_checkpoint
 from foresight_pl.data.shards import check_shard_files, iter_episodes, read_index
 from foresight_pl.errors import CheckpointError, ConfigError, DataError, ForesightError
 from foresight_pl.features.latents import extract_episode_features
+from foresight_pl.features.shards import INDEX_FORMAT as FEATURE_INDEX_FORMAT
 from foresight_pl.features.shards import (
     PART_SUFFIX,
     FeatureIndex,
@@ -321,6 +322,23 @@ def check_same_model(out_dir: str | Path, info: dict[str, Any]) -> None:
         )
 
 
+def check_feature_dir(out_dir: str | Path) -> None:
+    """DataError if `out_dir` holds another kind of data set (an index.json that is not a feature index)."""
+    index = Path(out_dir) / "index.json"
+    if not index.is_file():
+        return
+    try:
+        fmt = json.loads(index.read_text()).get("format")
+    except (ValueError, AttributeError, UnicodeDecodeError):
+        fmt = "unreadable"
+    if fmt != FEATURE_INDEX_FORMAT:
+        raise DataError(
+            f"{out_dir}: holds another kind of data set (index.json format {fmt!r}, expected "
+            f"{FEATURE_INDEX_FORMAT!r}); features are never written into it: choose another out_dir (nothing was "
+            "changed)"
+        )
+
+
 class FeatureShardWriterCallback(BasePredictionWriter):
     """Writes each rank's episode records to its own feature shards; rank 0 merges index.json at the end."""
 
@@ -348,6 +366,7 @@ class FeatureShardWriterCallback(BasePredictionWriter):
 
     def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
         # Every check first: a refused run must leave the directory exactly as it was.
+        check_feature_dir(self.out_dir)
         check_same_model(self.out_dir, pl_module.backbone_info())
         done = finished_episodes(self.out_dir)
         if done and not self.skip_finished:
