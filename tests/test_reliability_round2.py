@@ -184,3 +184,120 @@ def test_deploy_keeps_the_previous_deployment_through_sigint_and_sigkill(feature
     features, _ = feature_set("deploy_kill", num_episodes=40, dim=6, seed=0)
     olds = {("deploy", k): _previous_deployment(tmp_path / k / "out") for k in ("SIGINT", "SIGKILL")}
     interrupted(lambda _, p: _deploy_argv(p.parent, features, p), olds, "member0")
+
+
+# ------------------------------------------------------------------------------------------- labels
+TOP = "observation.images.top"
+
+
+@pytest.fixture(scope="module")
+def lerobot_sets(tmp_path_factory) -> dict[str, Path]:
+    """Two-episode LeRobot v2.1 sets (one camera, 8 and 9 frames): labelled by next.success / next.reward."""
+    pytest.importorskip("pyarrow")
+    pytest.importorskip("av")
+    from foresight_pl.testing.robot_formats import write_lerobot
+
+    root = tmp_path_factory.mktemp("lerobot_labels")
+    for label in ("success", "reward"):
+        write_lerobot(root / label, version="v2.1", lengths=(8, 9), cameras=(TOP,), label=label)
+    return {"success": root / "success", "reward": root / "reward"}
+
+
+def _patched(src: Path, tmp_path: Path, column: str, values) -> Path:
+    """A copy of a v2.1 set whose episode 0 rows hold `values` in `column` (written by pyarrow as given)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    root = tmp_path / f"patched_{column.replace('.', '_')}"
+    shutil.copytree(src, root)
+    file = root / "data/chunk-000/episode_000000.parquet"
+    table = pq.read_table(file).to_pydict()
+    table[column] = values(table[column])
+    pq.write_table(pa.table(table), file)
+    return root
+
+
+def _convert_error(root: Path, tmp_path: Path, capsys, *extra: str) -> str:
+    out = tmp_path / "out"
+    argv = ["data", "convert", "lerobot", str(root), str(out), "--exec-horizon", "2", "--no-progress", *extra]
+    line = refused(argv, capsys)
+    assert not out.exists(), "a refused conversion wrote output"
+    return line
+
+
+@pytest.mark.parametrize(
+    ("label", "column", "values", "expect"),
+    [
+        ("reward", "next.reward", lambda v: [float("nan")] * len(v), "episode 0: next.reward: expected finite rewards"),
+        ("success", "next.success", lambda v: ["False"] * len(v), "episode 0: next.success: expected booleans"),
+        ("success", "next.success", lambda v: [None] * len(v), "episode 0: no label: next.success is null in all 8"),
+        ("success", "frame_index", lambda v: [0, 1, 2, 2, 4, 5, 6, 7], "episode 0: frame_index: 2 appears more"),
+    ],
+    ids=["nan_reward", "string_false", "all_null_success", "duplicate_frame_index"],
+)
+def test_lerobot_labels_are_never_guessed(lerobot_sets, tmp_path, capsys, label, column, values, expect):
+    line = _convert_error(_patched(lerobot_sets[label], tmp_path, column, values), tmp_path, capsys)
+    assert expect in line, line
+
+
+def test_lerobot_all_null_success_takes_an_explicit_default(lerobot_sets, tmp_path):
+    from foresight_pl.data.shards import read_index
+
+    root = _patched(lerobot_sets["success"], tmp_path, "next.success", lambda v: [None] * len(v))
+    out = tmp_path / "out"
+    argv = ["data", "convert", "lerobot", str(root), str(out), "--exec-horizon", "2", "--no-progress",
+            "--default-label", "failure"]  # fmt: skip
+    assert cli_main(argv) == 0
+    index = read_index(out)
+    # episode 0 has no recorded flag (the default); episode 1 keeps its own (the writer's episode 1 fails)
+    assert [(e.label, e.extra["label_source"]) for e in index.episodes] == [(1, "default"), (1, "next.success")]
+
+
+def test_lerobot_task_as_a_plain_string_is_one_task_and_a_non_string_is_an_error(lerobot_sets, tmp_path, capsys):
+    from foresight_pl.data.shards import read_index
+
+    root = tmp_path / "tasks"
+    shutil.copytree(lerobot_sets["success"], root)
+    meta = root / "meta/episodes.jsonl"
+    rows = [json.loads(line) for line in meta.read_text().splitlines()]
+    rows[0]["tasks"] = "pick the cube"
+    meta.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    out = tmp_path / "ok"
+    assert cli_main(["data", "convert", "lerobot", str(root), str(out), "--exec-horizon", "2", "--no-progress"]) == 0
+    assert read_index(out).episodes[0].task == "pick the cube"  # not "p; i; c; k; ..."
+    rows[0]["tasks"] = [3]
+    meta.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    line = _convert_error(root, tmp_path, capsys)
+    assert "episodes.jsonl: line 1: tasks: expected a list of strings, found list [3]" in line, line
+
+
+@pytest.mark.parametrize(
+    ("change", "expect"),
+    [
+        (lambda g: g["rewards"].__setitem__(slice(None), float("nan")), "data/demo_0: rewards: expected finite"),
+        (lambda g: g.attrs.__setitem__("success", "False"), "data/demo_0: success attribute: expected booleans"),
+    ],
+    ids=["nan_rewards", "string_success"],
+)
+def test_hdf5_labels_are_never_guessed(tmp_path, capsys, change, expect):
+    h5py = pytest.importorskip("h5py")
+    from foresight_pl.testing.robot_formats import write_hdf5
+
+    src = tmp_path / "d.hdf5"
+    write_hdf5(src, lengths=(8, 9), size=(16, 16))
+    with h5py.File(src, "r+") as f:
+        change(f["data/demo_0"])
+    out = tmp_path / "out"
+    line = refused(["data", "convert", "hdf5", str(src), str(out), "--exec-horizon", "2", "--no-progress"], capsys)
+    assert expect in line and not out.exists(), line
+
+
+def test_label_words_and_booleans_map_to_the_documented_labels():
+    """1 = failure, 0 = success; true/false read as "succeeded?" (docs/data.md)."""
+    from foresight_pl.data.convert_common import parse_label, success_flag
+
+    assert [parse_label(v, "x") for v in (True, False, 0, 1)] == [0, 1, 0, 1]
+    words = ["true", "FALSE", "success", "failure", "ok", "fail", " 0 ", "1"]
+    assert [parse_label(v, "x") for v in words] == [0, 1, 0, 1, 0, 1, 0, 1]
+    assert success_flag([None, False, True], "x", "k") is True and success_flag([0, None], "x", "k") is False
+    assert success_flag([None, None], "x", "k") is None

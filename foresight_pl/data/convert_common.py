@@ -74,6 +74,42 @@ def parse_label(value: object, where: str) -> int:
     raise DataError(f"{where}: expected a label 0 (success), 1 (failure), 'success' or 'failure', found {value!r}")
 
 
+def success_flag(values: Iterable[object], where: str, key: str) -> bool | None:
+    """Whether any recorded success flag is true; None when every value is null (nothing recorded).
+
+    Only booleans and the integers 0/1 count as flags: a string ("False") or any other value is a DataError
+    naming `where` and `key` (bool("False") is True, so reading it would make every episode a success)."""
+    seen: list[bool] = []
+    for v in values:
+        if v is None:
+            continue
+        if isinstance(v, (bool, np.bool_)) or (isinstance(v, (int, np.integer)) and int(v) in (0, 1)):
+            seen.append(bool(v))
+            continue
+        raise DataError(f"{where}: {key}: expected booleans (or 0/1), found {type(v).__name__} {v!r}")
+    return any(seen) if seen else None
+
+
+def finite_rewards(values: object, where: str, key: str) -> np.ndarray:
+    """Rewards as float64 (N,); DataError naming `where`/`key` on a null, NaN, ±inf or non-numeric value."""
+    raw = np.asarray(values, dtype=object).ravel()
+    if any(v is None for v in raw):
+        raise DataError(
+            f"{where}: {key}: expected a number at every frame, found null at frame {list(raw).index(None)}"
+        )
+    try:
+        arr = np.asarray(raw.tolist(), dtype=np.float64)
+    except (TypeError, ValueError):
+        raise DataError(f"{where}: {key}: expected numbers, found {raw[:3].tolist()}") from None
+    bad = np.flatnonzero(~np.isfinite(arr))
+    if bad.size:
+        raise DataError(
+            f"{where}: {key}: expected finite rewards, found {arr[bad[0]]} at frame {int(bad[0])} "
+            f"({bad.size} non-finite); a NaN reward cannot tell success from failure"
+        )
+    return arr
+
+
 def load_label_map(path: str | os.PathLike | None) -> dict[str, int] | None:
     """Episode -> label (1 = failure) from a JSON object or a two-column CSV (`episode,label` header)."""
     if path is None:

@@ -20,11 +20,13 @@ from foresight_pl.data.convert_common import (
     LabelResolver,
     call_frames,
     chunks_at,
+    finite_rewards,
     float_frames,
     load_label_map,
     natural_key,
     progress,
     require,
+    success_flag,
     view_name,
 )
 from foresight_pl.data.images import encode_png
@@ -105,18 +107,26 @@ def _task(f: Any, default: str | None) -> str | None:
     return default
 
 
-def _stored_label(demo: Any, opts: HDF5Options) -> tuple[int, str] | None:
+def _flags(value: Any) -> list[Any]:
+    """The values of an HDF5 success attribute / dataset as Python objects (bytes decoded to str)."""
+    out = np.asarray(value).ravel().tolist()
+    return [v.decode(errors="replace") if isinstance(v, bytes) else v for v in out]
+
+
+def _stored_label(demo: Any, opts: HDF5Options, where: str = "demo") -> tuple[int, str] | None:
     """The success the file records: a `success` attribute / dataset, then rewards, then dones.
 
     robomimic / LIBERO give a sparse reward of 1 and done = 1 at the step the task succeeds, so a demo whose
     rewards never reach `success_reward` (or, without rewards, that is never done) is a failure.
     """
-    if "success" in demo.attrs:
-        return (0 if bool(np.asarray(demo.attrs["success"]).any()) else 1), "success attribute"
-    if "success" in demo:
-        return (0 if bool(np.asarray(demo["success"]).any()) else 1), "success dataset"
+    for kind, holder in (("attribute", demo.attrs), ("dataset", demo)):
+        if "success" in holder:
+            ok = success_flag(_flags(holder["success"]), where, f"success {kind}")
+            if ok is None:
+                raise DataError(f"{where}: success {kind}: holds no value")
+            return (0 if ok else 1), f"success {kind}"
     if "rewards" in demo and np.asarray(demo["rewards"]).size:
-        ok = float(np.asarray(demo["rewards"]).max()) >= opts.success_reward
+        ok = float(finite_rewards(np.asarray(demo["rewards"]), where, "rewards").max()) >= opts.success_reward
         return (0 if ok else 1), f"rewards >= {opts.success_reward:g}"
     if opts.use_dones and "dones" in demo and np.asarray(demo["dones"]).size:
         return (0 if np.asarray(demo["dones"]).any() else 1), "dones"
@@ -167,7 +177,7 @@ def iter_hdf5_episodes(file: str | os.PathLike, opts: HDF5Options) -> Iterator[E
                     parts.append(float_frames(np.asarray(obs[k]), where, f"obs/{k}", n))
                 states = np.ascontiguousarray(np.concatenate(parts, axis=1)[frames_at])
             hint = "the demo has no success flag, rewards or dones"
-            label, source = labels.resolve(name, _stored_label(demo, opts), where, hint)
+            label, source = labels.resolve(name, _stored_label(demo, opts, where), where, hint)
             yield Episode(
                 episode_id=name,
                 label=label,

@@ -27,10 +27,12 @@ from foresight_pl.data.convert_common import (
     LabelResolver,
     call_frames,
     chunks_at,
+    finite_rewards,
     float_frames,
     load_label_map,
     progress,
     require,
+    success_flag,
     view_name,
 )
 from foresight_pl.data.schema import Episode, ShardIndex
@@ -134,7 +136,9 @@ def _episodes_v21(root: Path, info: dict[str, Any], cameras: list[str]) -> list[
         fmt = {"episode_chunk": chunk, "episode_index": i}
         videos = {k: (root / info["video_path"].format(video_key=k, **fmt), 0.0, float("inf")) for k in cameras}
         refs.append(
-            _EpisodeRef(i, length, list(row.get("tasks") or []), root / info["data_path"].format(**fmt), videos)
+            _EpisodeRef(
+                i, length, _tasks(row.get("tasks"), f"{file}: line {n}"), root / info["data_path"].format(**fmt), videos
+            )
         )
     return refs
 
@@ -169,10 +173,8 @@ def _episodes_v30(root: Path, info: dict[str, Any], cameras: list[str]) -> list[
                     float(table[f"videos/{k}/from_timestamp"][r]),
                     float(table[f"videos/{k}/to_timestamp"][r]),
                 )
-            tasks = table["tasks"][r] if "tasks" in table else []
-            refs.append(
-                _EpisodeRef(int(table["episode_index"][r]), int(table["length"][r]), list(tasks or []), data, videos)
-            )
+            tasks = _tasks(table["tasks"][r] if "tasks" in table else None, f"{file}: row {r}")
+            refs.append(_EpisodeRef(int(table["episode_index"][r]), int(table["length"][r]), tasks, data, videos))
     return sorted(refs, key=lambda e: e.index)
 
 
@@ -203,6 +205,12 @@ class _Tables:
         (rows,) = np.nonzero(self.episode_index == ref.index)
         if self.frame_index is not None:
             rows = rows[np.argsort(self.frame_index[rows], kind="stable")]
+            twice = np.flatnonzero(np.diff(self.frame_index[rows]) == 0)
+            if twice.size:
+                raise DataError(
+                    f"{where}: frame_index: {self.frame_index[rows][twice[0]]} appears more than once in "
+                    f"{ref.data_file} ({twice.size} duplicate row(s)); each frame must be recorded once"
+                )
         if len(rows) != ref.length:
             raise DataError(
                 f"{where}: expected {ref.length} frame rows (episode metadata length), "
@@ -299,7 +307,8 @@ def iter_lerobot_episodes(root: str | os.PathLike, opts: LeRobotOptions) -> Iter
                     f"found {count} in {span} of {path}"
                 )
             decoded[key] = images
-        label, source = labels.resolve(ref.index, _stored_label(rows, opts.success_reward), where, _label_hint(rows))
+        stored = _stored_label(rows, opts.success_reward, where)
+        label, source = labels.resolve(ref.index, stored, where, _label_hint(rows))
         states = None
         if state_key is not None:
             states = float_frames(np.asarray(rows[state_key], dtype=np.float64), where, state_key, n)[frames_at]
@@ -329,17 +338,33 @@ def iter_lerobot_episodes(root: str | os.PathLike, opts: LeRobotOptions) -> Iter
     labels.check_all_used(where_root)
 
 
-def _stored_label(rows: dict[str, Any], success_reward: float) -> tuple[int, str] | None:
+def _stored_label(rows: dict[str, Any], success_reward: float, where: str) -> tuple[int, str] | None:
+    """The label the rows record (next.success, else next.reward); None if they record none (all null)."""
     if "next.success" in rows:
-        return (0 if any(bool(v) for v in rows["next.success"]) else 1), "next.success"
+        ok = success_flag(rows["next.success"], where, "next.success")
+        if ok is not None:
+            return (0 if ok else 1), "next.success"
     if "next.reward" in rows:
-        best = max(float(v) for v in rows["next.reward"])
+        best = float(finite_rewards(rows["next.reward"], where, "next.reward").max())
         return (0 if best >= success_reward else 1), f"next.reward >= {success_reward:g}"
     return None
 
 
 def _label_hint(rows: dict[str, Any]) -> str:
+    if "next.success" in rows:
+        return f"next.success is null in all {len(rows['next.success'])} frame rows and there is no next.reward"
     return f"its frame rows have no next.success or next.reward column (columns: {sorted(rows)})"
+
+
+def _tasks(value: object, where: str) -> list[str]:
+    """An episode's task list from the metadata: a list of strings (a plain string is one task, never split)."""
+    if value is None:
+        return []
+    if isinstance(value, str):
+        return [value]
+    if isinstance(value, (list, tuple)) and all(isinstance(t, str) for t in value):
+        return list(value)
+    raise DataError(f"{where}: tasks: expected a list of strings, found {type(value).__name__} {value!r}")
 
 
 def _task_table(root: Path, version: str) -> dict[int, str]:

@@ -172,17 +172,6 @@ def _old_data_set(out: Path) -> list[Path]:
     return sorted(out.glob("shard-*.tar")) + [out / n for n in _REPLACED if (out / n).exists()]
 
 
-def prepare_out_dir(out_dir: str | os.PathLike, overwrite: bool) -> Path:
-    """Create `out_dir`; refuse one that already holds a data set unless `overwrite` (then it is replaced whole,
-    by `write_rollout_shards`, only once the new one is complete)."""
-    out = Path(out_dir)
-    old = _old_data_set(out)
-    if old and not overwrite:
-        raise DataError(f"{out}: already holds a data set ({old[0].name}, ...); choose an empty directory or overwrite")
-    out.mkdir(parents=True, exist_ok=True)
-    return out
-
-
 def write_rollout_shards(
     episodes: Iterable[Episode],
     out_dir: str | os.PathLike,
@@ -210,11 +199,14 @@ def write_rollout_shards(
         raise DataError(
             f"shard limits: expected positive max_calls/max_bytes, found {max_calls_per_shard}/{max_bytes_per_shard}"
         )
-    out = prepare_out_dir(out_dir, overwrite)
+    out = Path(out_dir)
+    old = _old_data_set(out)
+    if old and not overwrite:
+        raise DataError(f"{out}: already holds a data set ({old[0].name}, ...); choose an empty directory or overwrite")
     args = (dataset, max_calls_per_shard, max_bytes_per_shard, image_format, jpg_quality, schema)
-    if not _old_data_set(out):
+    if out.is_dir() and not old:  # an existing directory without a data set: nothing to lose, write in place
         return _write_shards(episodes, out, out, *args)
-    # --overwrite: the old data set stays whole until the new one is (written beside it, then swapped in)
+    # a new directory appears only when complete; an old data set stays whole until the new one is (swapped in)
     from foresight_pl.io.staging import staged_replace
 
     with staged_replace(out, _owned_by_rollouts, "a rollout data set", carry=_CARRIED) as stage:
