@@ -479,7 +479,10 @@ def test_predictor_checkpoint_from_python_needs_the_backbone(pipeline, tmp_path)
     det = pipeline["detectors"]["mlp"]
     with pytest.raises(CheckpointError, match=r"does not record how its backbone was built.*pass backbone="):
         FailureMonitor.from_checkpoints(path, det)
-    monitor = FailureMonitor.from_checkpoints(path, det, backbone=spec)
+    # another predictor than the one that made the detector's features: refused unless asked for on purpose
+    with pytest.raises(ConfigError, match=r"trained on features of the predictor checkpoint sha256"):
+        FailureMonitor.from_checkpoints(path, det, backbone=spec)
+    monitor = FailureMonitor.from_checkpoints(path, det, backbone=spec, check_features=False)
     assert torch.equal(
         monitor.backbone.predictor.state_dict()["predictor_embed.weight"],
         module.backbone.predictor.state_dict()["predictor_embed.weight"],

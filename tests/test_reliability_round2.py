@@ -301,3 +301,56 @@ def test_label_words_and_booleans_map_to_the_documented_labels():
     assert [parse_label(v, "x") for v in words] == [0, 1, 0, 1, 0, 1, 0, 1]
     assert success_flag([None, False, True], "x", "k") is True and success_flag([0, None], "x", "k") is False
     assert success_flag([None, None], "x", "k") is None
+
+
+# ------------------------------------------------------------------------------------------- monitor
+@pytest.fixture(scope="module")
+def detector_ckpt(tmp_path_factory) -> Path:
+    """A detector `foresight fit` trained 2 epochs on synthetic predicted features (bands inside)."""
+    from types import SimpleNamespace
+
+    from foresight_pl.data.splits import make_splits
+    from foresight_pl.detectors.synthetic import write_synthetic_features
+
+    root = tmp_path_factory.mktemp("det")
+    fi = write_synthetic_features(root / "f", 48, 8, seed=0, min_calls=5, max_calls=7)
+    make_splits(SimpleNamespace(episodes=fi.episodes, dataset="synthetic"), seed=0).to_path(root / "f")
+    argv = ["fit", "--config", str(ROOT / "configs/detector/mlp.yaml"), f"--data.features_dir={root / 'f'}",
+            "--trainer.max_epochs=2", f"--trainer.default_root_dir={root}", "--trainer.logger=false",
+            "--trainer.enable_progress_bar=false"]  # fmt: skip
+    assert cli_main(argv) == 0
+    (best,) = root.rglob("best.ckpt")
+    return best
+
+
+def test_monitor_refuses_an_infinite_band_other_features_and_another_predictor(
+    detector_ckpt, tiny_predictor_checkpoint, tmp_path
+):
+    import torch
+
+    from foresight_pl.errors import ConfigError
+    from foresight_pl.features.shards import checkpoint_hash
+    from foresight_pl.monitor.failure_monitor import FailureMonitor
+
+    ckpt = torch.load(detector_ckpt, weights_only=True)
+    bands = ckpt["foresight_bands"]
+    # the detector records what it reads, in the checkpoint and in its bands
+    assert ckpt["foresight_features"]["feature_kind"] == bands["feature_kind"] == "predicted"
+    assert ckpt["foresight_features"]["backbone"] == bands["features_backbone"] != {}
+    n = next(b["n_score"] for b in bands["bands"] if b["alpha"] == 0.02)
+    with pytest.raises(ConfigError, match=rf"α = 0.02 is infinite .*{n} calibration score.*= {1 / (n + 1):.4f}"):
+        FailureMonitor.from_checkpoints(tiny_predictor_checkpoint, detector_ckpt, alpha=0.02)
+    # a bands file that names another feature kind does not override the detector's
+    other = tmp_path / "bands.json"
+    other.write_text(json.dumps({**bands, "feature_kind": "hidden"}))
+    with pytest.raises(ConfigError, match=r"trained on 'predicted' features, but the bands file says 'hidden'"):
+        FailureMonitor.from_checkpoints(tiny_predictor_checkpoint, detector_ckpt, alpha=0.5, bands=other)
+    with pytest.raises(ConfigError, match=r"trained on 'predicted' features, but feature_kind says 'hidden'"):
+        FailureMonitor.from_checkpoints(tiny_predictor_checkpoint, detector_ckpt, alpha=0.5, feature_kind="hidden")
+    # features made by another predictor checkpoint than the one the monitor is given
+    made_by = {"path": "/elsewhere/last.ckpt", "sha256_16": "0123456789abcdef"}
+    ckpt["foresight_features"]["backbone"]["predictor_checkpoint"] = made_by
+    torch.save(ckpt, tmp_path / "det.ckpt")
+    now = checkpoint_hash(tiny_predictor_checkpoint)
+    with pytest.raises(ConfigError, match=rf"predictor checkpoint sha256 0123456789abcdef .*given sha256 {now}"):
+        FailureMonitor.from_checkpoints(tiny_predictor_checkpoint, tmp_path / "det.ckpt", alpha=0.5)

@@ -132,6 +132,7 @@ class ConformalCalibration(pl.Callback):
             # the band holds only for scores smoothed the same way (the monitor reads this)
             "score_smoothing": hp.get("score_smoothing"),
             "feature_kind": getattr(dm, "kind", None),
+            "features_backbone": getattr(getattr(dm, "index", None), "backbone", None),  # what made the features
             "round": getattr(dm, "round", None),
             "quantile": self.quantile,
             "modulation": self.modulation,

@@ -150,6 +150,8 @@ class FailureDetectorModule(pl.LightningModule):
         self.test_auroc = BinaryAUROC()
         #: Conformal bands fitted at the end of fit (ConformalCalibration), or read from a checkpoint.
         self.bands: dict[str, Any] | None = None
+        # what the head reads: feature kind and the model that made its features (monitor checks both)
+        self.features_info: dict[str, Any] | None = None
 
     # -- construction ----------------------------------------------------------------------------------
 
@@ -358,8 +360,14 @@ class FailureDetectorModule(pl.LightningModule):
     # -- checkpoints -------------------------------------------------------------------------------------
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        """Refuse to write a checkpoint of diverged (non-finite) weights: the monitor would never alarm."""
+        """Refuse to write a checkpoint of diverged (non-finite) weights: the monitor would never alarm; record
+        the feature kind and the model that made the features (the monitor refuses another)."""
         check_finite_checkpoint(checkpoint, self.global_step, "failure detector")
+        info = self.features_info or features_info(
+            getattr(self._trainer, "datamodule", None) if self._trainer else None
+        )
+        if info is not None:
+            checkpoint["foresight_features"] = info
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         """Build the head before the weights arrive (input_dim is in the saved hyper-parameters); read bands."""
@@ -368,3 +376,13 @@ class FailureDetectorModule(pl.LightningModule):
             if dim is not None and not (isinstance(dim, float) and math.isnan(dim)):
                 self._build(int(dim))
         self.bands = checkpoint.get("foresight_bands")
+        self.features_info = checkpoint.get("foresight_features")
+
+
+def features_info(dm: Any) -> dict[str, Any] | None:
+    """{"feature_kind", "backbone"} of a FeatureDataModule (None for another data module): what the head reads
+    and the backbone record of the features (its predictor checkpoint's sha256), stored with the detector."""
+    index = getattr(dm, "index", None)
+    if index is None or not hasattr(dm, "kind"):
+        return None
+    return {"feature_kind": dm.kind, "backbone": dict(index.backbone)}

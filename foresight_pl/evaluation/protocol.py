@@ -262,6 +262,7 @@ def _write_member_bands(
         "head": hp.get("head"),
         "score_smoothing": hp.get("score_smoothing"),
         "feature_kind": members[0].fit.dm.kind,
+        "features_backbone": dict(members[0].fit.dm.index.backbone),  # what made the features
         "round": fold,
         "quantile": cfg.quantile,
         "modulation": cfg.modulation,

@@ -259,6 +259,7 @@ class FailureMonitor:
         on_nonfinite: str = "raise",
         pixel_size: int | None = None,
         edge_grid: int | None = None,
+        check_features: bool = True,
     ) -> FailureMonitor:
         """Build a monitor from an ACPredictorModule checkpoint, a FailureDetectorModule checkpoint and an α.
 
@@ -279,14 +280,18 @@ class FailureMonitor:
                 kinds joined by "+", e.g. "hidden+pixels").
             device, dtype, frame_size, record_timings, on_nonfinite, pixel_size, edge_grid: see
                 :class:`FailureMonitor`.
+            check_features: refuse (ConfigError) a detector trained on another feature kind than the bands
+                or ``feature_kind`` name, or on features of another predictor checkpoint (sha256 recorded with
+                the detector and its bands); False only to pair models on purpose (tests of loading).
         """
         bb = load_backbone(predictor_ckpt, backbone)
         if isinstance(detector_ckpt, (str, Path)):
             module = load_detector_module(detector_ckpt)
             head, payload = module.head.eval(), module.bands
             trained_smoothing = module.hparams.get("score_smoothing")
+            trained_on = module.features_info or _features_of(payload)
         else:
-            head, trained_smoothing = _mean_of_members(detector_ckpt, bands, alpha)
+            head, trained_smoothing, trained_on = _mean_of_members(detector_ckpt, bands, alpha)
             payload, detector_ckpt = None, ", ".join(str(p) for p in detector_ckpt)
         from foresight_pl.conformal.callback import BandSet, load_bands
 
@@ -305,7 +310,12 @@ class FailureMonitor:
                     "ConformalCalibration callback?); pass bands=<bands.json> or alpha=None for scores only"
                 )
             band = band_set.for_alpha(alpha)
-        kind = feature_kind or (payload or {}).get("feature_kind") or "predicted"
+            _refuse_infinite(band, band_set.where)
+        if bands is not None and trained_on is None:
+            trained_on = _features_of(payload)  # an older detector: the bands' record is all there is
+        if check_features:
+            _check_same_features(trained_on, _features_of(payload), feature_kind, predictor_ckpt, detector_ckpt)
+        kind = feature_kind or (trained_on or {}).get("feature_kind") or "predicted"
         smoothing = trained_smoothing
         if payload is not None and "score_smoothing" in payload:
             smoothing = payload["score_smoothing"]
@@ -655,8 +665,9 @@ def _refuse_nonfinite(state: Mapping[str, Any], path: Path, what: str) -> None:
 
 def _mean_of_members(
     paths: Sequence[str | Path], bands: str | Path | None, alpha: float | None
-) -> tuple[DetectorHead, float | None]:
-    """The member heads of several detector checkpoints as one MeanOfHeads, and their shared score smoothing."""
+) -> tuple[DetectorHead, float | None, dict[str, Any] | None]:
+    """The member heads of several detector checkpoints as one MeanOfHeads, their shared score smoothing and
+    the first member's features record (`FailureDetectorModule.features_info`)."""
     from foresight_pl.detectors.mean_head import MeanOfHeads
 
     paths = list(paths)
@@ -675,7 +686,57 @@ def _mean_of_members(
             f"FailureMonitor: the detector checkpoints {[str(p) for p in paths]} smooth their scores differently "
             f"({sorted(smoothing, key=str)}); the members of one evaluation share one setting"
         )
-    return MeanOfHeads([m.head.eval() for m in modules]), smoothing.pop()
+    return MeanOfHeads([m.head.eval() for m in modules]), smoothing.pop(), modules[0].features_info
+
+
+def _features_of(payload: Mapping[str, Any] | None) -> dict[str, Any] | None:
+    """The features record of a bands payload ({"feature_kind", "backbone"}), or None if it has none."""
+    if not payload or payload.get("feature_kind") is None:
+        return None
+    return {"feature_kind": payload["feature_kind"], "backbone": payload.get("features_backbone")}
+
+
+def _refuse_infinite(band: Band, where: str) -> None:
+    """ConfigError for a band that is +inf at every call (q̂ = ∞): a monitor that could never alarm."""
+    if band.is_finite:
+        return
+    n = band.n_score or band.n_calib
+    raise ConfigError(
+        f"{where}: the band at α = {band.alpha:g} is infinite at every call (q̂ = ∞: {n} calibration score(s) "
+        f"support α >= 1/(n+1) = {1 / (n + 1):.4f} at the smallest); a monitor with it could never alarm: choose "
+        "an α of at least that, or calibrate on more successful rollouts"
+    )
+
+
+def _check_same_features(
+    trained: Mapping[str, Any] | None,
+    banded: Mapping[str, Any] | None,
+    requested_kind: str | None,
+    predictor_ckpt: str | Path | None,
+    detector_ckpt: Any,
+) -> None:
+    """ConfigError when the detector would read other features than it was trained on: another feature kind
+    (in the bands file or asked for) or another predictor than the one that made its training features."""
+    kind = (trained or {}).get("feature_kind")
+    for other, what in (((banded or {}).get("feature_kind"), "the bands file"), (requested_kind, "feature_kind")):
+        if kind is not None and other is not None and other != kind:
+            raise ConfigError(
+                f"{detector_ckpt}: the detector was trained on {kind!r} features, but {what} says {other!r}; a head "
+                "fed another kind scores garbage: use the bands fitted with this detector (or no feature_kind)"
+            )
+    recorded = ((trained or {}).get("backbone") or {}).get("predictor_checkpoint")
+    if not isinstance(recorded, dict) or not recorded.get("sha256_16"):
+        return  # features of a backbone's own weights (or an older record): nothing to compare
+    from foresight_pl.features.shards import checkpoint_hash
+
+    now = checkpoint_hash(predictor_ckpt) if predictor_ckpt is not None else None
+    if now != recorded["sha256_16"]:
+        raise ConfigError(
+            f"{detector_ckpt}: the detector was trained on features of the predictor checkpoint sha256 "
+            f"{recorded['sha256_16']} ({Path(str(recorded.get('path'))).name}), but the monitor is given "
+            f"{'sha256 ' + now if now else 'none'} ({predictor_ckpt}); its scores would not mean what its band "
+            "says: use the predictor that made the detector's features"
+        )
 
 
 def load_detector(detector_ckpt: str | Path) -> tuple[DetectorHead, dict[str, Any] | None]:
