@@ -53,3 +53,25 @@ def test_resume_removes_orphan_temp_files_and_another_model_is_refused_untouched
     err = errors[0]
     assert "0123456789abcdef" in err and "none (the backbone's own weights)" in err and str(out) in err
     assert dir_digest(out) == before, "a refused run changed the feature directory"
+
+
+def test_another_rollout_set_with_the_same_episode_ids_is_refused_untouched(tiny_rollouts, tmp_path, capsys):
+    import shutil
+
+    out = tmp_path / "features"
+    splits = make_splits(read_index(tiny_rollouts)).to_path(tmp_path / "splits.json")
+    assert _extract(tiny_rollouts, out, splits) == 0
+    part = json.loads(next(out.glob("*.part.json")).read_text())
+    want = hashlib.sha256((tiny_rollouts / "index.json").read_bytes()).hexdigest()[:16]
+    assert part["backbone"]["rollouts"]["index_sha256_16"] == want
+    # the same episode ids in another rollout set (one label changed): not resumed into the old features
+    other = tmp_path / "other"
+    shutil.copytree(tiny_rollouts, other)
+    index = json.loads((other / "index.json").read_text())
+    index["episodes"][0]["label"] = 1 - index["episodes"][0]["label"]
+    (other / "index.json").write_text(json.dumps(index))
+    before = dir_digest(out)
+    capsys.readouterr()
+    assert _extract(other, out, splits) == 2
+    (line,) = [x for x in capsys.readouterr().err.splitlines() if x.startswith("foresight: error:")]
+    assert "another rollout set" in line and want in line and dir_digest(out) == before, line

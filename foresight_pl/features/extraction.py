@@ -296,8 +296,34 @@ def finished_episodes(out_dir: str | Path) -> set[str]:
 def _identity(info: dict[str, Any]) -> dict[str, Any]:
     """backbone_info without file paths: the same weights moved to another path are the same model."""
     return {
-        k: ({kk: vv for kk, vv in v.items() if kk != "path"} if isinstance(v, dict) else v) for k, v in info.items()
+        k: ({kk: vv for kk, vv in v.items() if kk != "path"} if isinstance(v, dict) else v)
+        for k, v in info.items()
+        if k != "rollouts"  # the rollout set is checked on its own (check_same_rollouts)
     }
+
+
+def rollouts_record(shards: str | Path) -> dict[str, Any]:
+    """{"path", "index_sha256_16"}: which rollout set features are extracted from (the digest of its index.json)."""
+    import hashlib
+
+    from foresight_pl.data.remote import join, read_bytes
+
+    digest = hashlib.sha256(read_bytes(join(shards, "index.json"))).hexdigest()[:16]
+    return {"path": str(shards), "index_sha256_16": digest}
+
+
+def check_same_rollouts(out_dir: str | Path, rollouts: dict[str, Any]) -> None:
+    """DataError if `out_dir` holds features extracted from another rollout set (another index.json digest)."""
+    for part in sorted(Path(out_dir).glob(f"*{PART_SUFFIX}")):
+        old = FeatureIndex.from_dict(json.loads(part.read_text()), str(part)).backbone.get("rollouts")
+        if old is None or old.get("index_sha256_16") == rollouts["index_sha256_16"]:
+            continue
+        raise DataError(
+            f"{out_dir} holds features of another rollout set ({part.name}: {old.get('path')}, index.json sha256 "
+            f"{old.get('index_sha256_16')}; now {rollouts['path']}, sha256 {rollouts['index_sha256_16']}); episodes "
+            "with the same ids would be skipped and the old features scored: choose another out_dir, or delete it "
+            "to start over (nothing was changed)"
+        )
 
 
 def _weights(info: dict[str, Any], key: str) -> str:
@@ -367,7 +393,12 @@ class FeatureShardWriterCallback(BasePredictionWriter):
     def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
         # Every check first: a refused run must leave the directory exactly as it was.
         check_feature_dir(self.out_dir)
-        check_same_model(self.out_dir, pl_module.backbone_info())
+        dm = trainer.datamodule
+        info = pl_module.backbone_info()
+        if getattr(dm, "shards", None) is not None:
+            info["rollouts"] = rollouts_record(dm.shards)
+            check_same_rollouts(self.out_dir, info["rollouts"])
+        check_same_model(self.out_dir, info)
         done = finished_episodes(self.out_dir)
         if done and not self.skip_finished:
             raise DataError(f"{self.out_dir} already holds {len(done)} extracted episodes (skip_finished is false)")
@@ -388,7 +419,6 @@ class FeatureShardWriterCallback(BasePredictionWriter):
         self._world = trainer.world_size
         # Every rank must agree on the run number before any of them writes a new part.
         trainer.strategy.barrier("foresight-extract-setup")
-        dm = trainer.datamodule
         if dm is not None and hasattr(dm, "exclude"):
             dm.exclude = set(done)
             skipped = len(done & set(dm.episode_ids or dm.all_episode_ids()))
@@ -397,7 +427,7 @@ class FeatureShardWriterCallback(BasePredictionWriter):
         self._prefix = self._rank_prefix(trainer.global_rank)
         self._writer = FeatureShardWriter(
             self.out_dir,
-            backbone_info=pl_module.backbone_info(),
+            backbone_info=info,
             prefix=self._prefix,
             max_episodes_per_shard=self.max_episodes_per_shard,
         )
