@@ -354,3 +354,81 @@ def test_monitor_refuses_an_infinite_band_other_features_and_another_predictor(
     now = checkpoint_hash(tiny_predictor_checkpoint)
     with pytest.raises(ConfigError, match=rf"predictor checkpoint sha256 0123456789abcdef .*given sha256 {now}"):
         FailureMonitor.from_checkpoints(tiny_predictor_checkpoint, tmp_path / "det.ckpt", alpha=0.5)
+
+
+# ------------------------------------------------------------------------------------------- converters: one line
+def _info(**change):
+    def edit(root: Path) -> None:
+        file = root / "meta/info.json"
+        file.write_text(json.dumps({**json.loads(file.read_text()), **change}))
+
+    return edit
+
+
+def _ragged_action(root: Path) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    file = root / "data/chunk-000/episode_000000.parquet"
+    table = pq.read_table(file).to_pydict()
+    table["action"][3] = table["action"][3][:-1]
+    pq.write_table(pa.table(table), file)
+
+
+LEROBOT_BAD = {
+    "fps_0": (_info(fps=0), "info.json: fps: expected a positive number"),
+    "info_a_list": (lambda r: (r / "meta/info.json").write_text("[1, 2]"), "info.json: expected a JSON object"),
+    "chunks_size_0": (_info(chunks_size=0), "info.json: chunks_size: expected a positive integer"),
+    "features_a_list": (_info(features=[]), "info.json: features: expected an object"),
+    "unknown_placeholder": (_info(data_path="data/{nope}.parquet"), "data_path: cannot fill 'data/{nope}.parquet'"),
+    "corrupt_parquet": (
+        lambda r: (r / "data/chunk-000/episode_000000.parquet").write_bytes(b"PAR1 not really"),
+        "episode_000000.parquet: not a readable parquet file",
+    ),
+    "ragged_action": (_ragged_action, "episode 0: action: expected one numeric row of the same length per frame"),
+    "tasks_not_json": (lambda r: (r / "meta/tasks.jsonl").write_text("{oops\n"), "tasks.jsonl: line 1: expected"),
+}
+
+
+@pytest.mark.parametrize("case", list(LEROBOT_BAD))
+def test_lerobot_source_faults_are_one_line(lerobot_sets, tmp_path, capsys, case):
+    edit, expect = LEROBOT_BAD[case]
+    root = tmp_path / "src"
+    shutil.copytree(lerobot_sets["success"], root)
+    edit(root)
+    line = _convert_error(root, tmp_path, capsys)
+    assert expect in line, line
+
+
+def _h5_edit(fn):
+    def edit(file: Path) -> None:
+        import h5py
+
+        with h5py.File(file, "r+") as f:
+            fn(f)
+
+    return edit
+
+
+HDF5_BAD = {
+    "no_data_group": (_h5_edit(lambda f: f.__delitem__("data")), "no 'data' group"),
+    "no_obs": (_h5_edit(lambda f: f.__delitem__("data/demo_0/obs")), "data/demo_0: expected 'actions' and 'obs'"),
+    "demo_a_dataset": (
+        _h5_edit(lambda f: (f.__delitem__("data/demo_0"), f.create_dataset("data/demo_0", data=[1.0]))),
+        "data/demo_0: expected 'actions' and 'obs'",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", list(HDF5_BAD))
+def test_hdf5_source_faults_are_one_line(tmp_path, capsys, case):
+    pytest.importorskip("h5py")
+    from foresight_pl.testing.robot_formats import write_hdf5
+
+    edit, expect = HDF5_BAD[case]
+    src = tmp_path / "d.hdf5"
+    write_hdf5(src, lengths=(8, 9), size=(16, 16))
+    edit(src)
+    out = tmp_path / "out"
+    line = refused(["data", "convert", "hdf5", str(src), str(out), "--exec-horizon", "2", "--no-progress"], capsys)
+    assert expect in line and not out.exists(), line

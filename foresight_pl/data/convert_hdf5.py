@@ -77,6 +77,16 @@ def demo_names(f: Any, where: str) -> list[str]:
     return sorted(names, key=natural_key)
 
 
+def _first_demo(f: Any, where: str) -> Any:
+    """The first demo group (natural order), checked to hold 'actions' and 'obs' (DataError otherwise)."""
+    name = demo_names(f, where)[0]
+    demo = f["data"][name]
+    if not hasattr(demo, "keys") or "actions" not in demo or "obs" not in demo:
+        found = sorted(demo) if hasattr(demo, "keys") else type(demo).__name__
+        raise DataError(f"{where}: data/{name}: expected 'actions' and 'obs' (found {found})")
+    return demo
+
+
 def _image_keys(obs: Any) -> list[str]:
     return [k for k in obs if obs[k].ndim == 4 and obs[k].shape[-1] == 3]
 
@@ -204,7 +214,7 @@ def hdf5_schema(file: str | os.PathLike, opts: HDF5Options) -> dict[str, Any]:
     """The index.json schema: cameras, state keys and the user's action meaning (HDF5 stores no names)."""
     path = Path(file)
     with _open(path) as f:
-        first = f["data"][demo_names(f, str(path))[0]]
+        first = _first_demo(f, str(path))
         cameras = _choose_cameras(first["obs"], opts.cameras, str(path))
         env_args = f["data"].attrs.get("env_args")
     user = dict(opts.schema)
@@ -231,7 +241,7 @@ def write_preview(file: str | os.PathLike, out_png: str | os.PathLike, opts: HDF
     """PNG of the first frame of the first demo as it would be converted (to check `flip` by eye)."""
     path = Path(file)
     with _open(path) as f:
-        demo = f["data"][demo_names(f, str(path))[0]]
+        demo = _first_demo(f, str(path))
         cam = _choose_cameras(demo["obs"], opts.cameras, str(path))[0]
         img = np.asarray(demo["obs"][cam][0])
     img = np.ascontiguousarray(img[::-1, ::-1] if opts.flip else img)

@@ -69,13 +69,59 @@ def _info(root: Path) -> dict[str, Any]:
         info = json.loads(file.read_text())
     except json.JSONDecodeError as err:
         raise DataError(f"{file}: not valid JSON: {err}") from None
+    if not isinstance(info, dict):
+        raise DataError(f"{file}: expected a JSON object (LeRobot's info.json), found a {type(info).__name__}")
     version = info.get("codebase_version")
     if version not in VERSIONS:
         raise DataError(f"{file}: codebase_version: expected one of {VERSIONS}, found {version!r}")
     for k in ("fps", "features", "data_path"):
         if k not in info:
             raise DataError(f"{file}: missing field {k!r}")
+    fps, chunks = info["fps"], info.get("chunks_size", 1000)
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not np.isfinite(fps) or fps <= 0:
+        raise DataError(f"{file}: fps: expected a positive number of frames per second, found {fps!r}")
+    if isinstance(chunks, bool) or not isinstance(chunks, int) or chunks < 1:
+        raise DataError(f"{file}: chunks_size: expected a positive integer (episodes per chunk), found {chunks!r}")
+    if not isinstance(info["features"], dict):
+        raise DataError(
+            f"{file}: features: expected an object of feature specs, found {type(info['features']).__name__}"
+        )
+    for k in ("data_path", "video_path"):
+        if k in info and not isinstance(info[k], str):
+            raise DataError(f"{file}: {k}: expected a path template string, found {info[k]!r}")
     return info
+
+
+def _path(root: Path, info: dict[str, Any], key: str, **fields: Any) -> Path:
+    """root / info[key] with its placeholders filled; DataError naming an unknown placeholder."""
+    try:
+        return root / info[key].format(**fields)
+    except (KeyError, IndexError, ValueError) as err:
+        raise DataError(
+            f"{root / INFO_FILE}: {key}: cannot fill {info[key]!r} ({type(err).__name__}: {err}); expected "
+            f"placeholders among {sorted(fields)}"
+        ) from None
+
+
+def _read_parquet(path: Path) -> Any:
+    """A pyarrow Table of one parquet file; DataError if it is not a readable parquet file."""
+    pq = require("pyarrow.parquet", "lerobot")
+    try:
+        return pq.read_table(path)
+    except Exception as err:  # pyarrow raises ArrowInvalid / OSError for cut or foreign files
+        raise DataError(f"{path}: not a readable parquet file ({type(err).__name__}: {err})") from None
+
+
+def _frame_array(rows: dict[str, Any], key: str, where: str) -> np.ndarray:
+    """A per-frame numeric column as float64 (N, ...); DataError naming rows of unequal length."""
+    try:
+        return np.asarray(rows[key], dtype=np.float64)
+    except (TypeError, ValueError):
+        sizes = sorted({len(v) if isinstance(v, (list, tuple)) else -1 for v in rows[key]})
+        raise DataError(
+            f"{where}: {key}: expected one numeric row of the same length per frame, found row lengths {sizes} "
+            "(-1: not a list)"
+        ) from None
 
 
 def _feature_names(feature: dict[str, Any] | None) -> list[str] | None:
@@ -134,23 +180,23 @@ def _episodes_v21(root: Path, info: dict[str, Any], cameras: list[str]) -> list[
             raise DataError(f"{file}: line {n}: expected {{episode_index, length, tasks}}, found error {err}") from None
         chunk = i // chunks_size
         fmt = {"episode_chunk": chunk, "episode_index": i}
-        videos = {k: (root / info["video_path"].format(video_key=k, **fmt), 0.0, float("inf")) for k in cameras}
+        videos = {k: (_path(root, info, "video_path", video_key=k, **fmt), 0.0, float("inf")) for k in cameras}
         refs.append(
             _EpisodeRef(
-                i, length, _tasks(row.get("tasks"), f"{file}: line {n}"), root / info["data_path"].format(**fmt), videos
+                i, length, _tasks(row.get("tasks"), f"{file}: line {n}"), _path(root, info, "data_path", **fmt), videos
             )
         )
     return refs
 
 
 def _episodes_v30(root: Path, info: dict[str, Any], cameras: list[str]) -> list[_EpisodeRef]:
-    pq = require("pyarrow.parquet", "lerobot")
+    require("pyarrow.parquet", "lerobot")  # the extra named if missing
     files = sorted((root / "meta/episodes").glob("*/*.parquet"))
     if not files:
         raise DataError(f"{root}: no meta/episodes/*/*.parquet (a v3.0 data set lists its episodes there)")
     refs = []
     for file in files:
-        table = pq.read_table(file).to_pydict()
+        table = _read_parquet(file).to_pydict()
         need = ["episode_index", "length", "data/chunk_index", "data/file_index"]
         for k in cameras:
             need += [f"videos/{k}/{c}" for c in ("chunk_index", "file_index", "from_timestamp", "to_timestamp")]
@@ -158,12 +204,19 @@ def _episodes_v30(root: Path, info: dict[str, Any], cameras: list[str]) -> list[
         if missing:
             raise DataError(f"{file}: missing episode columns {missing}")
         for r in range(len(table["episode_index"])):
-            data = root / info["data_path"].format(
-                chunk_index=table["data/chunk_index"][r], file_index=table["data/file_index"][r]
+            data = _path(
+                root,
+                info,
+                "data_path",
+                chunk_index=table["data/chunk_index"][r],
+                file_index=table["data/file_index"][r],
             )
             videos = {}
             for k in cameras:
-                path = root / info["video_path"].format(
+                path = _path(
+                    root,
+                    info,
+                    "video_path",
                     video_key=k,
                     chunk_index=table[f"videos/{k}/chunk_index"][r],
                     file_index=table[f"videos/{k}/file_index"][r],
@@ -191,11 +244,11 @@ class _Tables:
         self.frame_index: np.ndarray | None = None
 
     def rows(self, ref: _EpisodeRef, where: str) -> dict[str, Any]:
-        pq = require("pyarrow.parquet", "lerobot")
+        require("pyarrow.parquet", "lerobot")  # the extra named if missing
         if ref.data_file != self.path:
             if not ref.data_file.is_file():
                 raise DataError(f"{where}: data file {ref.data_file} does not exist")
-            self.table = pq.read_table(ref.data_file)
+            self.table = _read_parquet(ref.data_file)
             self.path = ref.data_file
             if "episode_index" not in self.table.column_names:
                 raise DataError(f"{ref.data_file}: no episode_index column")
@@ -292,7 +345,7 @@ def iter_lerobot_episodes(root: str | os.PathLike, opts: LeRobotOptions) -> Iter
         n = ref.length
         if opts.action_key not in rows:
             raise DataError(f"{where}: no {opts.action_key!r} column in {ref.data_file}")
-        actions = float_frames(np.asarray(rows[opts.action_key], dtype=np.float64), where, opts.action_key, n)
+        actions = float_frames(_frame_array(rows, opts.action_key, where), where, opts.action_key, n)
         frames_at = call_frames(n, opts.exec_horizon, chunk_len, where)
         timestamps = np.asarray(rows["timestamp"], dtype=np.float64) if "timestamp" in rows else np.arange(n) / fps
         decoded = {}
@@ -311,7 +364,7 @@ def iter_lerobot_episodes(root: str | os.PathLike, opts: LeRobotOptions) -> Iter
         label, source = labels.resolve(ref.index, stored, where, _label_hint(rows))
         states = None
         if state_key is not None:
-            states = float_frames(np.asarray(rows[state_key], dtype=np.float64), where, state_key, n)[frames_at]
+            states = float_frames(_frame_array(rows, state_key, where), where, state_key, n)[frames_at]
         task = "; ".join(ref.tasks) if ref.tasks else _task_of_rows(rows, tasks_by_index) or opts.task
         if not task:
             raise DataError(f"{where}: no task in the metadata; pass --task TEXT")
@@ -373,16 +426,21 @@ def _task_table(root: Path, version: str) -> dict[int, str]:
         if not file.is_file():
             return {}
         out = {}
-        for line in file.read_text().splitlines():
+        for n, line in enumerate(file.read_text().splitlines(), start=1):
             if line.strip():
-                row = json.loads(line)
-                out[int(row["task_index"])] = str(row["task"])
+                try:
+                    row = json.loads(line)
+                    out[int(row["task_index"])] = str(row["task"])
+                except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
+                    raise DataError(
+                        f"{file}: line {n}: expected {{task_index, task}}, found error {type(err).__name__}: {err}"
+                    ) from None
         return out
     file = root / "meta/tasks.parquet"
     if not file.is_file():
         return {}
-    pq = require("pyarrow.parquet", "lerobot")
-    t = pq.read_table(file)
+    require("pyarrow.parquet", "lerobot")  # the extra named if missing
+    t = _read_parquet(file)
     cols = t.to_pydict()
     # the task text is a column `task`, or the pandas index lerobot writes (`__index_level_0__`)
     index_cols = [c for c in t.column_names if c != "task_index"]
