@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import re
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from typing import Any, NoReturn
 
-from foresight_pl.errors import ForesightError, foresight_cause
+from foresight_pl.errors import ConfigError, ForesightError, foresight_cause
 
 # The one verb table, in pipeline order (litgpt's style): verb -> (its stage's entry function, one line of
 # help). Every entry function takes the verb's remaining argv; modules are imported only when their verb runs,
@@ -70,7 +72,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if verb not in VERBS:
             print(f"foresight: unknown command {verb!r}\n\n{_usage()}", file=sys.stderr)
             return 2
-        return int(_resolve(VERBS[verb][0])(rest) or 0)
+        with _one_line_parser_errors():
+            return int(_resolve(VERBS[verb][0])(rest) or 0)
     except Exception as err:
         cause = foresight_cause(err)
         if cause is None:
@@ -78,6 +81,27 @@ def main(argv: Sequence[str] | None = None) -> int:
         _close_progress_bars()
         print(f"foresight: error: {user_message(cause)}", file=sys.stderr)
         return 2
+
+
+@contextlib.contextmanager
+def _one_line_parser_errors() -> Iterator[None]:
+    """Turn a jsonargparse parse error (unknown key, wrong type, missing config file) into one ConfigError line
+    instead of a 50-line usage dump; `--help` still prints the full usage."""
+    import jsonargparse
+
+    original = jsonargparse.ArgumentParser.error
+
+    def error(self: Any, message: str, ex: Exception | None = None) -> NoReturn:
+        if not self.exit_on_error:  # an inner parser jsonargparse tries and catches: keep its behaviour
+            original(self, message, ex)
+        prog = self.prog.replace(" [options]", "")
+        raise ConfigError(f"{prog}: {' '.join(str(message).split())} (all options: {prog} --help)")
+
+    jsonargparse.ArgumentParser.error = error  # type: ignore[method-assign]
+    try:
+        yield
+    finally:
+        jsonargparse.ArgumentParser.error = original  # type: ignore[method-assign]
 
 
 def _close_progress_bars() -> None:

@@ -432,3 +432,103 @@ def test_hdf5_source_faults_are_one_line(tmp_path, capsys, case):
     out = tmp_path / "out"
     line = refused(["data", "convert", "hdf5", str(src), str(out), "--exec-horizon", "2", "--no-progress"], capsys)
     assert expect in line and not out.exists(), line
+
+
+# ------------------------------------------------------------------------------------------- one line, elsewhere
+@pytest.mark.parametrize(
+    ("argv", "expect"),
+    [
+        (["fit", "--config", "/nonexistent/x.yaml"], 'fit: Parser key "config": File does not exist'),
+        (["fit", "--config", str(ROOT / "configs/detector/mlp.yaml"), "--bogus", "1"], "unrecognized arguments"),
+        (["data", "synth", "--out", "x", "--episodes", "abc"], "Parser key \"episodes\": Expected a <class 'int'>"),
+    ],
+    ids=["missing_config", "unknown_key", "wrong_type"],
+)
+def test_parser_errors_are_one_line_without_the_usage(argv, expect, capsys):
+    assert cli_main(argv) == 2
+    err = capsys.readouterr().err
+    assert [line for line in err.splitlines() if line.strip()] == [line := one_line(err)], err[-2000:]
+    assert expect in line and "--help" in line and "usage:" not in err
+
+
+def one_line(err: str) -> str:
+    (line,) = [x for x in err.splitlines() if x.startswith("foresight: error:")]
+    return line
+
+
+def test_the_error_line_starts_its_own_line_after_a_progress_bar(tiny_rollouts, tmp_path, capsys):
+    # a progress bar open when the error is raised is closed first, so `^foresight: error:` matches
+    line = refused(["data", "merge", str(tiny_rollouts), str(tiny_rollouts), "--out", str(tmp_path / "m")], capsys)
+    assert "--prefix-ids" in line
+
+
+def test_bands_file_that_is_not_an_object_is_a_data_error(tmp_path):
+    from foresight_pl.conformal.callback import load_bands
+    from foresight_pl.errors import DataError
+
+    for text, expect in (("[1, 2]", "expected a JSON object"), ("{oops", "not valid JSON"),
+                         ('{"format": "foresight-bands", "bands": 3}', "bands: expected a list")):  # fmt: skip
+        (tmp_path / "bands.json").write_text(text)
+        with pytest.raises(DataError, match=expect):
+            load_bands(tmp_path / "bands.json")
+
+
+def test_device_cuda_without_a_gpu_is_one_line(tiny_rollouts, tmp_path, capsys):
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has a GPU")
+    argv = ["monitor", "replay", "--predictor", str(tmp_path / "p.ckpt"), "--detector", str(tmp_path / "d.ckpt"),
+            "--shards", str(tiny_rollouts), "--episode", "ep00000", "--device", "cuda"]  # fmt: skip
+    assert "--device cuda: this machine has 0 CUDA device(s)" in refused(argv, capsys)
+
+
+def _huge_member_tar(path: Path) -> None:
+    """A tar whose one header declares 2^62 data bytes (GNU base-256 size) and holds 1 KiB."""
+    header = bytearray(512)
+    header[:5] = b"a.bin"
+    header[100:108] = b"0000644\0"
+    header[108:116] = header[116:124] = b"0000000\0"
+    header[124:136] = bytes([0x80]) + (2**62).to_bytes(11, "big")
+    header[136:148] = b"00000000000\0"
+    header[156:157] = b"0"
+    header[257:263] = b"ustar\0"
+    header[148:156] = b" " * 8
+    header[148:156] = f"{sum(header):06o}\0 ".encode()
+    path.write_bytes(bytes(header) + bytes(1024))
+
+
+def test_tar_header_declaring_2_62_bytes_is_refused_before_any_allocation(tiny_rollouts, tmp_path, capsys):
+    from foresight_pl.data.tario import TarFormatError, iter_tar_members
+
+    _huge_member_tar(tmp_path / "huge.tar")
+    with pytest.raises(TarFormatError, match=r"a.bin is cut off: 1024 of 4611686018427387904 data bytes present"):
+        list(iter_tar_members(tmp_path / "huge.tar"))
+    data = tmp_path / "data"
+    shutil.copytree(tiny_rollouts, data)
+    _huge_member_tar(data / "shard-000000.tar")
+    assert cli_main(["data", "validate", str(data)]) == 2
+    out, err = capsys.readouterr()
+    assert "problem(s)" in one_line(err) and "Traceback" not in err
+    assert "4611686018427387904 data bytes" in out  # validate lists each problem on stdout
+
+
+@pytest.mark.parametrize(
+    ("head_args", "detector", "expect"),
+    [
+        ("{bogus: 1}", "{max_epochs: 1}", "model.head_kwargs {'bogus': 1} do not fit head 'mlp'"),
+        ("{hidden_dim: 4}", "{max_epochs: 1, lr: .nan}", "model.lr must be finite and > 0"),
+        ("{hidden_dim: 4}", "{max_epochs: 1, num_workers: -1}", "data.num_workers: expected a non-negative integer"),
+    ],
+    ids=["bad_head_kwargs", "lr_nan", "negative_num_workers"],
+)
+def test_evaluate_config_faults_are_one_line(feature_set, tmp_path, capsys, head_args, detector, expect):
+    features, splits = feature_set("eval_faults", num_episodes=24, dim=4, seed=0)
+    shutil.copy(splits, features / "splits.json")
+    config = tmp_path / "eval.yaml"
+    config.write_text(
+        f"alphas: [0.5]\nmethods:\n  - head: mlp\n    features: predicted\n    head_args: {head_args}\n"
+        f"    detector: {detector}\ndetector: {{num_threads: 1}}\n"
+    )
+    argv = ["evaluate", "--config", str(config), "--features", str(features), "--output_dir", str(tmp_path / "o")]
+    assert expect in refused(argv, capsys)

@@ -174,10 +174,19 @@ class BandSet:
     """The bands of one detector (from bands.json or a checkpoint), looked up by α."""
 
     def __init__(self, payload: dict[str, Any], where: str = "bands") -> None:
+        if not isinstance(payload, dict):
+            raise DataError(
+                f"{where}: expected a JSON object of format {BANDS_FORMAT!r}, found a {type(payload).__name__}"
+            )
         if payload.get("format") != BANDS_FORMAT:
             raise DataError(f"{where}: expected format {BANDS_FORMAT!r}, found {payload.get('format')!r}")
         self.payload = payload
-        self.bands = [Band.from_dict(b) for b in payload["bands"]]
+        if not isinstance(payload.get("bands"), list) or not all(isinstance(b, dict) for b in payload["bands"]):
+            raise DataError(f"{where}: bands: expected a list of band objects, found {payload.get('bands')!r:.80}")
+        try:
+            self.bands = [Band.from_dict(b) for b in payload["bands"]]
+        except (KeyError, TypeError, ValueError) as err:
+            raise DataError(f"{where}: a band is malformed ({type(err).__name__}: {err})") from None
         self.where = where
 
     @property
@@ -199,7 +208,11 @@ def load_bands(path: str | Path) -> BandSet:
     if not path.is_file():
         raise DataError(f"bands file or checkpoint {path} not found")
     if path.suffix == ".json":
-        return BandSet(json.loads(path.read_text()), str(path))
+        try:
+            payload = json.loads(path.read_text())
+        except (ValueError, UnicodeDecodeError) as err:
+            raise DataError(f"{path}: not valid JSON ({err})") from None
+        return BandSet(payload, str(path))
     ckpt = safe_load(path, "bands checkpoint")  # weights_only=True: a bands file cannot run code
     if not isinstance(ckpt, dict) or BANDS_KEY not in ckpt:
         raise CheckpointError(

@@ -49,6 +49,29 @@ def _pax_path(data: bytes) -> str | None:
     return path
 
 
+_PIECE = 16 * 2**20  # members are read in pieces: a header's declared size never sizes an allocation
+
+
+def _file_size(f: object) -> int | None:
+    """Size in bytes of an open local file (None for a stream of unknown length)."""
+    try:
+        return os.fstat(f.fileno()).st_size  # type: ignore[attr-defined]
+    except (AttributeError, OSError, ValueError):
+        return None
+
+
+def _read_upto(f: object, n: int) -> bytes:
+    """Up to n bytes, read in pieces of at most 16 MiB (stops early at the end of the stream)."""
+    pieces, left = [], n
+    while left > 0:
+        piece = f.read(min(left, _PIECE))  # type: ignore[attr-defined]
+        if not piece:
+            break
+        pieces.append(piece)
+        left -= len(piece)
+    return b"".join(pieces)
+
+
 def iter_tar_members(path: str | os.PathLike) -> Iterator[tuple[str, bytes]]:
     """(member name, data) of every regular file, in archive order; TarFormatError if truncated or corrupt.
 
@@ -57,6 +80,7 @@ def iter_tar_members(path: str | os.PathLike) -> Iterator[tuple[str, bytes]]:
     from foresight_pl.data.remote import open_read
 
     with open_read(path) as f:
+        total = _file_size(f)
         offset = 0
         long_name: str | None = None
         while True:
@@ -76,7 +100,11 @@ def iter_tar_members(path: str | os.PathLike) -> Iterator[tuple[str, bytes]]:
                 if prefix:
                     name = f"{prefix}/{name}"
             padded = -(-size // BLOCK) * BLOCK
-            data = f.read(padded)
+            if total is not None and offset + BLOCK + size > total:
+                # checked before reading: a crafted header (size 2^62) must not size an allocation
+                have = max(total - offset - BLOCK, 0)
+                raise TarFormatError(f"member {long_name or name} is cut off: {have} of {size} data bytes present")
+            data = _read_upto(f, padded)
             if len(data) < padded:
                 # `data` includes the zero padding to the next block: count data and padding apart.
                 if len(data) >= size:

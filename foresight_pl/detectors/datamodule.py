@@ -114,6 +114,10 @@ class FeatureDataModule(pl.LightningDataModule):
         self.kind = kind
         self.batch_size = batch_size
         self.eval_batch_size = eval_batch_size or batch_size
+        if isinstance(num_workers, bool) or not isinstance(num_workers, int) or num_workers < 0:
+            raise ConfigError(
+                f"data.num_workers: expected a non-negative integer (0: load in-process), found {num_workers!r}"
+            )
         self.num_workers = num_workers
         self._split_episodes = split_episodes
         self.episode_weights = dict(episode_weights or {})

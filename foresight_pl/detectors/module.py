@@ -138,8 +138,10 @@ class FailureDetectorModule(pl.LightningModule):
         if lbfgs_iterations < 1:
             raise ConfigError(f"model.lbfgs_iterations: expected a positive integer, found {lbfgs_iterations}")
         check_smoothing(score_smoothing)
-        if lr <= 0 or weight_decay < 0:
-            raise ConfigError(f"model.lr must be > 0 and weight_decay >= 0, found {lr}, {weight_decay}")
+        if not (math.isfinite(lr) and lr > 0) or not (math.isfinite(weight_decay) and weight_decay >= 0):
+            raise ConfigError(
+                f"model.lr must be finite and > 0 and weight_decay finite and >= 0, found {lr}, {weight_decay}"
+            )
         DETECTORS.get(head)  # fail early, with "did you mean", on an unknown head name
         self.head: DetectorHead | None = None
         if input_dim is not None:
@@ -161,7 +163,10 @@ class FailureDetectorModule(pl.LightningModule):
             raise ConfigError("model.head_kwargs must not contain input_dim; set model.input_dim instead")
         hp = self.hparams
         standardize, call_feature = bool(hp.get("standardize", False)), bool(hp.get("call_feature", False))
-        inner = DETECTORS.create(hp.head, input_dim=int(input_dim) + int(call_feature), **kwargs)
+        try:
+            inner = DETECTORS.create(hp.head, input_dim=int(input_dim) + int(call_feature), **kwargs)
+        except TypeError as err:  # an option the head does not take, or a value of the wrong type
+            raise ConfigError(f"model.head_kwargs {kwargs} do not fit head {hp.head!r}: {err}") from None
         if standardize or call_feature:
             from foresight_pl.detectors.input_transform import InputTransformHead
 

@@ -77,6 +77,25 @@ def _outcome(label: int, alarm: int | None) -> str:
     return "false positive (success flagged)" if alarm is not None else "true negative (success not flagged)"
 
 
+def _check_device(device: str) -> None:
+    """ConfigError for a torch device string that is malformed or names an accelerator this machine lacks."""
+    import torch
+
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, ValueError) as err:
+        raise ConfigError(
+            f"--device: expected a torch device such as cpu or cuda:0, found {device!r} ({err})"
+        ) from None
+    if dev.type == "cuda" and (not torch.cuda.is_available() or (dev.index or 0) >= torch.cuda.device_count()):
+        raise ConfigError(
+            f"--device {device}: this machine has {torch.cuda.device_count()} CUDA device(s) "
+            f"(torch.cuda.is_available() is {torch.cuda.is_available()}); use --device cpu"
+        )
+    if dev.type == "mps" and not torch.backends.mps.is_available():
+        raise ConfigError(f"--device {device}: MPS is not available on this machine; use --device cpu")
+
+
 def replay_main(args: Namespace) -> int:
     """Replay one episode and print per-call lines and/or the summary."""
     from foresight_pl.data.remote import join
@@ -99,6 +118,7 @@ def replay_main(args: Namespace) -> int:
         if args.threads < 1:
             raise ConfigError(f"--threads: expected a positive number of threads, found {args.threads}")
         torch.set_num_threads(args.threads)
+    _check_device(args.device)
     if not 0.0 < args.alpha < 1.0 or math.isnan(args.alpha):
         raise ConfigError(f"--alpha: expected a significance level strictly between 0 and 1, found {args.alpha}")
     monitor = FailureMonitor.from_checkpoints(
