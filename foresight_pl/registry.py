@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import difflib
+import os
+from collections.abc import Iterator
 from dataclasses import dataclass
 from importlib.metadata import EntryPoint, entry_points
 from typing import Any
 
-from foresight_pl.errors import PluginError
+from foresight_pl.errors import CheckpointError, PluginError
 
 BACKBONE_GROUP = "foresight_pl.backbones"
 DETECTOR_GROUP = "foresight_pl.detectors"
@@ -227,3 +229,34 @@ def _resolve_arg(key: str, value: str) -> str:
     ).isalnum():
         return resolve_class_path(value)
     return value
+
+
+ALLOW_IMPORT_ENV = "FORESIGHT_ALLOW_IMPORT"  # =1: a received checkpoint may name any importable class
+
+
+def _class_paths(spec: Any) -> Iterator[str]:
+    if isinstance(spec, dict):
+        if isinstance(spec.get("class_path"), str):
+            yield spec["class_path"]
+        for v in spec.values():
+            yield from _class_paths(v)
+    elif isinstance(spec, list):
+        for v in spec:
+            yield from _class_paths(v)
+
+
+def check_received_class_paths(spec: Any, where: str) -> None:
+    """CheckpointError unless every `class_path` a file records (a checkpoint's backbone) names a registered plugin
+    (by name or class path): importing an arbitrary path from a received file would run its code.
+    `FORESIGHT_ALLOW_IMPORT=1` opts in to any class path (for checkpoints of unregistered code you trust)."""
+    if os.environ.get(ALLOW_IMPORT_ENV) == "1":
+        return
+    registered = {_dotted(ep.value) for r in (BACKBONES, DETECTORS) for eps in r._entry_points().values() for ep in eps}
+    names = {n for r in (BACKBONES, DETECTORS) for n in r.names()}
+    for path in _class_paths(spec):
+        if path not in registered and path not in names:
+            raise CheckpointError(
+                f"{where}: it records the class_path {path!r}, which is not a registered plugin "
+                f"({', '.join(sorted(names)) or 'none'}); a checkpoint may only name registered plugins, since "
+                f"importing a path runs its code (set {ALLOW_IMPORT_ENV}=1 to import it anyway, for a file you trust)"
+            )

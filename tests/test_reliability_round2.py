@@ -532,3 +532,31 @@ def test_evaluate_config_faults_are_one_line(feature_set, tmp_path, capsys, head
     )
     argv = ["evaluate", "--config", str(config), "--features", str(features), "--output_dir", str(tmp_path / "o")]
     assert expect in refused(argv, capsys)
+
+
+# ------------------------------------------------------------------------------------------- code from files
+def test_a_checkpoint_naming_an_unregistered_class_is_refused_before_it_is_imported(
+    tiny_predictor_checkpoint, tmp_path, monkeypatch
+):
+    import torch
+
+    from foresight_pl.errors import CheckpointError
+    from foresight_pl.features.extraction import backbone_from_predictor_checkpoint
+    from foresight_pl.monitor.failure_monitor import load_backbone
+
+    good = torch.load(tiny_predictor_checkpoint, weights_only=True)
+    bad = tmp_path / "this.ckpt"  # importing `this` runs its code (it prints the Zen of Python)
+    torch.save({**good, "hyper_parameters": {**good["hyper_parameters"], "backbone": {"class_path": "this.X"}}}, bad)
+    monkeypatch.delitem(sys.modules, "this", raising=False)
+    for load in (load_backbone, backbone_from_predictor_checkpoint):
+        with pytest.raises(CheckpointError, match=r"records the class_path 'this.X', which is not a registered plugin"):
+            load(bad)
+        assert "this" not in sys.modules, f"{load.__name__} imported what the checkpoint names"
+    # the registered backbone of a real checkpoint passes; the explicit opt-in imports (and then fails on X)
+    assert load_backbone(tiny_predictor_checkpoint) is not None
+    monkeypatch.setenv("FORESIGHT_ALLOW_IMPORT", "1")
+    from foresight_pl.errors import ForesightError
+
+    with pytest.raises(ForesightError, match=r"this.*X"):  # `this` has no class X: imported, then refused
+        load_backbone(bad)
+    assert "this" in sys.modules

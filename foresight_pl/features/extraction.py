@@ -253,6 +253,9 @@ def backbone_from_predictor_checkpoint(path: str) -> Backbone:
             "model.init_args.backbone explicitly to load its weights into a configured backbone"
         )
     spec = ckpt["hyper_parameters"]["backbone"]
+    from foresight_pl.registry import check_received_class_paths
+
+    check_received_class_paths(spec, str(path))  # before anything is imported from what the file says
     try:
         module = ACPredictorModule.load_from_checkpoint(path, map_location="cpu", weights_only=True)
     except ForesightError:

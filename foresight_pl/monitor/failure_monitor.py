@@ -630,6 +630,9 @@ def load_backbone(
                 "not `foresight fit`); pass backbone=<Backbone | {class_path, init_args} | predictor config.yaml> "
                 "(CLI: --backbone-config)"
             )
+        from foresight_pl.registry import check_received_class_paths
+
+        check_received_class_paths(spec, str(path))  # before anything is imported from what the file says
         backbone = spec
     try:
         bb = _backbone_from_spec(backbone, str(path))
