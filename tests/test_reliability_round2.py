@@ -560,3 +560,48 @@ def test_a_checkpoint_naming_an_unregistered_class_is_refused_before_it_is_impor
     with pytest.raises(ForesightError, match=r"this.*X"):  # `this` has no class X: imported, then refused
         load_backbone(bad)
     assert "this" in sys.modules
+
+
+# ------------------------------------------------------------------------------------------- deadlines
+@pytest.fixture
+def endless_server():
+    """An HTTP server whose every GET body never ends (no Content-Length): /slow trickles 64 bytes per 20 ms,
+    /fast streams 64 KiB pieces as fast as the socket takes them."""
+    import threading
+    from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+    class Endless(BaseHTTPRequestHandler):
+        def do_GET(self):
+            self.send_response(200)
+            self.end_headers()
+            piece, pause = (b"x" * 64, 0.02) if self.path.startswith("/slow") else (b"y" * 65536, 0.0)
+            try:
+                for _ in range(100_000):
+                    self.wfile.write(piece)
+                    self.wfile.flush()
+                    time.sleep(pause)
+            except (BrokenPipeError, ConnectionResetError):
+                pass
+
+        def log_message(self, *args):
+            pass
+
+    server = ThreadingHTTPServer(("127.0.0.1", 0), Endless)
+    server.daemon_threads = True
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    yield f"http://127.0.0.1:{server.server_address[1]}"
+    server.shutdown()
+
+
+def test_a_trickling_or_endless_remote_file_is_cut_off(endless_server, monkeypatch):
+    from foresight_pl.data import remote
+
+    monkeypatch.setattr(remote, "HTTP_DEADLINE_S", 0.5)
+    start = time.monotonic()
+    with pytest.raises(OSError, match=r"slow/index.json: not read within the 0.5 s deadline"):
+        remote.read_bytes(f"{endless_server}/slow/index.json")
+    assert time.monotonic() - start < 10
+    monkeypatch.setattr(remote, "HTTP_DEADLINE_S", 60.0)
+    monkeypatch.setattr(remote, "HTTP_MAX_BYTES", 1_000_000)
+    with pytest.raises(OSError, match=r"fast/shard-000000.tar: the body is longer than its limit of 1000000 bytes"):
+        remote.read_bytes(f"{endless_server}/fast/shard-000000.tar")

@@ -16,6 +16,7 @@ import http.client
 import io
 import os
 import re
+import time
 import urllib.error
 import urllib.request
 from pathlib import Path
@@ -24,7 +25,9 @@ from typing import IO, Any
 from foresight_pl.errors import DataError
 
 _URL_RE = re.compile(r"^[A-Za-z][A-Za-z0-9+.\-]*://")
-HTTP_TIMEOUT_S = 60.0
+HTTP_TIMEOUT_S = 60.0  # per read: a server silent this long is given up on
+HTTP_DEADLINE_S = 3600.0  # per file: a server that trickles (every read arrives in time) is given up on too
+HTTP_MAX_BYTES = 8 * 2**30  # per file, and never more than its Content-Length: an endless body is cut off
 _READ_BUFFER = 1 << 20
 
 
@@ -49,23 +52,40 @@ class _HTTPStream(io.RawIOBase):
 
     def __init__(self, url: str):
         self.url = url
+        self.deadline = time.monotonic() + HTTP_DEADLINE_S
+        self.read_total = 0
         try:
             self.response = urllib.request.urlopen(url, timeout=HTTP_TIMEOUT_S)
         except urllib.error.HTTPError as err:
             raise FileNotFoundError(f"{url}: HTTP {err.code} {err.reason}") from None
         except (urllib.error.URLError, http.client.HTTPException, TimeoutError) as err:
             raise OSError(f"{url}: {err}") from None
+        length = self.response.headers.get("Content-Length")
+        self.max_bytes = min(HTTP_MAX_BYTES, int(length)) if length and length.isdigit() else HTTP_MAX_BYTES
 
     def readable(self) -> bool:
         return True
 
     def readinto(self, b: Any) -> int:
+        if time.monotonic() > self.deadline:
+            raise OSError(
+                f"{self.url}: not read within the {HTTP_DEADLINE_S:g} s deadline ({self.read_total} bytes arrived; "
+                "the server is too slow)"
+            )
+        if self.read_total >= self.max_bytes:  # the body goes on past its limit: one byte more tells
+            view = memoryview(b)[:1]
+        else:
+            view = memoryview(b)[: self.max_bytes - self.read_total]
         try:
-            return self.response.readinto(b)
+            n = self.response.readinto(view)
         except http.client.IncompleteRead as err:  # the server promised more bytes than it sent
             raise OSError(f"{self.url}: connection closed early ({err})") from None
         except (http.client.HTTPException, TimeoutError) as err:
             raise OSError(f"{self.url}: {err}") from None
+        if n and self.read_total >= self.max_bytes:
+            raise OSError(f"{self.url}: the body is longer than its limit of {self.max_bytes} bytes")
+        self.read_total += n or 0
+        return n
 
     def close(self) -> None:
         if not self.closed:
