@@ -605,3 +605,23 @@ def test_a_trickling_or_endless_remote_file_is_cut_off(endless_server, monkeypat
     monkeypatch.setattr(remote, "HTTP_MAX_BYTES", 1_000_000)
     with pytest.raises(OSError, match=r"fast/shard-000000.tar: the body is longer than its limit of 1000000 bytes"):
         remote.read_bytes(f"{endless_server}/fast/shard-000000.tar")
+
+
+# ------------------------------------------------------------------------------------------- strengthened checks
+def test_split_band_set_sizes_and_mean_by_hand():
+    """n = 10 successes at split_fraction 0.37: set A holds int(3.7) = 3 (not round(3.7) = 4), set B 7; without
+    shuffling set A is the first three trajectories, so μ_t is their mean and q̂ the k-th of 7 scores."""
+    import numpy as np
+
+    from foresight_pl.conformal.functional import fit_band
+
+    rng = np.random.default_rng(3)
+    scores = rng.uniform(0, 1, size=(10, 6))
+    band = fit_band(list(scores), 0.25, split_fraction=0.37, shuffle=False, modulation="std")
+    assert (band.n_mean, band.n_score) == (3, 7)
+    np.testing.assert_allclose(band.mu, scores[:3].mean(axis=0), atol=1e-12)
+    sigma = scores[:3].std(axis=0, ddof=1) + 1e-8  # sample std plus the documented 1e-8 floor
+    np.testing.assert_allclose(band.sigma, sigma, rtol=1e-9)
+    r = ((scores[3:] - band.mu) / band.sigma).max(axis=1)  # one-sided sup-norm nonconformity per trajectory
+    k = int(np.ceil((7 + 1) * (1 - 0.25)))  # 6th smallest of 7
+    assert band.q_hat == pytest.approx(np.sort(r)[k - 1], abs=1e-12)
