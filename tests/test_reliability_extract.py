@@ -75,3 +75,19 @@ def test_another_rollout_set_with_the_same_episode_ids_is_refused_untouched(tiny
     assert _extract(other, out, splits) == 2
     (line,) = [x for x in capsys.readouterr().err.splitlines() if x.startswith("foresight: error:")]
     assert "another rollout set" in line and want in line and dir_digest(out) == before, line
+
+
+def test_a_second_extract_into_a_directory_being_written_is_refused(tiny_rollouts, tmp_path, capsys):
+    import fcntl
+
+    out = tmp_path / "features"
+    out.mkdir()
+    (out / "features-run000-rank00-000000.tar.tmp").write_bytes(b"the running extract's open shard")
+    splits = make_splits(read_index(tiny_rollouts)).to_path(tmp_path / "splits.json")
+    with open(out / ".extract.lock", "a+") as held:  # as the running extract holds it
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        before = dir_digest(out)
+        assert _extract(tiny_rollouts, out, splits) == 2
+    (line,) = [x for x in capsys.readouterr().err.splitlines() if x.startswith("foresight: error:")]
+    # the loser stops before it removes the winner's open shard as an orphan
+    assert "another `foresight extract` is writing into this directory" in line and dir_digest(out) == before

@@ -368,6 +368,26 @@ def check_feature_dir(out_dir: str | Path) -> None:
         )
 
 
+LOCK_FILE = ".extract.lock"
+
+
+def lock_feature_dir(out_dir: Path) -> Any:
+    """An exclusive lock on out_dir/.extract.lock for this run (the open file; released when closed or the
+    process dies); DataError when another extract holds it, before this one removes or writes anything."""
+    import fcntl
+
+    fh = open(out_dir / LOCK_FILE, "a+")  # noqa: SIM115 (held open for the whole run)
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        fh.close()
+        raise DataError(
+            f"{out_dir}: another `foresight extract` is writing into this directory ({LOCK_FILE} is locked); "
+            "wait for it to finish (then re-run to resume), or choose another out_dir (nothing was changed)"
+        ) from None
+    return fh
+
+
 class FeatureShardWriterCallback(BasePredictionWriter):
     """Writes each rank's episode records to its own feature shards; rank 0 merges index.json at the end."""
 
@@ -407,6 +427,7 @@ class FeatureShardWriterCallback(BasePredictionWriter):
             raise DataError(f"{self.out_dir} already holds {len(done)} extracted episodes (skip_finished is false)")
         self.out_dir.mkdir(parents=True, exist_ok=True)
         if trainer.is_global_zero:
+            self._lock = lock_feature_dir(self.out_dir)
             # A shard is written to <name>.tar.tmp and renamed when complete, so a *.tar.tmp at the start is a
             # half-written shard of a killed run: its episodes are not in any index part and are redone.
             orphans = sorted(self.out_dir.glob("*.tar.tmp"))
@@ -462,8 +483,21 @@ class FeatureShardWriterCallback(BasePredictionWriter):
         if self._writer is not None:
             self._writer.abort()
             self._writer = None  # teardown must not write an index part or a .done marker for this run
+        self._unlock()
+
+    def _unlock(self) -> None:
+        lock = getattr(self, "_lock", None)
+        if lock is not None:
+            lock.close()  # closing the file releases its flock
+            self._lock = None
 
     def teardown(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
+        try:
+            self._teardown(trainer)
+        finally:
+            self._unlock()
+
+    def _teardown(self, trainer: pl.Trainer) -> None:
         # teardown runs on every rank, also on one whose predict loop was skipped for lack of episodes
         # (fewer episodes left than ranks), so the hand-over is done with files, not collectives.
         if self._writer is None:
