@@ -10,7 +10,7 @@ from typing import Any
 from lightning.pytorch import LightningDataModule, LightningModule
 from lightning.pytorch.cli import LightningCLI, SaveConfigCallback
 
-from foresight_pl.errors import CheckpointError, foresight_cause
+from foresight_pl.errors import CheckpointError, ConfigError, foresight_cause
 
 
 class ForesightCLI(LightningCLI):
@@ -43,7 +43,8 @@ class ForesightCLI(LightningCLI):
             read_lightning_checkpoint(ckpt_path, "--ckpt_path checkpoint")
         try:
             super()._parse_ckpt_path()
-        except SystemExit as err:  # jsonargparse rejected the hyper-parameters recorded in the file
+        except (SystemExit, ConfigError) as err:  # jsonargparse rejected the hyper-parameters in the file
+            # (a parser error is a ConfigError under `foresight`'s one-line parser errors, SystemExit otherwise)
             raise CheckpointError(
                 f"--ckpt_path checkpoint {str(ckpt_path)!r}: its recorded hyper-parameters do not fit the configured "
                 "model (another model class or options it does not accept)"
