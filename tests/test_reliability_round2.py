@@ -84,21 +84,22 @@ def interrupted(argv_for, olds: dict[tuple[str, str], Path], started: str) -> No
 # ------------------------------------------------------------------------------------------- data sets
 @pytest.fixture(scope="module")
 def sources(tmp_path_factory) -> dict[str, Path]:
-    """What the replacing commands read: two 30-episode rollout sets at 16 px and a 40-demo HDF5 file."""
+    """What the replacing commands read: two 15-episode rollout sets at 16 px and a 24-demo HDF5 file (enough
+    that each run is still writing well after its first shard appears)."""
     from foresight_pl.data.synthetic import write_synthetic
     from foresight_pl.testing.robot_formats import write_hdf5
 
     root = tmp_path_factory.mktemp("sources")
     for name, seed in (("a", 1), ("b", 2)):
-        write_synthetic(root / name, num_episodes=30, seed=seed, size=16, max_calls_per_shard=200)
-    write_hdf5(root / "src.hdf5", lengths=(60,) * 40, size=(32, 32))
+        write_synthetic(root / name, num_episodes=15, seed=seed, size=16, max_calls_per_shard=200)
+    write_hdf5(root / "src.hdf5", lengths=(40,) * 24, size=(32, 32))
     return {"a": root / "a", "b": root / "b", "hdf5": root / "src.hdf5"}
 
 
 def test_overwrite_keeps_the_old_data_set_through_sigint_and_sigkill(sources, tiny_rollouts, tmp_path, capsys):
     """synth / convert / merge --overwrite, each SIGINTed and SIGKILLed midway (all six runs at once)."""
     argv = {
-        "synth": lambda p: ["data", "synth", "--episodes", "60", "--size", "16", "--overwrite", "--out", str(p)],
+        "synth": lambda p: ["data", "synth", "--episodes", "30", "--size", "16", "--overwrite", "--out", str(p)],
         "convert": lambda p: ["data", "convert", "hdf5", str(sources["hdf5"]), str(p), "--exec-horizon", "4",
                               "--overwrite"],
         "merge": lambda p: ["data", "merge", str(sources["a"]), str(sources["b"]), "--prefix-ids", "--out", str(p),
@@ -181,7 +182,7 @@ def test_deploy_refuses_a_users_directory_and_its_own_features_untouched(feature
 
 
 def test_deploy_keeps_the_previous_deployment_through_sigint_and_sigkill(feature_set, tmp_path):
-    features, _ = feature_set("deploy_kill", num_episodes=40, dim=6, seed=0)
+    features, _ = feature_set("deploy_kill", num_episodes=24, dim=4, seed=0)
     olds = {("deploy", k): _previous_deployment(tmp_path / k / "out") for k in ("SIGINT", "SIGKILL")}
     interrupted(lambda _, p: _deploy_argv(p.parent, features, p), olds, "member0")
 
