@@ -626,3 +626,20 @@ def test_split_band_set_sizes_and_mean_by_hand():
     r = ((scores[3:] - band.mu) / band.sigma).max(axis=1)  # one-sided sup-norm nonconformity per trajectory
     k = int(np.ceil((7 + 1) * (1 - 0.25)))  # 6th smallest of 7
     assert band.q_hat == pytest.approx(np.sort(r)[k - 1], abs=1e-12)
+
+
+def test_sim_overwrite_swaps_the_data_set_and_its_wrist_camera_whole(tmp_path):
+    pytest.importorskip("pybullet")
+    from foresight_pl.data.shards import read_index
+    from foresight_pl.data.sim.generate import write_sim
+    from foresight_pl.data.sim.perturb import Levels
+    from foresight_pl.data.sim.rollout import SimConfig
+
+    cfg = SimConfig(task="upright", n=1, size=16, wrist=True, levels=Levels(prob=0.0)).check()
+    out = tmp_path / "sim"
+    write_sim(out, cfg, 1, seed=0, progress=False)
+    first = digest(out)
+    write_sim(out, cfg, 2, seed=1, overwrite=True, progress=False)  # the old set (and its wrist/) replaced whole
+    assert [len(read_index(p).episodes) for p in (out, out / "wrist")] == [2, 2]
+    assert not stages(out) and not stages(out / "wrist") and not (out / ".sim-parts").exists()
+    assert digest(out) != first and json.loads((out / "sim_settings.json").read_text())["seed"] == 1
