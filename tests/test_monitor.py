@@ -230,9 +230,11 @@ def test_alarm_latches_and_band_holds_beyond_horizon(pipeline):
     feats = extract_episode_features(backbone, ep.frames[:n], ep.chunks[:n], ep.states[:n])["predicted"]
     with torch.no_grad():
         ref = torch.sigmoid(head(feats[None]))[0].double().numpy()
-    # A band 15 calls long, just above the scores except at call 7, where the score crosses it.
+    # A band 15 calls long, just above the scores except at calls 7 and 11, where the score crosses it
+    # (two crossings: the alarm and its first call must stay those of the first one).
     delta = ref[:15] + 0.01
     delta[7] = ref[7] - 0.01
+    delta[11] = ref[11] - 0.01
     monitor = FailureMonitor(backbone, head, Band(alpha=0.1, mu=delta, sigma=np.ones(15), q_hat=0.0, delta=delta))
     steps = _replay(monitor, ep, n)
     np.testing.assert_allclose([s.score for s in steps], ref, atol=1e-5, rtol=0)
@@ -241,6 +243,7 @@ def test_alarm_latches_and_band_holds_beyond_horizon(pipeline):
     assert [s.alarm for s in steps] == [t >= 7 for t in range(n)]
     assert all(s.first_alarm_call == (7 if s.t >= 7 else None) for s in steps)
     assert steps[7].crossed and not steps[8].crossed and steps[8].alarm  # latched after the crossing
+    assert [s.t for s in steps if s.crossed] == [7, 11] and steps[11].first_alarm_call == 7
     monitor.reset()
     assert monitor.t == 0 and monitor.first_alarm_call is None
 
