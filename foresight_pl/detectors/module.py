@@ -140,8 +140,10 @@ class FailureDetectorModule(pl.LightningModule):
         if lbfgs_iterations < 1:
             raise ConfigError(f"model.lbfgs_iterations: expected a positive integer, found {lbfgs_iterations}")
         check_smoothing(score_smoothing)
-        if lr <= 0 or weight_decay < 0:
-            raise ConfigError(f"model.lr must be > 0 and weight_decay >= 0, found {lr}, {weight_decay}")
+        if not (math.isfinite(lr) and lr > 0) or not (math.isfinite(weight_decay) and weight_decay >= 0):
+            raise ConfigError(
+                f"model.lr must be finite and > 0 and weight_decay finite and >= 0, found {lr}, {weight_decay}"
+            )
         DETECTORS.get(head)  # fail early, with "did you mean", on an unknown head name
         self.head: DetectorHead | None = None
         if input_dim is not None:
@@ -152,6 +154,8 @@ class FailureDetectorModule(pl.LightningModule):
         self.test_auroc = BinaryAUROC()
         #: Conformal bands fitted at the end of fit (ConformalCalibration), or read from a checkpoint.
         self.bands: dict[str, Any] | None = None
+        # what the head reads: feature kind and the model that made its features (monitor checks both)
+        self.features_info: dict[str, Any] | None = None
 
     # -- construction ----------------------------------------------------------------------------------
 
@@ -161,7 +165,10 @@ class FailureDetectorModule(pl.LightningModule):
             raise ConfigError("model.head_kwargs must not contain input_dim; set model.input_dim instead")
         hp = self.hparams
         standardize, call_feature = bool(hp.get("standardize", False)), bool(hp.get("call_feature", False))
-        inner = DETECTORS.create(hp.head, input_dim=int(input_dim) + int(call_feature), **kwargs)
+        try:
+            inner = DETECTORS.create(hp.head, input_dim=int(input_dim) + int(call_feature), **kwargs)
+        except TypeError as err:  # an option the head does not take, or a value of the wrong type
+            raise ConfigError(f"model.head_kwargs {kwargs} do not fit head {hp.head!r}: {err}") from None
         if standardize or call_feature:
             inner = InputTransformHead(inner, int(input_dim), standardize=standardize, call_feature=call_feature)
         self.head = inner
@@ -354,8 +361,14 @@ class FailureDetectorModule(pl.LightningModule):
     # -- checkpoints -------------------------------------------------------------------------------------
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
-        """Refuse to write a checkpoint of diverged (non-finite) weights: the monitor would never alarm."""
+        """Refuse to write a checkpoint of diverged (non-finite) weights: the monitor would never alarm; record
+        the feature kind and the model that made the features (the monitor refuses another)."""
         check_finite_checkpoint(checkpoint, self.global_step, "failure detector")
+        info = self.features_info or features_info(
+            getattr(self._trainer, "datamodule", None) if self._trainer else None
+        )
+        if info is not None:
+            checkpoint["foresight_features"] = info
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         """Build the head before the weights arrive (input_dim is in the saved hyper-parameters); read bands."""
@@ -364,3 +377,13 @@ class FailureDetectorModule(pl.LightningModule):
             if dim is not None and not (isinstance(dim, float) and math.isnan(dim)):
                 self._build(int(dim))
         self.bands = checkpoint.get("foresight_bands")
+        self.features_info = checkpoint.get("foresight_features")
+
+
+def features_info(dm: Any) -> dict[str, Any] | None:
+    """{"feature_kind", "backbone"} of a FeatureDataModule (None for another data module): what the head reads
+    and the backbone record of the features (its predictor checkpoint's sha256), stored with the detector."""
+    index = getattr(dm, "index", None)
+    if index is None or not hasattr(dm, "kind"):
+        return None
+    return {"feature_kind": dm.kind, "backbone": dict(index.backbone)}

@@ -29,6 +29,7 @@ from foresight_pl.data.splits import Splits
 from foresight_pl.errors import CheckpointError, ConfigError, DataError, ForesightError
 from foresight_pl.features.kinds import frame_kind_arrays
 from foresight_pl.features.latents import extract_episode_features
+from foresight_pl.features.shards import INDEX_FORMAT as FEATURE_INDEX_FORMAT
 from foresight_pl.features.shards import (
     PART_SUFFIX,
     FeatureIndex,
@@ -37,6 +38,7 @@ from foresight_pl.features.shards import (
     merge_feature_indexes,
 )
 from foresight_pl.predictor.module import ACPredictorModule
+from foresight_pl.registry import check_received_class_paths
 
 
 class _EpisodeStream(IterableDataset):
@@ -250,6 +252,7 @@ def backbone_from_predictor_checkpoint(path: str) -> Backbone:
             "model.init_args.backbone explicitly to load its weights into a configured backbone"
         )
     spec = ckpt["hyper_parameters"]["backbone"]
+    check_received_class_paths(spec, str(path))  # before anything is imported from what the file says
     try:
         module = ACPredictorModule.load_from_checkpoint(path, map_location="cpu", weights_only=True)
     except ForesightError:
@@ -293,8 +296,34 @@ def finished_episodes(out_dir: str | Path) -> set[str]:
 def _identity(info: dict[str, Any]) -> dict[str, Any]:
     """backbone_info without file paths: the same weights moved to another path are the same model."""
     return {
-        k: ({kk: vv for kk, vv in v.items() if kk != "path"} if isinstance(v, dict) else v) for k, v in info.items()
+        k: ({kk: vv for kk, vv in v.items() if kk != "path"} if isinstance(v, dict) else v)
+        for k, v in info.items()
+        if k != "rollouts"  # the rollout set is checked on its own (check_same_rollouts)
     }
+
+
+def rollouts_record(shards: str | Path) -> dict[str, Any]:
+    """{"path", "index_sha256_16"}: which rollout set features are extracted from (the digest of its index.json)."""
+    import hashlib
+
+    from foresight_pl.data.remote import join, read_bytes
+
+    digest = hashlib.sha256(read_bytes(join(shards, "index.json"))).hexdigest()[:16]
+    return {"path": str(shards), "index_sha256_16": digest}
+
+
+def check_same_rollouts(out_dir: str | Path, rollouts: dict[str, Any]) -> None:
+    """DataError if `out_dir` holds features extracted from another rollout set (another index.json digest)."""
+    for part in sorted(Path(out_dir).glob(f"*{PART_SUFFIX}")):
+        old = FeatureIndex.from_dict(json.loads(part.read_text()), str(part)).backbone.get("rollouts")
+        if old is None or old.get("index_sha256_16") == rollouts["index_sha256_16"]:
+            continue
+        raise DataError(
+            f"{out_dir} holds features of another rollout set ({part.name}: {old.get('path')}, index.json sha256 "
+            f"{old.get('index_sha256_16')}; now {rollouts['path']}, sha256 {rollouts['index_sha256_16']}); episodes "
+            "with the same ids would be skipped and the old features scored: choose another out_dir, or delete it "
+            "to start over (nothing was changed)"
+        )
 
 
 def _weights(info: dict[str, Any], key: str) -> str:
@@ -317,6 +346,43 @@ def check_same_model(out_dir: str | Path, info: dict[str, Any]) -> None:
             f"{', '.join(fields)}); features of two models must not be mixed: choose another out_dir, or delete it to "
             "start over (nothing was changed)"
         )
+
+
+def check_feature_dir(out_dir: str | Path) -> None:
+    """DataError if `out_dir` holds another kind of data set (an index.json that is not a feature index)."""
+    index = Path(out_dir) / "index.json"
+    if not index.is_file():
+        return
+    try:
+        fmt = json.loads(index.read_text()).get("format")
+    except (ValueError, AttributeError, UnicodeDecodeError):
+        fmt = "unreadable"
+    if fmt != FEATURE_INDEX_FORMAT:
+        raise DataError(
+            f"{out_dir}: holds another kind of data set (index.json format {fmt!r}, expected "
+            f"{FEATURE_INDEX_FORMAT!r}); features are never written into it: choose another out_dir (nothing was "
+            "changed)"
+        )
+
+
+LOCK_FILE = ".extract.lock"
+
+
+def lock_feature_dir(out_dir: Path) -> Any:
+    """An exclusive lock on out_dir/.extract.lock for this run (the open file; released when closed or the
+    process dies); DataError when another extract holds it, before this one removes or writes anything."""
+    import fcntl
+
+    fh = open(out_dir / LOCK_FILE, "a+")  # noqa: SIM115 (held open for the whole run)
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        fh.close()
+        raise DataError(
+            f"{out_dir}: another `foresight extract` is writing into this directory ({LOCK_FILE} is locked); "
+            "wait for it to finish (then re-run to resume), or choose another out_dir (nothing was changed)"
+        ) from None
+    return fh
 
 
 class FeatureShardWriterCallback(BasePredictionWriter):
@@ -346,12 +412,19 @@ class FeatureShardWriterCallback(BasePredictionWriter):
 
     def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
         # Every check first: a refused run must leave the directory exactly as it was.
-        check_same_model(self.out_dir, pl_module.backbone_info())
+        check_feature_dir(self.out_dir)
+        dm = trainer.datamodule
+        info = pl_module.backbone_info()
+        if getattr(dm, "shards", None) is not None:
+            info["rollouts"] = rollouts_record(dm.shards)
+            check_same_rollouts(self.out_dir, info["rollouts"])
+        check_same_model(self.out_dir, info)
         done = finished_episodes(self.out_dir)
         if done and not self.skip_finished:
             raise DataError(f"{self.out_dir} already holds {len(done)} extracted episodes (skip_finished is false)")
         self.out_dir.mkdir(parents=True, exist_ok=True)
         if trainer.is_global_zero:
+            self._lock = lock_feature_dir(self.out_dir)
             # A shard is written to <name>.tar.tmp and renamed when complete, so a *.tar.tmp at the start is a
             # half-written shard of a killed run: its episodes are not in any index part and are redone.
             orphans = sorted(self.out_dir.glob("*.tar.tmp"))
@@ -367,7 +440,6 @@ class FeatureShardWriterCallback(BasePredictionWriter):
         self._world = trainer.world_size
         # Every rank must agree on the run number before any of them writes a new part.
         trainer.strategy.barrier("foresight-extract-setup")
-        dm = trainer.datamodule
         if dm is not None and hasattr(dm, "exclude"):
             dm.exclude = set(done)
             skipped = len(done & set(dm.episode_ids or dm.all_episode_ids()))
@@ -376,7 +448,7 @@ class FeatureShardWriterCallback(BasePredictionWriter):
         self._prefix = self._rank_prefix(trainer.global_rank)
         self._writer = FeatureShardWriter(
             self.out_dir,
-            backbone_info=pl_module.backbone_info(),
+            backbone_info=info,
             prefix=self._prefix,
             max_episodes_per_shard=self.max_episodes_per_shard,
         )
@@ -408,8 +480,21 @@ class FeatureShardWriterCallback(BasePredictionWriter):
         if self._writer is not None:
             self._writer.abort()
             self._writer = None  # teardown must not write an index part or a .done marker for this run
+        self._unlock()
+
+    def _unlock(self) -> None:
+        lock = getattr(self, "_lock", None)
+        if lock is not None:
+            lock.close()  # closing the file releases its flock
+            self._lock = None
 
     def teardown(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
+        try:
+            self._teardown(trainer)
+        finally:
+            self._unlock()
+
+    def _teardown(self, trainer: pl.Trainer) -> None:
         # teardown runs on every rank, also on one whose predict loop was skipped for lack of episodes
         # (fewer episodes left than ranks), so the hand-over is done with files, not collectives.
         if self._writer is None:

@@ -27,10 +27,12 @@ from foresight_pl.data.convert.common import (
     LabelResolver,
     call_frames,
     chunks_at,
+    finite_rewards,
     float_frames,
     load_label_map,
     progress,
     require,
+    success_flag,
     view_name,
 )
 from foresight_pl.data.schema import Episode, ShardIndex
@@ -67,13 +69,59 @@ def _info(root: Path) -> dict[str, Any]:
         info = json.loads(file.read_text())
     except json.JSONDecodeError as err:
         raise DataError(f"{file}: not valid JSON: {err}") from None
+    if not isinstance(info, dict):
+        raise DataError(f"{file}: expected a JSON object (LeRobot's info.json), found a {type(info).__name__}")
     version = info.get("codebase_version")
     if version not in VERSIONS:
         raise DataError(f"{file}: codebase_version: expected one of {VERSIONS}, found {version!r}")
     for k in ("fps", "features", "data_path"):
         if k not in info:
             raise DataError(f"{file}: missing field {k!r}")
+    fps, chunks = info["fps"], info.get("chunks_size", 1000)
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not np.isfinite(fps) or fps <= 0:
+        raise DataError(f"{file}: fps: expected a positive number of frames per second, found {fps!r}")
+    if isinstance(chunks, bool) or not isinstance(chunks, int) or chunks < 1:
+        raise DataError(f"{file}: chunks_size: expected a positive integer (episodes per chunk), found {chunks!r}")
+    if not isinstance(info["features"], dict):
+        raise DataError(
+            f"{file}: features: expected an object of feature specs, found {type(info['features']).__name__}"
+        )
+    for k in ("data_path", "video_path"):
+        if k in info and not isinstance(info[k], str):
+            raise DataError(f"{file}: {k}: expected a path template string, found {info[k]!r}")
     return info
+
+
+def _path(root: Path, info: dict[str, Any], key: str, **fields: Any) -> Path:
+    """root / info[key] with its placeholders filled; DataError naming an unknown placeholder."""
+    try:
+        return root / info[key].format(**fields)
+    except (KeyError, IndexError, ValueError) as err:
+        raise DataError(
+            f"{root / INFO_FILE}: {key}: cannot fill {info[key]!r} ({type(err).__name__}: {err}); expected "
+            f"placeholders among {sorted(fields)}"
+        ) from None
+
+
+def _read_parquet(path: Path) -> Any:
+    """A pyarrow Table of one parquet file; DataError if it is not a readable parquet file."""
+    pq = require("pyarrow.parquet", "lerobot")
+    try:
+        return pq.read_table(path)
+    except Exception as err:  # pyarrow raises ArrowInvalid / OSError for cut or foreign files
+        raise DataError(f"{path}: not a readable parquet file ({type(err).__name__}: {err})") from None
+
+
+def _frame_array(rows: dict[str, Any], key: str, where: str) -> np.ndarray:
+    """A per-frame numeric column as float64 (N, ...); DataError naming rows of unequal length."""
+    try:
+        return np.asarray(rows[key], dtype=np.float64)
+    except (TypeError, ValueError):
+        sizes = sorted({len(v) if isinstance(v, (list, tuple)) else -1 for v in rows[key]})
+        raise DataError(
+            f"{where}: {key}: expected one numeric row of the same length per frame, found row lengths {sizes} "
+            "(-1: not a list)"
+        ) from None
 
 
 def _feature_names(feature: dict[str, Any] | None) -> list[str] | None:
@@ -132,21 +180,23 @@ def _episodes_v21(root: Path, info: dict[str, Any], cameras: list[str]) -> list[
             raise DataError(f"{file}: line {n}: expected {{episode_index, length, tasks}}, found error {err}") from None
         chunk = i // chunks_size
         fmt = {"episode_chunk": chunk, "episode_index": i}
-        videos = {k: (root / info["video_path"].format(video_key=k, **fmt), 0.0, float("inf")) for k in cameras}
+        videos = {k: (_path(root, info, "video_path", video_key=k, **fmt), 0.0, float("inf")) for k in cameras}
         refs.append(
-            _EpisodeRef(i, length, list(row.get("tasks") or []), root / info["data_path"].format(**fmt), videos)
+            _EpisodeRef(
+                i, length, _tasks(row.get("tasks"), f"{file}: line {n}"), _path(root, info, "data_path", **fmt), videos
+            )
         )
     return refs
 
 
 def _episodes_v30(root: Path, info: dict[str, Any], cameras: list[str]) -> list[_EpisodeRef]:
-    pq = require("pyarrow.parquet", "lerobot")
+    require("pyarrow.parquet", "lerobot")  # the extra named if missing
     files = sorted((root / "meta/episodes").glob("*/*.parquet"))
     if not files:
         raise DataError(f"{root}: no meta/episodes/*/*.parquet (a v3.0 data set lists its episodes there)")
     refs = []
     for file in files:
-        table = pq.read_table(file).to_pydict()
+        table = _read_parquet(file).to_pydict()
         need = ["episode_index", "length", "data/chunk_index", "data/file_index"]
         for k in cameras:
             need += [f"videos/{k}/{c}" for c in ("chunk_index", "file_index", "from_timestamp", "to_timestamp")]
@@ -154,12 +204,19 @@ def _episodes_v30(root: Path, info: dict[str, Any], cameras: list[str]) -> list[
         if missing:
             raise DataError(f"{file}: missing episode columns {missing}")
         for r in range(len(table["episode_index"])):
-            data = root / info["data_path"].format(
-                chunk_index=table["data/chunk_index"][r], file_index=table["data/file_index"][r]
+            data = _path(
+                root,
+                info,
+                "data_path",
+                chunk_index=table["data/chunk_index"][r],
+                file_index=table["data/file_index"][r],
             )
             videos = {}
             for k in cameras:
-                path = root / info["video_path"].format(
+                path = _path(
+                    root,
+                    info,
+                    "video_path",
                     video_key=k,
                     chunk_index=table[f"videos/{k}/chunk_index"][r],
                     file_index=table[f"videos/{k}/file_index"][r],
@@ -169,10 +226,8 @@ def _episodes_v30(root: Path, info: dict[str, Any], cameras: list[str]) -> list[
                     float(table[f"videos/{k}/from_timestamp"][r]),
                     float(table[f"videos/{k}/to_timestamp"][r]),
                 )
-            tasks = table["tasks"][r] if "tasks" in table else []
-            refs.append(
-                _EpisodeRef(int(table["episode_index"][r]), int(table["length"][r]), list(tasks or []), data, videos)
-            )
+            tasks = _tasks(table["tasks"][r] if "tasks" in table else None, f"{file}: row {r}")
+            refs.append(_EpisodeRef(int(table["episode_index"][r]), int(table["length"][r]), tasks, data, videos))
     return sorted(refs, key=lambda e: e.index)
 
 
@@ -189,11 +244,11 @@ class _Tables:
         self.frame_index: np.ndarray | None = None
 
     def rows(self, ref: _EpisodeRef, where: str) -> dict[str, Any]:
-        pq = require("pyarrow.parquet", "lerobot")
+        require("pyarrow.parquet", "lerobot")  # the extra named if missing
         if ref.data_file != self.path:
             if not ref.data_file.is_file():
                 raise DataError(f"{where}: data file {ref.data_file} does not exist")
-            self.table = pq.read_table(ref.data_file)
+            self.table = _read_parquet(ref.data_file)
             self.path = ref.data_file
             if "episode_index" not in self.table.column_names:
                 raise DataError(f"{ref.data_file}: no episode_index column")
@@ -203,6 +258,12 @@ class _Tables:
         (rows,) = np.nonzero(self.episode_index == ref.index)
         if self.frame_index is not None:
             rows = rows[np.argsort(self.frame_index[rows], kind="stable")]
+            twice = np.flatnonzero(np.diff(self.frame_index[rows]) == 0)
+            if twice.size:
+                raise DataError(
+                    f"{where}: frame_index: {self.frame_index[rows][twice[0]]} appears more than once in "
+                    f"{ref.data_file} ({twice.size} duplicate row(s)); each frame must be recorded once"
+                )
         if len(rows) != ref.length:
             raise DataError(
                 f"{where}: expected {ref.length} frame rows (episode metadata length), "
@@ -284,7 +345,7 @@ def iter_lerobot_episodes(root: str | os.PathLike, opts: LeRobotOptions) -> Iter
         n = ref.length
         if opts.action_key not in rows:
             raise DataError(f"{where}: no {opts.action_key!r} column in {ref.data_file}")
-        actions = float_frames(np.asarray(rows[opts.action_key], dtype=np.float64), where, opts.action_key, n)
+        actions = float_frames(_frame_array(rows, opts.action_key, where), where, opts.action_key, n)
         frames_at = call_frames(n, opts.exec_horizon, chunk_len, where)
         timestamps = np.asarray(rows["timestamp"], dtype=np.float64) if "timestamp" in rows else np.arange(n) / fps
         decoded = {}
@@ -299,10 +360,11 @@ def iter_lerobot_episodes(root: str | os.PathLike, opts: LeRobotOptions) -> Iter
                     f"found {count} in {span} of {path}"
                 )
             decoded[key] = images
-        label, source = labels.resolve(ref.index, _stored_label(rows, opts.success_reward), where, _label_hint(rows))
+        stored = _stored_label(rows, opts.success_reward, where)
+        label, source = labels.resolve(ref.index, stored, where, _label_hint(rows))
         states = None
         if state_key is not None:
-            states = float_frames(np.asarray(rows[state_key], dtype=np.float64), where, state_key, n)[frames_at]
+            states = float_frames(_frame_array(rows, state_key, where), where, state_key, n)[frames_at]
         task = "; ".join(ref.tasks) if ref.tasks else _task_of_rows(rows, tasks_by_index) or opts.task
         if not task:
             raise DataError(f"{where}: no task in the metadata; pass --task TEXT")
@@ -329,17 +391,33 @@ def iter_lerobot_episodes(root: str | os.PathLike, opts: LeRobotOptions) -> Iter
     labels.check_all_used(where_root)
 
 
-def _stored_label(rows: dict[str, Any], success_reward: float) -> tuple[int, str] | None:
+def _stored_label(rows: dict[str, Any], success_reward: float, where: str) -> tuple[int, str] | None:
+    """The label the rows record (next.success, else next.reward); None if they record none (all null)."""
     if "next.success" in rows:
-        return (0 if any(bool(v) for v in rows["next.success"]) else 1), "next.success"
+        ok = success_flag(rows["next.success"], where, "next.success")
+        if ok is not None:
+            return (0 if ok else 1), "next.success"
     if "next.reward" in rows:
-        best = max(float(v) for v in rows["next.reward"])
+        best = float(finite_rewards(rows["next.reward"], where, "next.reward").max())
         return (0 if best >= success_reward else 1), f"next.reward >= {success_reward:g}"
     return None
 
 
 def _label_hint(rows: dict[str, Any]) -> str:
+    if "next.success" in rows:
+        return f"next.success is null in all {len(rows['next.success'])} frame rows and there is no next.reward"
     return f"its frame rows have no next.success or next.reward column (columns: {sorted(rows)})"
+
+
+def _tasks(value: object, where: str) -> list[str]:
+    """An episode's task list from the metadata: a list of strings (a plain string is one task, never split)."""
+    if value is None:
+        return []
+    if isinstance(value, str):
+        return [value]
+    if isinstance(value, (list, tuple)) and all(isinstance(t, str) for t in value):
+        return list(value)
+    raise DataError(f"{where}: tasks: expected a list of strings, found {type(value).__name__} {value!r}")
 
 
 def _task_table(root: Path, version: str) -> dict[int, str]:
@@ -348,16 +426,21 @@ def _task_table(root: Path, version: str) -> dict[int, str]:
         if not file.is_file():
             return {}
         out = {}
-        for line in file.read_text().splitlines():
+        for n, line in enumerate(file.read_text().splitlines(), start=1):
             if line.strip():
-                row = json.loads(line)
-                out[int(row["task_index"])] = str(row["task"])
+                try:
+                    row = json.loads(line)
+                    out[int(row["task_index"])] = str(row["task"])
+                except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
+                    raise DataError(
+                        f"{file}: line {n}: expected {{task_index, task}}, found error {type(err).__name__}: {err}"
+                    ) from None
         return out
     file = root / "meta/tasks.parquet"
     if not file.is_file():
         return {}
-    pq = require("pyarrow.parquet", "lerobot")
-    t = pq.read_table(file)
+    require("pyarrow.parquet", "lerobot")  # the extra named if missing
+    t = _read_parquet(file)
     cols = t.to_pydict()
     # the task text is a column `task`, or the pandas index lerobot writes (`__index_level_0__`)
     index_cols = [c for c in t.column_names if c != "task_index"]
