@@ -148,7 +148,7 @@ band_scheme: jackknife
 methods:
   - head: binned_linear
     features: predicted
-    head_args: {num_bins: 4}
+    head_kwargs: {num_bins: 4}
     detector: {batch_size: 4096, max_epochs: 3, patience: 2, cross_fit: 4, module_args: {optimizer: lbfgs}}
 detector: {num_threads: 1}
 """
@@ -517,7 +517,7 @@ def test_tar_header_declaring_2_62_bytes_is_refused_before_any_allocation(tiny_r
 @pytest.mark.parametrize(
     ("head_args", "detector", "expect"),
     [
-        ("{bogus: 1}", "{max_epochs: 1}", "model.head_kwargs {'bogus': 1} do not fit head 'mlp'"),
+        ("{bogus: 1}", "{max_epochs: 1}", "head_kwargs: unknown key 'bogus'. Expected one of ['dropout', 'hidden_dim'"),
         ("{hidden_dim: 4}", "{max_epochs: 1, lr: .nan}", "model.lr must be finite and > 0"),
         ("{hidden_dim: 4}", "{max_epochs: 1, num_workers: -1}", "data.num_workers: expected a non-negative integer"),
     ],
@@ -528,7 +528,7 @@ def test_evaluate_config_faults_are_one_line(feature_set, tmp_path, capsys, head
     shutil.copy(splits, features / "splits.json")
     config = tmp_path / "eval.yaml"
     config.write_text(
-        f"alphas: [0.5]\nmethods:\n  - head: mlp\n    features: predicted\n    head_args: {head_args}\n"
+        f"alphas: [0.5]\nmethods:\n  - head: mlp\n    features: predicted\n    head_kwargs: {head_args}\n"
         f"    detector: {detector}\ndetector: {{num_threads: 1}}\n"
     )
     argv = ["evaluate", "--config", str(config), "--features", str(features), "--output_dir", str(tmp_path / "o")]
