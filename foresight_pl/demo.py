@@ -48,8 +48,10 @@ def _step(n: int, total: int, text: str) -> float:
     return time.perf_counter()
 
 
-def write_data(out: Path, data: str, episodes: int, seed: int, size: int, workers: int = 2):
-    """Demo rollouts into `out` (replacing what is there): PyBullet sim (three tasks) or the 2-D synthetic set."""
+def write_data(out: Path, data: str, episodes: int, seed: int, size: int, workers: int = 2, onsets: bool = True):
+    """Demo rollouts into `out` (replacing what is there): PyBullet sim (three tasks) or the 2-D synthetic set.
+
+    onsets=False: sim failures without their counterfactual onset (the same frames, about half the time)."""
     if data not in DATA_KINDS:
         raise ConfigError(f"foresight demo --data: expected one of {list(DATA_KINDS)}, found {data!r}")
     if data == "synthetic":
@@ -59,7 +61,10 @@ def write_data(out: Path, data: str, episodes: int, seed: int, size: int, worker
     from foresight_pl.data.sim.generate import write_sim
     from foresight_pl.data.sim.rollout import SimConfig
 
-    cfgs = [SimConfig(task=t, size=size, camera=SIM_CAMERA, max_calls=SIM_CALLS, run_to_budget=True) for t in SIM_TASKS]
+    cfgs = [
+        SimConfig(task=t, size=size, camera=SIM_CAMERA, max_calls=SIM_CALLS, run_to_budget=True, onsets=onsets)
+        for t in SIM_TASKS
+    ]
     return write_sim(out, cfgs, episodes, seed, workers, overwrite=True)
 
 
@@ -146,7 +151,8 @@ def fit_predictor(
         )
     pretrain = out / "pretrain"
     t0 = time.perf_counter()
-    index = write_data(pretrain, data, pretrain_episodes, seed, size, workers)
+    # The predictor reads frames and chunks only: no failure onsets to find (counterfactuals) for its rollouts.
+    index = write_data(pretrain, data, pretrain_episodes, seed, size, workers, onsets=False)
     # The predictor never reads a test fold: with 10 folds round 0 leaves only 10 % of these rollouts unused.
     make_splits(index, n_folds=10 if pretrain_episodes >= 30 else 3, seed=seed).to_path(pretrain)
     print(f"      {pretrain_episodes} rollouts (seed {seed}) -> {pretrain} ({time.perf_counter() - t0:.1f} s)")

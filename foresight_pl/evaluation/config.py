@@ -178,6 +178,10 @@ class EvalConfig:
     """Methods whose score curves over frame strips are drawn (None: the one with the best balanced accuracy)."""
     progress: bool = True
     """Print one progress line per (method, fold)."""
+    jobs: int = 1
+    """Processes that fit (method, fold) pairs side by side (1: one after another, in this process). Every fit
+    seeds itself, so the results do not depend on it; with 1 torch thread per fit (detector.num_threads), 2 on
+    a 2-core machine halve the wall time when nothing else runs there."""
 
     def method_detector(self, method: MethodConfig) -> DetectorTrainingConfig:
         """The detector settings one method trains with: the shared ones, its overrides on top."""
@@ -210,6 +214,8 @@ class EvalConfig:
         unknown = [m for m in self.figure_methods or [] if m not in labels]
         if unknown:
             raise ConfigError(f"evaluate config: figure_methods {unknown} are not among the methods {labels}")
+        if self.jobs < 1:
+            raise ConfigError(f"evaluate config: `jobs` must be >= 1, found {self.jobs}")
         if not self.folds or len(set(self.folds)) != len(self.folds) or any(f < 0 for f in self.folds):
             raise ConfigError(f"evaluate config: `folds` must be distinct non-negative rounds, found {self.folds}")
         check_detector(self.detector, "detector")

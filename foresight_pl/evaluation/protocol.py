@@ -499,22 +499,26 @@ def run_evaluation(cfg: EvalConfig, say: Callable[[str], None] | None = None) ->
     runs: list[FoldRun] = []
     n_total = len(cfg.folds) * (len(cfg.methods) + len(cfg.baselines))
     bar = tqdm(total=n_total, desc="evaluate", unit="fit", disable=not cfg.progress, leave=False)
-    for fold in cfg.folds:
-        features_dir = fold_features(cfg, fold, splits_file, say)
-        for method in cfg.methods:
-            run = run_fold(
-                cfg, method, fold, features_dir, splits_file, out / "runs" / _safe(method.label) / f"fold{fold}"
-            )
-            runs.append(run)
-            bar.update(1)
-            say(_progress_line(len(runs), n_total, run))
-        if cfg.baselines:
-            from foresight_pl.baselines.runner import run_baselines
 
-            for run in run_baselines(cfg, fold, features_dir, splits_file, out / "runs"):
+    finished = [0]  # fits done so far, in the order they finish
+
+    def done(run: FoldRun) -> None:
+        finished[0] += 1
+        bar.update(1)
+        say(_progress_line(finished[0], n_total, run))
+
+    if cfg.jobs > 1:
+        runs = _parallel_runs(cfg, splits_file, out, say, done)
+    else:
+        for fold in cfg.folds:
+            features_dir = fold_features(cfg, fold, splits_file, say)
+            for method in cfg.methods:
+                run = run_fold(
+                    cfg, method, fold, features_dir, splits_file, out / "runs" / _safe(method.label) / f"fold{fold}"
+                )
                 runs.append(run)
-                bar.update(1)
-                say(_progress_line(len(runs), n_total, run))
+                done(run)
+            runs += _fold_baselines(cfg, fold, features_dir, splits_file, out, done)
     bar.close()
     fits_done = time.perf_counter()
     scores_path = write_scores(
@@ -548,6 +552,64 @@ def run_evaluation(cfg: EvalConfig, say: Callable[[str], None] | None = None) ->
     files["run"] = out / RUN_FILE
     write_json_atomic(files["run"], run_info)
     return EvalOutputs(out, results, files, figures, run_info)
+
+
+def _fold_baselines(
+    cfg: EvalConfig, fold: int, features_dir: Path, splits_file: Path, out: Path, done: Callable[[FoldRun], None]
+) -> list[FoldRun]:
+    """The configured baselines of one round, in this process (they fit no Lightning heads)."""
+    if not cfg.baselines:
+        return []
+    from foresight_pl.baselines.runner import run_baselines
+
+    runs = []
+    for run in run_baselines(cfg, fold, features_dir, splits_file, out / "runs"):
+        runs.append(run)
+        done(run)
+    return runs
+
+
+def _parallel_runs(
+    cfg: EvalConfig, splits_file: Path, out: Path, say: Callable[[str], None], done: Callable[[FoldRun], None]
+) -> list[FoldRun]:
+    """Every (fold, method) fit in `cfg.jobs` worker processes; -> the runs in the serial loop's order.
+
+    Each fit seeds itself (pl.seed_everything in _fit_detector) and reads only files, so it gives the same
+    result in any process and order; the runs are put back in fold-then-method order, so scores.jsonl and the
+    report are the ones the serial loop writes."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    folders = {fold: fold_features(cfg, fold, splits_file, say) for fold in cfg.folds}
+    # The costliest first (more Lightning fits, then wider features), so that no long fit starts last.
+    jobs = sorted(
+        ((fold, i) for fold in cfg.folds for i in range(len(cfg.methods))),
+        key=lambda job: -_fits_of(cfg, cfg.methods[job[1]]) * (1 + cfg.methods[job[1]].features.count("+")),
+    )
+    results: dict[tuple[int, int], FoldRun] = {}
+    # spawn: a forked child would inherit torch's thread pools mid-state
+    with ProcessPoolExecutor(max(1, min(cfg.jobs, len(jobs))), mp_context=mp.get_context("spawn")) as pool:
+        futures = {
+            pool.submit(
+                run_fold, cfg, cfg.methods[i], fold, folders[fold], splits_file,
+                out / "runs" / _safe(cfg.methods[i].label) / f"fold{fold}",
+            ): (fold, i)
+            for fold, i in jobs
+        }  # fmt: skip
+        for future in as_completed(futures):
+            results[futures[future]] = run = future.result()
+            done(run)
+    runs: list[FoldRun] = []
+    for fold in cfg.folds:
+        runs += [results[(fold, i)] for i in range(len(cfg.methods))]
+        runs += _fold_baselines(cfg, fold, folders[fold], splits_file, out, done)
+    return runs
+
+
+def _fits_of(cfg: EvalConfig, method: MethodConfig) -> int:
+    """Lightning fits one (method, fold) runs: its members, twice each with refit_on_val."""
+    det = cfg.method_detector(method)
+    return max(det.cross_fit, det.ensemble) * (2 if det.refit_on_val else 1)
 
 
 def _check_folds(cfg: EvalConfig, splits_file: Path) -> None:

@@ -57,6 +57,10 @@ class SimConfig:
     # Fixed-length rollouts, as robot evaluations that run every episode for the whole budget: a finished
     # expert holds still (gripper open) until call budget - 1 instead of ending the episode.
     run_to_budget: bool = False
+    # The true failure onset by counterfactuals (a snapshot per call, a bisection per failure: about half the
+    # simulation time of a failure). False: failures get no onset, the frames and labels stay the same (e.g.
+    # rollouts that only pretrain a predictor, which reads neither).
+    onsets: bool = True
 
     @property
     def num_objects(self) -> int:
@@ -98,7 +102,7 @@ class SimConfig:
 
     def describe(self) -> dict[str, Any]:
         """JSON description (stored with the data set to make a resumed run check its settings)."""
-        keys = ("task", "size", "camera", "action", "chunk_len", "exec_horizon", "wrist", "run_to_budget")
+        keys = ("task", "size", "camera", "action", "chunk_len", "exec_horizon", "wrist", "run_to_budget", "onsets")
         d = {k: getattr(self, k) for k in keys}
         d["n"] = self.num_objects
         d["max_calls"] = self.budget
@@ -144,9 +148,10 @@ def _run_calls(
     rng: np.random.Generator | None = None,
     record: dict[str, list] | None = None,
     to_budget: bool = False,
+    snapshots: bool = True,
 ) -> ExpertState:
     """Run calls start..budget-1 (or until the expert is done, unless `to_budget`); with `record`, keep frames,
-    chunks, snapshots."""
+    chunks and (with `snapshots`) a snapshot after every call."""
     for t in range(start, budget):
         if record is not None:
             record["frames"].append(world.render())
@@ -169,7 +174,8 @@ def _run_calls(
             st = after_call(p, world, scene, st, expert.subgoals, t, rng)
         if record is not None:
             record["chunks"].append(chunk.astype(np.float32))
-            record["snaps"].append((world.save(), replace(st)))
+            if snapshots:
+                record["snaps"].append((world.save(), replace(st)))
         if st.done and not to_budget:
             break
     return st
@@ -200,7 +206,10 @@ def simulate_episode(world: World, cfg: SimConfig, seed: int, index: int) -> Sim
         expert.grasp_bias[p.sub] = np.array(p.offset)
     rec: dict[str, list] = {k: [] for k in ("frames", "wrist", "states", "features", "chunks", "snaps")}
     # Counterfactuals stop when their expert is done: holding still afterwards cannot change the outcome.
-    _run_calls(world, cfg, scene, expert, ExpertState(), 0, budget, p, rng_p, rec, to_budget=cfg.run_to_budget)
+    _run_calls(
+        world, cfg, scene, expert, ExpertState(), 0, budget, p, rng_p, rec, to_budget=cfg.run_to_budget,
+        snapshots=cfg.onsets,
+    )  # fmt: skip
     world.settle(SETTLE_STEPS)
     success = task.success(world, scene)
     label = 0 if success else 1
@@ -209,7 +218,7 @@ def simulate_episode(world: World, cfg: SimConfig, seed: int, index: int) -> Sim
     ]
     T = len(rec["chunks"])
     onset, n_cf = None, 0
-    if label == 1:
+    if label == 1 and cfg.onsets:
         # bisection on "the unperturbed expert still reaches the goal from after call t"; before the
         # perturbation first changed anything the run equals the unperturbed one
         lo = (p.first_call - 1) if p.first_call is not None else -1
