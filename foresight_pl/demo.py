@@ -40,6 +40,9 @@ SIM_TASKS = ("stack", "bins", "upright")  # the sim demo cycles through the thre
 # from above, where a dropped or toppled object stays in view: docs/quality.md measured both choices.
 SIM_CAMERA, SIM_CALLS = "top", 70
 TOTAL = 7  # numbered steps of the full demo
+# The rows of configs/demo/eval.yaml that `foresight demo` evaluates (its other rows: --full), chosen for time
+# (2 cores): the paper's head on z_p, binned_linear on z_p, and binned_linear on the frame's pixels + edges.
+DEMO_ROWS = ("transformer/predicted", "binned_linear/predicted", "binned_linear/pixels+edges")
 MIN_EPISODES = 30
 
 
@@ -119,16 +122,17 @@ def run_demo(
 
 
 def configs_root(explicit: str | Path | None = None) -> Path:
-    """The `configs/` folder: --configs, else the source checkout's (beside the package)."""
-    root = Path(explicit) if explicit else Path(__file__).resolve().parents[1] / "configs"
+    """The `configs/` folder: --configs, else the package's (the shipped configs: package data of a wheel; in a
+    source checkout foresight_pl/configs links to the top-level configs/)."""
+    root = Path(explicit) if explicit else Path(__file__).resolve().parent / "configs"
     # The small-CPU configs (docs/quality.md); configs/*/tiny.yaml stay for the tests and the "before" numbers.
     needed = ["predictor/cpu_small.yaml", "extract/cpu_small.yaml", "eval/cpu_small.yaml", "demo/predictor.yaml",
               "demo/extract.yaml", "demo/eval.yaml"]  # fmt: skip
     missing = [n for n in needed if not (root / n).is_file()]
     if missing:
         raise ConfigError(
-            f"foresight demo: config files {missing} not found under {root}; run from a source checkout "
-            "of foresight-pl or pass --configs <repo>/configs"
+            f"foresight demo: config files {missing} not found under {root}; pass --configs with a copy of "
+            "foresight-pl's configs/ folder"
         )
     return root
 
@@ -195,8 +199,24 @@ def extract_features(out: Path, cfg: Path, checkpoint: Path) -> Path:
     return features
 
 
-def evaluate(out: Path, cfg: Path, epochs: int | None, extra: Sequence[str] = ()):
-    """Stage 7: the 3-fold protocol over the six demo methods; prints and returns the report."""
+def demo_rows(config, where: Path, full: bool = False):
+    """The demo's rows of a parsed EvalConfig: its DEMO_ROWS (every row with `full`); -> the same EvalConfig."""
+    if full:
+        return config
+    labels = [m.label for m in config.methods]
+    missing = [r for r in DEMO_ROWS if r not in labels]
+    if missing:
+        raise ConfigError(
+            f"foresight demo: the demo's rows {missing} are not methods of {where}, which has {labels}; "
+            "pass --full to run its rows as they are"
+        )
+    config.methods = [m for m in config.methods if m.label in DEMO_ROWS]
+    return config.validate()
+
+
+def evaluate(out: Path, cfg: Path, epochs: int | None, extra: Sequence[str] = (), full: bool = False):
+    """Stage 7: the 3-fold protocol over the demo's rows (every row of configs/demo/eval.yaml with `full`);
+    prints and returns the report."""
     from foresight_pl.evaluation.cli import print_summary
     from foresight_pl.evaluation.config import parse_eval_config
     from foresight_pl.evaluation.protocol import run_evaluation
@@ -212,7 +232,12 @@ def evaluate(out: Path, cfg: Path, epochs: int | None, extra: Sequence[str] = ()
         args += ["--detector.max_epochs", str(epochs)]
     args += list(extra)
     _show(["evaluate", *args])
-    outputs = run_evaluation(parse_eval_config(args))
+    config = parse_eval_config(args)
+    n_rows = len(config.methods)
+    config = demo_rows(config, cfg / "demo/eval.yaml", full)
+    if not full:
+        print(f"      its rows {', '.join(DEMO_ROWS)} (--full: all {n_rows})", flush=True)
+    outputs = run_evaluation(config)
     print_summary(outputs)
     return outputs
 
@@ -231,8 +256,10 @@ def run_full_demo(
     eval_args: Sequence[str] = (),
     data: str = "sim",
     workers: int = 2,
+    full: bool = False,
 ) -> dict[str, Any]:
-    """Run the chosen stages in order; returns what each produced and its wall time in seconds."""
+    """Run the chosen stages in order (`full`: every evaluation row); returns what each produced and its wall
+    time in seconds."""
     bad = [s for s in stages if s not in STAGES]
     if bad:
         raise ConfigError(f"foresight demo --stages: expected some of {list(STAGES)} (or 'all'), found {bad}")
@@ -265,8 +292,13 @@ def run_full_demo(
         result["seconds"]["extract"] = time.perf_counter() - t0
         print(f"      features -> {result['features']} ({result['seconds']['extract']:.1f} s)")
     if "evaluate" in stages:
-        t0 = _step(7, TOTAL, "evaluating mlp / lstm / transformer / binned_linear on z_p and z_h: 3 folds, α sweep")
-        result["eval"] = evaluate(out, cfg, detector_epochs, eval_args)
+        what = (
+            "mlp / lstm / transformer / binned_linear on z_p and z_h, binned_linear on pixels+edges"
+            if full
+            else "transformer / binned_linear on z_p, binned_linear on pixels+edges"
+        )
+        t0 = _step(7, TOTAL, f"evaluating {what}: 3 folds, α sweep")
+        result["eval"] = evaluate(out, cfg, detector_epochs, eval_args, full)
         result["seconds"]["evaluate"] = time.perf_counter() - t0
     return result
 
@@ -300,7 +332,7 @@ def main(argv: Sequence[str] = ()) -> int:
         default=None,
         help="rollouts generated for the AC predictor (seed + 1; default 60 with --data sim, 100 with synthetic)",
     )
-    parser.add_argument("--configs", default=None, help="configs/ folder (default: the source checkout's)")
+    parser.add_argument("--configs", default=None, help="configs/ folder (default: the ones shipped with the package)")
     parser.add_argument(
         "--threads",
         type=int,
@@ -308,6 +340,11 @@ def main(argv: Sequence[str] = ()) -> int:
         help="torch intra-op threads for every stage (default 1: tiny models on a CPU shared with anything "
         "else run several times faster with one thread than with one per core; 0 keeps torch's default)",
     )
+    parser.add_argument(
+        "--full", action="store_true",
+        help=f"evaluate every row of configs/demo/eval.yaml (default: {', '.join(DEMO_ROWS)}; --full adds mlp and "
+        "lstm on z_p and the four heads on z_h, minutes more)",
+    )  # fmt: skip
     parser.add_argument("--predictor-epochs", type=int, default=None, help="override configs/demo/predictor.yaml")
     parser.add_argument("--detector-epochs", type=int, default=None, help="override configs/demo/eval.yaml")
     args = parser.parse_args(list(argv))
@@ -334,6 +371,7 @@ def main(argv: Sequence[str] = ()) -> int:
             detector_epochs=args.detector_epochs,
             data=args.data,
             workers=args.workers,
+            full=args.full,
         )
     times = ", ".join(f"{k} {v:.0f} s" for k, v in result["seconds"].items())
     print(f"\ndemo finished in {time.perf_counter() - start:.1f} s ({times}); outputs in {args.out}")

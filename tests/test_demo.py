@@ -7,13 +7,14 @@ handful of episodes, and the evaluate stage on a small rollout set with features
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from foresight_pl.cli import main as foresight
 from foresight_pl.data.shards import read_index
-from foresight_pl.demo import run_demo
+from foresight_pl.demo import DEMO_ROWS, run_demo
 from foresight_pl.errors import ConfigError
 from foresight_pl.evaluation.report import recompute_results
 from foresight_pl.features.shards import read_feature_index, write_feature_shards
@@ -71,12 +72,10 @@ def test_evaluate_stage_from_prepared_features(tmp_path, capsys):
 
     assert foresight(["demo", "--out", str(out), "--stages", "evaluate", "--detector-epochs", "1"]) == 0
     printed = capsys.readouterr().out
-    assert "[7/7] evaluating" in printed and "[27/27] fold 2" in printed
+    assert "[7/7] evaluating" in printed and "[9/9] fold" in printed and "(--full: all 9)" in printed
     rows = [line for line in printed.splitlines() if line.startswith("| ") and "/" in line.split("|")[1]]
-    assert [r.split("|")[1].strip() for r in rows[:9]] == [
-        "mlp/predicted", "lstm/predicted", "transformer/predicted", "binned_linear/predicted",
-        "mlp/hidden", "lstm/hidden", "transformer/hidden", "binned_linear/hidden", "binned_linear/pixels+edges",
-    ]  # fmt: skip
+    # the demo's rows of configs/demo/eval.yaml, in its order
+    assert [r.split("|")[1].strip() for r in rows] == list(DEMO_ROWS)
     results = json.loads((out / "eval" / "results.json").read_text())
     assert results == recompute_results(out / "eval" / "scores.jsonl")
     run = json.loads((out / "eval" / "run.json").read_text())
@@ -91,7 +90,38 @@ def test_evaluate_stage_from_prepared_features(tmp_path, capsys):
         assert m["detector"].get("cross_fit", 1) == (5 if m["head"] == "binned_linear" else 1)
     binned = [r for r in run["runs"] if r["head"] == "binned_linear"]
     assert binned and all(r["cross_fit"] == 5 and len(r["members"]) == 5 for r in binned)
+    assert run["config"]["jobs"] == 2  # the fits ran in two processes
     assert list((out / "eval" / "figures").glob("curve_*.png"))
+
+
+def test_full_runs_every_row_of_the_demo_config_and_the_default_its_demo_rows(tmp_path):
+    from foresight_pl.demo import configs_root, demo_rows
+    from foresight_pl.evaluation.config import parse_eval_config
+
+    cfg = configs_root()
+    args = ["--config", str(cfg / "eval/cpu_small.yaml"), "--config", str(cfg / "demo/eval.yaml"), "--features", "f"]
+    nine = [
+        "mlp/predicted", "lstm/predicted", "transformer/predicted", "mlp/hidden", "lstm/hidden", "transformer/hidden",
+        "binned_linear/predicted", "binned_linear/hidden", "binned_linear/pixels+edges",
+    ]  # fmt: skip
+    assert [m.label for m in demo_rows(parse_eval_config(args), cfg, full=True).methods] == nine
+    assert [m.label for m in demo_rows(parse_eval_config(args), cfg).methods] == list(DEMO_ROWS)
+    # the kept rows are the --full rows themselves: the same settings, so the same numbers
+    full = {m.label: m for m in parse_eval_config(args).methods}
+    assert all(m == full[m.label] for m in demo_rows(parse_eval_config(args), cfg).methods)
+    # a config without the demo's rows is named, not run with fewer rows
+    (tmp_path / "demo").mkdir()
+    (tmp_path / "demo" / "eval.yaml").write_text("methods:\n  - {head: mlp, features: predicted}\n")
+    other = parse_eval_config(["--config", str(tmp_path / "demo" / "eval.yaml"), "--features", "f"])
+    with pytest.raises(ConfigError, match=r"the demo's rows \['transformer/predicted'.* pass --full"):
+        demo_rows(other, tmp_path / "demo" / "eval.yaml")
+
+
+def test_the_shipped_configs_are_the_top_level_ones():
+    from foresight_pl.demo import configs_root
+
+    # package data in a wheel (test_demo_wheel.py); in the checkout one folder, not a copy to keep in step
+    assert configs_root().resolve() == (Path(__file__).resolve().parents[1] / "configs").resolve()
 
 
 def test_bad_stage_names_and_missing_checkpoint(tmp_path):

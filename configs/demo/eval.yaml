@@ -1,17 +1,19 @@
 # `foresight demo` stage 7, on top of configs/eval/cpu_small.yaml (what differs for the demo):
 #   foresight evaluate --config configs/eval/cpu_small.yaml --config configs/demo/eval.yaml \
 #       --features OUT/features --splits OUT/rollouts/splits.json --rollouts OUT/rollouts --output_dir OUT/eval
-# Nine methods x 3 folds = 27 detector fits on 2 CPU cores: cpu_small.yaml's heads and training (standardised
-# features, patience on val/auroc, calibrated rollout score), with fewer epochs for the demo's time budget.
+# Nine methods x 3 folds on 2 CPU cores: cpu_small.yaml's heads and training (standardised features, patience on
+# val/auroc, calibrated rollout score), with fewer epochs for the demo's time budget. `foresight demo` runs three
+# of the rows (transformer/predicted, binned_linear/predicted, binned_linear/pixels+edges: foresight_pl/demo.py
+# DEMO_ROWS); `foresight demo --full` runs all nine.
 # The detector keys below repeat cpu_small's small-data choices, so this overlay gives them on top of
 # configs/eval/tiny.yaml too.
 methods:
-  - {head: mlp, features: predicted, head_kwargs: {hidden_dim: 64}}
-  - {head: lstm, features: predicted, head_kwargs: {hidden_dim: 64}}
+  - {head: mlp, features: predicted, head_kwargs: {hidden_dim: 64}}                      # --full
+  - {head: lstm, features: predicted, head_kwargs: {hidden_dim: 64}}                     # --full
   - {head: transformer, features: predicted, head_kwargs: {hidden_dim: 64, ff_dim: 256}}
-  - {head: mlp, features: hidden, head_kwargs: {hidden_dim: 64}}
-  - {head: lstm, features: hidden, head_kwargs: {hidden_dim: 64}}
-  - {head: transformer, features: hidden, head_kwargs: {hidden_dim: 64, ff_dim: 256}}
+  - {head: mlp, features: hidden, head_kwargs: {hidden_dim: 64}}                         # --full
+  - {head: lstm, features: hidden, head_kwargs: {hidden_dim: 64}}                        # --full
+  - {head: transformer, features: hidden, head_kwargs: {hidden_dim: 64, ff_dim: 256}}    # --full
   # one linear read-out per 1/8 rollout, fitted by full-batch L-BFGS and refitted on train + val, its per-call
   # score smoothed causally with a = 0.3, cross-fitted in 5 parts so the band rests on every non-test success
   # (as cpu_small)
@@ -19,7 +21,7 @@ methods:
     features: predicted
     head_kwargs: {num_bins: 8}
     detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, cross_fit: 5, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
-  - head: binned_linear
+  - head: binned_linear          # --full
     features: hidden
     head_kwargs: {num_bins: 8}
     detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, cross_fit: 5, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
@@ -38,3 +40,4 @@ modulation: std                    # band: pointwise std over set A (as cpu_smal
 split_fraction: 0.5                # with band_scheme split: half the successes give μ_t, σ_t (as cpu_small; reference: 0.3)
 band_scheme: jackknife             # every calibration success gives μ_t, σ_t and a leave-one-out score (as cpu_small; reference: split)
 figure_methods: [binned_linear/predicted]  # the qualitative figure (score, band, frames) of the best head on z_p
+jobs: 2                            # fits side by side in 2 processes (one torch thread each): 2 cores, half the wall time
