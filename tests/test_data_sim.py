@@ -226,3 +226,19 @@ def test_run_to_budget_gives_fixed_length_episodes_with_the_same_outcome(tmp_pat
     assert np.array_equal(fixed.frames[: free.num_calls], free.frames)
     tail = fixed.chunks[free.num_calls :]
     assert np.all(tail[..., :3] == 0.0) and np.all(tail[..., -1] == -1.0)
+
+
+def test_without_onsets_a_failure_has_the_same_frames_and_no_onset():
+    """onsets=False (the demo's predictor rollouts): no snapshots and no counterfactuals, nothing else changes."""
+    import dataclasses
+
+    with_onset = episode("stack", 0, 0, 1.0, "slip")  # a failure with its counterfactual onset
+    assert with_onset.label == 1 and with_onset.failure_onset is not None
+    cfg = dataclasses.replace(_cfg("stack", 1.0, ("slip",)), onsets=False)
+    result = simulate_episode(_WORLD[0], cfg, 0, 0)
+    ep = result.episode
+    assert result.counterfactuals == 0 and ep.label == 1 and ep.failure_onset is None
+    for key in ("frames", "chunks", "states", "policy_features"):
+        assert np.array_equal(getattr(ep, key), getattr(with_onset, key)), key
+    assert ep.extra == with_onset.extra
+    assert cfg.describe()["onsets"] is False and _cfg("stack").describe()["onsets"] is True
