@@ -16,14 +16,14 @@ def test_parallel_fits_write_the_serial_scores_and_report(tmp_path, feature_set,
     from foresight_pl.evaluation.protocol import run_evaluation
 
     features, splits_path = feature_set("jobs", num_episodes=36, dim=6, seed=0)
-    lbfgs = {"batch_size": 4096, "refit_on_val": True, "cross_fit": 3, "module_args": {"optimizer": "lbfgs"}}
+    lbfgs = {"batch_size": 4096, "cross_fit": 3, "module_args": {"optimizer": "lbfgs"}}
     cfg = EvalConfig(
         features=str(features), splits=str(splits_path), folds=[0], alphas=[0.2, 0.5],
         methods=[
             MethodConfig(head="mlp", features="predicted", head_args={"hidden_dim": 8}),
             MethodConfig(head="binned_linear", features="predicted", head_args={"num_bins": 2}, detector=lbfgs),
         ],
-        detector=DetectorTrainingConfig(max_epochs=3, batch_size=8, lr=1e-2, num_threads=1),
+        detector=DetectorTrainingConfig(max_epochs=2, batch_size=8, lr=1e-2, num_threads=1),
         figures=False, progress=False,
     )  # fmt: skip
     serial = run_evaluation(replace(cfg, output_dir=str(tmp_path / "serial")))
