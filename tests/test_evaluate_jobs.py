@@ -20,8 +20,8 @@ def test_parallel_fits_write_the_serial_scores_and_report(tmp_path, feature_set,
     cfg = EvalConfig(
         features=str(features), splits=str(splits_path), folds=[0], alphas=[0.2, 0.5],
         methods=[
-            MethodConfig(head="mlp", features="predicted", head_args={"hidden_dim": 8}),
-            MethodConfig(head="binned_linear", features="predicted", head_args={"num_bins": 2}, detector=lbfgs),
+            MethodConfig(head="mlp", features="predicted", head_kwargs={"hidden_dim": 8}),
+            MethodConfig(head="binned_linear", features="predicted", head_kwargs={"num_bins": 2}, detector=lbfgs),
         ],
         detector=DetectorTrainingConfig(max_epochs=2, batch_size=8, lr=1e-2, num_threads=1),
         figures=False, progress=False,
