@@ -98,6 +98,11 @@ class Backbone(nn.Module, ABC):
     #: seed without a generator (so online equals offline) and from the generator when one is given.
     stochastic: bool = False
 
+    #: True for world models trained end to end (LeWM): `encoder` is declared in `parameter_groups`, trains
+    #: (train mode, gradients) and `training_losses(batch)` reads the clip's preprocessed "frames"
+    #: (B, K, 3, H, W); its returned "targets" (B, K, N, D, detached) serve the copy-last reference.
+    trains_encoder: bool = False
+
     #: Entries `training_losses` returns besides "loss": scalars logged as train/<key> and val/<key>; a key
     #: ending in `_steps` is a (rollout_steps,) vector logged as val/err_step1..R. The default objective's:
     loss_keys: tuple[str, ...] = ("loss_tf", "loss_ar", "loss_ar_steps")

@@ -90,6 +90,11 @@ class ACPredictorModule(LightningModule):
         self.weight_decay, self.betas, self.eps = weight_decay, tuple(betas), eps
         self.preprocess_in_workers = preprocess_in_workers
         self.save_encoder = save_encoder
+        self.trains_encoder = bool(getattr(backbone, "trains_encoder", False))
+        if self.trains_encoder and not save_encoder:
+            raise ConfigError(
+                f"{type(backbone).__name__} trains its encoder: save_encoder must stay true (nothing else holds it)"
+            )
         self.freeze_encoder()
         if init_from is not None:
             self.load_predictor_weights(init_from)
@@ -112,9 +117,10 @@ class ACPredictorModule(LightningModule):
         return [item for group in self.backbone.parameter_groups() for item in group["params"]]
 
     def freeze_encoder(self) -> None:
-        """No gradients for the encoder; the predictor's unused conditioning encoders are frozen too."""
-        self.encoder.requires_grad_(False)
-        self.encoder.eval()
+        """No gradients for the encoder (unless the backbone trains it); unused conditioning encoders are frozen too."""
+        if not self.trains_encoder:
+            self.encoder.requires_grad_(False)
+            self.encoder.eval()
         # An encoder that is built but never used (the reference keeps `extrinsics_encoder` for strict
         # checkpoint loading) would get no gradient, which DDP reports as an error.
         if self.predictor is not None:
@@ -124,7 +130,8 @@ class ACPredictorModule(LightningModule):
     def train(self, mode: bool = True) -> ACPredictorModule:
         """Switch the predictor between train and eval; the encoder always stays in eval mode."""
         super().train(mode)
-        self.encoder.eval()
+        if not self.trains_encoder:
+            self.encoder.eval()
         return self
 
     def load_predictor_weights(self, path: str) -> None:
@@ -138,7 +145,7 @@ class ACPredictorModule(LightningModule):
         if state is None:
             keys = sorted(map(str, ckpt))[:8] if isinstance(ckpt, dict) else type(ckpt).__name__
             raise CheckpointError(f"{path} is not a Lightning checkpoint (no 'state_dict' key; found {keys})")
-        if self.predictor is None:
+        if self.predictor is None or self.trains_encoder:
             self._load_trainable(state, path)
             return
         prefix = "backbone.predictor."
@@ -226,6 +233,11 @@ class ACPredictorModule(LightningModule):
                 "the backbone conditions on states (use_state: true) but the data module does not "
                 "load them; set data.init_args.use_state: true"
             )
+        if getattr(dm, "use_tokens", False) and self.trains_encoder:
+            raise ConfigError(
+                f"{type(self.backbone).__name__} trains its encoder, so a token cache (foresight cache-tokens) cannot "
+                "train it; drop data.init_args.use_tokens"
+            )
         if getattr(dm, "use_tokens", False):
             self._check_token_cache(dm.tokens_info, dm.shard_dir)
         elif self.preprocess_in_workers:
@@ -253,9 +265,24 @@ class ACPredictorModule(LightningModule):
 
     def losses(self, batch: dict[str, Any]) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
         """The backbone's `training_losses` on the clip ({"loss", *loss_keys}), and its targets (B, K, N, D)."""
-        targets = self.targets(batch)
-        clip = {"tokens": targets, "chunks": batch["chunks"], "states": batch.get("states"), "key": batch.get("key")}
-        out = predictor_losses(self.backbone, clip, rollout_steps=self.rollout_steps)
+        if self.trains_encoder:  # end to end: the backbone encodes the frames itself, with gradients
+            frames = self.backbone.model_input(batch["frames"])
+            clip = {"frames": frames, "chunks": batch["chunks"], "states": batch.get("states"), "key": batch.get("key")}
+            out = predictor_losses(self.backbone, clip, rollout_steps=self.rollout_steps)
+            targets = out.get("targets")
+            if targets is None:
+                raise ConfigError(
+                    f"{type(self.backbone).__name__}.training_losses returned no 'targets' (trains_encoder)"
+                )
+        else:
+            targets = self.targets(batch)
+            clip = {
+                "tokens": targets,
+                "chunks": batch["chunks"],
+                "states": batch.get("states"),
+                "key": batch.get("key"),
+            }
+            out = predictor_losses(self.backbone, clip, rollout_steps=self.rollout_steps)
         missing = [k for k in ("loss", *self._loss_keys()) if k not in out]
         if missing:
             raise ConfigError(
@@ -363,7 +390,7 @@ class ACPredictorModule(LightningModule):
         }
         out = []
         for g in declared:
-            if any(id(p) in encoder for _, p in g["params"]):
+            if not self.trains_encoder and any(id(p) in encoder for _, p in g["params"]):
                 raise ConfigError("encoder parameters are trainable; the encoder must stay frozen")
             for kind in ("decay", "no_decay"):
                 named = [(n, p) for n, p in g["params"] if (id(p) in decayed) == (kind == "decay")]

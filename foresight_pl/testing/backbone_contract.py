@@ -6,7 +6,8 @@
 
 It checks attributes and shapes; the frame rule (raw uint8 goes through `preprocess`: features of raw and
 of preprocessed frames agree, a `worker_preprocessor` equals `preprocess`); that the encoder is frozen
-(no gradients, eval mode even under train()) and outside every parameter group; that
+(no gradients, eval mode even under train()) and outside every parameter group, unless the backbone sets
+`trains_encoder = True` (then its encoder is declared in a group and the batch carries the clip's "frames"); that
 `training_losses(batch)` returns a finite scalar "loss" whose gradient reaches every declared parameter
 group; causality (the encoding and the prediction of step k do not change when frames, chunks or states
 after k change, while they do change with step k's own chunk); and, for `stochastic` backbones, that
@@ -46,7 +47,8 @@ def _check_attributes(bb: Backbone) -> None:
 def _check_parameter_groups(bb: Backbone) -> list[dict]:
     groups = bb.parameter_groups()
     assert groups, "parameter_groups() is empty: nothing would train"
-    encoder_ids = {id(p) for p in bb.encoder.parameters()}
+    # A backbone that trains its encoder end to end (LeWM, `trains_encoder`) declares it in its groups.
+    encoder_ids = set() if getattr(bb, "trains_encoder", False) else {id(p) for p in bb.encoder.parameters()}
     seen: set[int] = set()
     for g in groups:
         assert isinstance(g.get("name"), str) and g["params"], f"parameter group {g.get('name')!r} has no parameters"
@@ -100,13 +102,15 @@ def check_backbone_contract(
 
     # -- frozen encoder, declared trainable groups, the training objective -------------------------------
     groups = _check_parameter_groups(bb)
+    frozen = not getattr(bb, "trains_encoder", False)
     bb.train()
-    assert not bb.encoder.training, "the encoder must stay in eval mode under backbone.train()"
-    assert all(not p.requires_grad for p in bb.encoder.parameters()), "encoder parameters require grad"
+    if frozen:
+        assert not bb.encoder.training, "the encoder must stay in eval mode under backbone.train()"
+        assert all(not p.requires_grad for p in bb.encoder.parameters()), "encoder parameters require grad"
     tokens_t = bb.encode(frames)
-    assert not tokens_t.requires_grad, "encode output carries a graph into the frozen encoder"
+    assert not tokens_t.requires_grad, "encode output carries a graph into the encoder"
     rollout = min(2, k - 1)
-    clip = {"tokens": tokens_t, "chunks": chunks, "states": states, "key": None}
+    clip = {"tokens": tokens_t, "frames": frames, "chunks": chunks, "states": states, "key": None}
     out = bb.training_losses(clip, rollout_steps=rollout)
     loss = out.get("loss")
     assert isinstance(loss, torch.Tensor) and loss.ndim == 0, (
@@ -119,7 +123,8 @@ def check_backbone_contract(
         found = None if value is None else tuple(value.shape)
         assert found == want, f"training_losses must return {key!r} of shape {want} (loss_keys), found {found}"
     loss.backward()
-    assert all(p.grad is None for p in bb.encoder.parameters()), "the frozen encoder received gradients"
+    if frozen:
+        assert all(p.grad is None for p in bb.encoder.parameters()), "the frozen encoder received gradients"
     for g in groups:
         assert any(p.grad is not None and p.grad.abs().sum() > 0 for _, p in g["params"]), (
             f"no parameter of group {g['name']!r} received a gradient from training_losses"
@@ -130,6 +135,9 @@ def check_backbone_contract(
     # -- causality ------------------------------------------------------------------------------------
     leaks: dict[str, float] = {}
     with torch.no_grad():
+        # Again after training_losses: a train-mode pass moves BatchNorm running statistics (trains_encoder).
+        tokens = bb.encode(frames)
+        pred = bb.predict(tokens, chunks, states)
         for step in range(k - 1):
             raw2, chunks2, states2 = _inputs(bb, batch, k, torch.Generator().manual_seed(seed + 1 + step))
             raw2[:, : step + 1] = raw[:, : step + 1]
