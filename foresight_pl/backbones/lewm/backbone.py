@@ -41,6 +41,7 @@ class LeWMConfig:
     predictor_heads: int | None = None
     predictor_dim_head: int | None = None
     predictor_mlp_dim: int | None = None
+    action_smoothed_dim: int = 10
     dropout: float = 0.1
     sigreg_weight: float = 0.09
     sigreg_projections: int = 1024
@@ -78,7 +79,8 @@ class LeWMBackbone(Backbone):
     Args (keyword only): preset (vit_tiny = official, cpu, tiny); action_dim, chunk_len (one call's chunk,
     flattened, is one action vector); context_len (the predictor's window = its learned positions); sizes
     overriding the preset (img_size, patch_size, width, depth, heads, mlp_dim, projector_hidden,
-    predictor_depth, predictor_heads, predictor_dim_head, predictor_mlp_dim); dropout (predictor);
+    predictor_depth, predictor_heads, predictor_dim_head, predictor_mlp_dim); action_smoothed_dim (the action
+    embedder's Conv1d width, official 10); dropout (predictor);
     sigreg_weight λ, sigreg_projections, sigreg_knots; checkpoint: an official ``*_weights.ckpt`` state dict.
     """
 
@@ -103,6 +105,7 @@ class LeWMBackbone(Backbone):
         predictor_heads: int | None = None,
         predictor_dim_head: int | None = None,
         predictor_mlp_dim: int | None = None,
+        action_smoothed_dim: int = 10,
         dropout: float = 0.1,
         sigreg_weight: float = 0.09,
         sigreg_projections: int = 1024,
@@ -119,7 +122,8 @@ class LeWMBackbone(Backbone):
             preset=preset, action_dim=action_dim, chunk_len=chunk_len, context_len=context_len, img_size=img_size,
             patch_size=patch_size, width=width, depth=depth, heads=heads, mlp_dim=mlp_dim,
             projector_hidden=projector_hidden, predictor_depth=predictor_depth, predictor_heads=predictor_heads,
-            predictor_dim_head=predictor_dim_head, predictor_mlp_dim=predictor_mlp_dim, dropout=dropout,
+            predictor_dim_head=predictor_dim_head, predictor_mlp_dim=predictor_mlp_dim,
+            action_smoothed_dim=action_smoothed_dim, dropout=dropout,
             sigreg_weight=sigreg_weight, sigreg_projections=sigreg_projections, sigreg_knots=sigreg_knots,
             checkpoint=checkpoint,
         ).resolved()  # fmt: skip
@@ -139,7 +143,7 @@ class LeWMBackbone(Backbone):
         vit = ViT(img_size=cfg.img_size, patch_size=cfg.patch_size, dim=d, depth=cfg.depth, heads=cfg.heads,
                   mlp_dim=cfg.mlp_dim)  # fmt: skip
         self.encoder = LeWMEncoder(vit, BatchNormMLP(d, cfg.projector_hidden, d))
-        self.action_encoder = ActionEmbedder(self.chunk_len * self.action_dim, d)
+        self.action_encoder = ActionEmbedder(self.chunk_len * self.action_dim, d, cfg.action_smoothed_dim)
         self.predictor = ARPredictor(
             num_frames=cfg.context_len, dim=d, width=d, depth=cfg.predictor_depth, heads=cfg.predictor_heads,
             dim_head=cfg.predictor_dim_head, mlp_dim=cfg.predictor_mlp_dim, dropout=cfg.dropout,
