@@ -14,6 +14,9 @@ Stages (each reads what the previous one wrote under --out, so any of them can b
 7.   evaluate  mlp / lstm / transformer / binned_linear on predicted and on hidden latents, binned_linear on
                pixels+edges, 3-fold protocol, α sweep (configs/eval/cpu_small.yaml + configs/demo/eval.yaml);
                prints the results table
++.   lewm      (only by name: `--stages all,lewm` or `--stages lewm` after the others) LeWM trained end to end on
+               the predictor's rollouts (configs/predictor/lewm_cpu.yaml + configs/demo/predictor.yaml), its
+               features, binned_linear on its z_p and z_h and its surprise (configs/demo/lewm_eval.yaml)
 """
 
 from __future__ import annotations
@@ -34,6 +37,8 @@ LATER_STAGES = (
     "evaluate with 3-fold cross-validation (foresight evaluate)",
 )
 STAGES = ("data", "predictor", "extract", "evaluate")
+# Asked for by name only (not in 'all'): LeWM trains its encoder too, minutes beyond the demo's budget on 2 cores.
+OPTIONAL_STAGES = ("lewm",)
 DATA_KINDS = ("sim", "synthetic")
 SIM_TASKS = ("stack", "bins", "upright")  # the sim demo cycles through the three tasks, episode by episode
 # Sim demo rollouts are fixed-length (every episode runs the whole budget, as robot evaluations do) and seen
@@ -227,9 +232,11 @@ def run_full_demo(
     workers: int = 2,
 ) -> dict[str, Any]:
     """Run the chosen stages in order; returns what each produced and its wall time in seconds."""
-    bad = [s for s in stages if s not in STAGES]
+    bad = [s for s in stages if s not in STAGES + OPTIONAL_STAGES]
     if bad:
-        raise ConfigError(f"foresight demo --stages: expected some of {list(STAGES)} (or 'all'), found {bad}")
+        raise ConfigError(
+            f"foresight demo --stages: expected some of {list(STAGES + OPTIONAL_STAGES)} (or 'all'), found {bad}"
+        )
     if "data" in stages and "evaluate" in stages and episodes < MIN_EPISODES:
         # Fail before minutes of predictor training: 3 folds need failures and successes in every val part
         # and successes in every calibration part.
@@ -262,7 +269,59 @@ def run_full_demo(
         t0 = _step(7, TOTAL, "evaluating mlp / lstm / transformer / binned_linear on z_p and z_h: 3 folds, α sweep")
         result["eval"] = evaluate(out, cfg, detector_epochs, eval_args)
         result["seconds"]["evaluate"] = time.perf_counter() - t0
+    if "lewm" in stages:
+        t0 = time.perf_counter()
+        print("[lewm] LeWM trained end to end on the predictor's rollouts; its z_p / z_h rows and surprise", flush=True)
+        result["lewm"] = lewm_rows(out, cfg, predictor_epochs, detector_epochs)
+        result["seconds"]["lewm"] = time.perf_counter() - t0
     return result
+
+
+def lewm_rows(out: Path, cfg: Path, epochs: int | None, detector_epochs: int | None):
+    """Optional stage: LeWM (configs/predictor/lewm_cpu.yaml) fitted on out/pretrain, its features of the
+    evaluation rollouts, binned_linear on its z_p and z_h and its surprise (configs/demo/lewm_eval.yaml)."""
+    from foresight_pl.evaluation.cli import print_summary
+    from foresight_pl.evaluation.config import parse_eval_config
+    from foresight_pl.evaluation.protocol import run_evaluation
+    from foresight_pl.features.cli import extract_main
+    from foresight_pl.trainer.cli import run_lightning_cli
+
+    pretrain, root = out / "pretrain", out / "lewm"
+    if not (pretrain / "index.json").is_file():
+        raise ConfigError(
+            f"foresight demo --stages lewm: no predictor rollouts at {pretrain}; run --stages predictor first"
+        )
+    if root.exists():
+        shutil.rmtree(root)  # a checkpoint or features of an earlier run must not survive
+    fit = [
+        "fit", "--config", str(cfg / "predictor/lewm_cpu.yaml"), "--config", str(cfg / "demo/predictor.yaml"),
+        "--data.init_args.shards", str(pretrain), "--trainer.default_root_dir", str(root / "predictor"),
+        "--trainer.logger.init_args.save_dir", str(root / "predictor"),
+        "--trainer.callbacks.init_args.dirpath", str(root / "predictor" / "checkpoints"),
+    ]  # fmt: skip
+    if epochs is not None:
+        fit += ["--trainer.max_epochs", str(epochs)]
+    _show(fit)
+    run_lightning_cli(fit)
+    extract = [
+        "--config", str(cfg / "extract/lewm_cpu.yaml"), "--config", str(cfg / "demo/extract.yaml"),
+        "--data.init_args.shards", str(out / "rollouts"),
+        "--model.init_args.predictor_checkpoint", str(root / "predictor" / "checkpoints" / "best.ckpt"),
+        "--trainer.callbacks.init_args.out_dir", str(root / "features"),
+    ]  # fmt: skip
+    _show(["extract", *extract])
+    extract_main(extract)
+    args = [
+        "--config", str(cfg / "eval/lewm_cpu.yaml"), "--config", str(cfg / "demo/lewm_eval.yaml"),
+        "--features", str(root / "features"), "--splits", str(out / "rollouts" / "splits.json"),
+        "--rollouts", str(out / "rollouts"), "--output_dir", str(root / "eval"),
+    ]  # fmt: skip
+    if detector_epochs is not None:
+        args += ["--detector.max_epochs", str(detector_epochs)]
+    _show(["evaluate", *args])
+    outputs = run_evaluation(parse_eval_config(args))
+    print_summary(outputs)
+    return outputs
 
 
 def main(argv: Sequence[str] = ()) -> int:
@@ -286,7 +345,9 @@ def main(argv: Sequence[str] = ()) -> int:
     parser.add_argument("--workers", type=int, default=2, help="simulator processes for --data sim")
     parser.add_argument("--seed", type=int, default=0, help="seed of the data and the splits")
     parser.add_argument(
-        "--stages", default="all", help=f"comma-separated subset of {','.join(STAGES)}, or 'all' (default)"
+        "--stages",
+        default="all",
+        help=f"comma-separated subset of {','.join(STAGES)}, or 'all' (default); 'lewm' (not in all) adds LeWM's rows",
     )
     parser.add_argument(
         "--pretrain-episodes",
@@ -309,7 +370,8 @@ def main(argv: Sequence[str] = ()) -> int:
         raise ConfigError(
             f"foresight demo --threads: expected 0 (torch default) or a positive count, found {args.threads}"
         )
-    stages = list(STAGES) if args.stages == "all" else [s.strip() for s in args.stages.split(",") if s.strip()]
+    names = [s.strip() for s in args.stages.split(",") if s.strip()]
+    stages = [s for name in names for s in (STAGES if name == "all" else (name,))]  # "all,lewm" = all + LeWM
     start = time.perf_counter()
     from foresight_pl.evaluation.protocol import torch_threads
 

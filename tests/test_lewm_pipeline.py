@@ -188,3 +188,12 @@ def test_ddp_two_gloo_ranks_through_the_console_script(tmp_path):
     assert ranks[0]["predictor_digest"] == ranks[1]["predictor_digest"]
     state = torch.load(tmp_path / "ck" / "last.ckpt", map_location="cpu", weights_only=True)["state_dict"]
     assert int(state["backbone.encoder.projector.bn.num_batches_tracked"]) == 2
+
+
+def test_demo_lewm_stage_is_optional_and_needs_the_predictor_rollouts(tmp_path, capsys):
+    from foresight_pl.cli import main as foresight
+    from foresight_pl.demo import OPTIONAL_STAGES, STAGES
+
+    assert "lewm" in OPTIONAL_STAGES and "lewm" not in STAGES  # `--stages all` stays within the demo's time
+    assert foresight(["demo", "--out", str(tmp_path / "d"), "--stages", "lewm"]) == 2
+    assert "no predictor rollouts at" in capsys.readouterr().err

@@ -10,7 +10,7 @@ trainer:
   devices: 1                       # processes; 2 with strategy ddp runs two gloo ranks (per-rank BatchNorm)
   strategy: auto                   # "ddp" for several processes (the batch below is per process)
   precision: 32-true               # bf16 is slower on CPU
-  max_epochs: 12                   # passes over the training clips; best val/loss kept
+  max_epochs: 6                    # passes over the training clips; the checkpoint with the best val/loss_pred kept
   gradient_clip_val: 1.0           # clip the global gradient norm at 1 (official)
   log_every_n_steps: 10            # how often step losses and the LR are written
   num_sanity_val_steps: 0          # no sanity validation pass (saves time on 2 cores)
@@ -62,7 +62,7 @@ data:
   init_args:
     shards: data/demo/rollouts     # rollout shards (index.json + *.tar); override with --data.shards
     clip_len: 5                    # K calls per clip: predictions for calls 1..4 from a 4-call window
-    stride: 2                      # overlapping clips (more training clips from few rollouts)
+    stride: null                   # null = clip_len: non-overlapping clips (2 cores cannot afford overlapping ones)
     batch_size: 32                 # clips per process (SIGReg's statistic is over the batch)
     num_workers: 0                 # decode in the main process: on a small shared CPU a worker only competes
     round: 0                       # cross-validation round: fold 0 is the test set and is never read
