@@ -235,7 +235,8 @@ def run_full_demo(
     bad = [s for s in stages if s not in STAGES + OPTIONAL_STAGES]
     if bad:
         raise ConfigError(
-            f"foresight demo --stages: expected some of {list(STAGES + OPTIONAL_STAGES)} (or 'all'), found {bad}"
+            f"foresight demo --stages: expected some of {list(STAGES)} (or 'all'; by name only: "
+            f"{list(OPTIONAL_STAGES)}), found {bad}"
         )
     if "data" in stages and "evaluate" in stages and episodes < MIN_EPISODES:
         # Fail before minutes of predictor training: 3 folds need failures and successes in every val part
