@@ -4,7 +4,7 @@
 # configs/predictor/lewm_cpu.yaml (encoder + predictor trained on round 0's train + calib, val for the checkpoint;
 # the test fold is never read) -> configs/extract/lewm_cpu.yaml -> configs/eval/lewm_cpu.yaml.
 # action_dim / chunk_len are read from ROLLOUTS/index.json; splits: OUT/splits.json (made 4:2:2 if absent,
-# or ROLLOUTS/splits.json when it exists). Set EPOCHS to override the config's max_epochs.
+# or ROLLOUTS/splits.json when it exists). EPOCHS overrides the config's max_epochs; CKPT extracts another checkpoint.
 set -euo pipefail
 ROLL=$1; OUT=$2; shift 2
 HERE=$(cd "$(dirname "$0")/.." && pwd)
@@ -29,14 +29,14 @@ fi
 F=$OUT/features
 if [ ! -f "$F/index.json" ]; then
   "$FS" extract --config "$HERE/configs/extract/lewm_cpu.yaml" --data.init_args.shards "$ROLL" \
-    --model.init_args.predictor_checkpoint "$P/checkpoints/best.ckpt" \
+    --model.init_args.predictor_checkpoint "${CKPT:-$P/checkpoints/best.ckpt}" \
     --trainer.callbacks.init_args.out_dir "$F" > "$OUT/extract.log" 2>&1
 fi
-# The predictor against copy-last (MSE in its own embedding space) at the kept (lowest val/loss_pred) epoch.
+# The predictor against copy-last (MSE in its own embedding space) at the kept epoch (lowest ratio).
 "$PY" - "$P" "$OUT/predictor_summary.json" <<'PYEOF'
 import csv, glob, json, sys
 rows = [r for f in glob.glob(f"{sys.argv[1]}/logs/*/metrics.csv") for r in csv.DictReader(open(f)) if r.get("val/loss_pred")]
-best = min(rows, key=lambda r: float(r["val/loss_pred"]))
+best = min(rows, key=lambda r: float(r["val/loss_pred"]) / float(r["val/loss_pred_copy_last"]))
 keys = ("val/loss_pred", "val/loss_pred_copy_last", "val/loss_sigreg", "val/loss")
 out = {"epoch": int(best["epoch"]), "epochs": len(rows), **{k: float(best[k]) for k in keys}}
 out["ratio_to_copy_last"] = out["val/loss_pred"] / out["val/loss_pred_copy_last"]

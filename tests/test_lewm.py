@@ -76,6 +76,9 @@ def test_training_losses_are_pred_mse_plus_lambda_sigreg() -> None:
     assert out["loss"].item() == pytest.approx(out["loss_pred"].item() + 0.5 * out["loss_sigreg"].item(), rel=1e-6)
     emb = out["targets"][:, :, 0]
     assert out["loss_pred_copy_last"].item() == pytest.approx(((emb[:, 1:] - emb[:, :-1]) ** 2).mean().item(), rel=1e-5)
+    assert out["loss_pred_vs_copy_last"].item() == pytest.approx(
+        out["loss_pred"].item() / out["loss_pred_copy_last"].item(), rel=1e-5
+    )
     out["loss"].backward()
     assert bb.encoder.vit.patch_embed.weight.grad.abs().sum() > 0  # end to end: the encoder learns
     with pytest.raises(Exception, match="needs the clip's frames"):

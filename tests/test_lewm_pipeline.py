@@ -98,6 +98,7 @@ def test_fit_trains_the_encoder_and_logs_both_losses(fitted):
         "val/loss_pred",
         "val/loss_sigreg",
         "val/loss_pred_copy_last",
+        "val/loss_pred_vs_copy_last",
     ):
         assert key in metrics, key
 

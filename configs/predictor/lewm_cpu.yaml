@@ -26,8 +26,8 @@ trainer:
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
         dirpath: runs/predictor_lewm_cpu/checkpoints   # fixed place: best.ckpt and last.ckpt
-        monitor: val/loss_pred     # keep the checkpoint with the lowest held-out prediction error ...
-        mode: min                  # lower is better
+        monitor: val/loss_pred_vs_copy_last   # keep the epoch with the lowest held-out prediction error relative
+        mode: min                  # to copy-last (the embedding space moves while it trains: raw MSEs of two epochs do not compare)
         save_top_k: 1              # keep one best checkpoint
         save_last: true            # ... and last.ckpt, which --ckpt_path resumes from
         filename: best             # best.ckpt

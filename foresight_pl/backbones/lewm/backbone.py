@@ -85,7 +85,7 @@ class LeWMBackbone(Backbone):
     """
 
     trains_encoder = True
-    loss_keys = ("loss_pred", "loss_sigreg", "loss_pred_copy_last")
+    loss_keys = ("loss_pred", "loss_sigreg", "loss_pred_copy_last", "loss_pred_vs_copy_last")
 
     def __init__(
         self,
@@ -256,7 +256,9 @@ class LeWMBackbone(Backbone):
 
     def training_losses(self, batch: dict[str, Any], *, rollout_steps: int = 2) -> dict[str, torch.Tensor]:
         """Prediction MSE + λ·SIGReg on a clip {"frames" (B, K, 3, H, W), "chunks" (B, K or K-1, Hc, A)} ->
-        {"loss", "loss_pred", "loss_sigreg", "loss_pred_copy_last", "targets" (B, K, 1, D) detached}.
+        {"loss", "loss_pred", "loss_sigreg", "loss_pred_copy_last", "loss_pred_vs_copy_last", "targets" (B, K, 1, D)
+        detached}. The ratio is what checkpoints are chosen by: the embedding space moves during training, so
+        the raw MSE of two epochs is not comparable, its ratio to copy-last in the same space is.
 
         The prediction at call t (from calls <= t and chunk t) is compared with the embedding of frame t + 1,
         no stop-gradient (the official objective); SIGReg over each call's batch of embeddings, fresh random
@@ -285,5 +287,6 @@ class LeWMBackbone(Backbone):
             "loss_pred": loss_pred,
             "loss_sigreg": loss_sigreg,
             "loss_pred_copy_last": copy,
+            "loss_pred_vs_copy_last": loss_pred.detach() / copy.clamp_min(1e-12),
             "targets": emb.detach()[:, :, None],
         }
