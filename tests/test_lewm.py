@@ -54,16 +54,20 @@ def test_sigreg_small_for_gaussian_large_for_collapsed_embeddings() -> None:
     assert w.shape == (17,) and w[0] == pytest.approx(w[1] / 2 / np.exp(-((3 / 16) ** 2) / 2))
 
 
-def test_untrained_predictor_ignores_actions_and_fails_the_chunk_check() -> None:
+def test_untrained_predictor_ignores_actions_until_one_gradient_step() -> None:
     # AdaLN-zero: zero modulation, so every block is the identity and the actions have no influence.
     bb = LeWMBackbone(preset="tiny", action_dim=4, chunk_len=3, context_len=3).eval()
     tokens = torch.randn(2, 3, 1, bb.feature_dim)
     a = bb.predict(tokens, torch.randn(2, 3, 3, 4))
     b = bb.predict(tokens, torch.randn(2, 3, 3, 4))
     assert torch.equal(a, b)
-    with pytest.raises(AssertionError, match="ignores chunk 0"):
-        check_backbone_contract(bb)
-    # tiny_for_tests has taken one real training step: now chunk 0 reaches prediction 0.
+    # The contract then takes one gradient step, checks that chunk 0 now reaches prediction 0, and puts the
+    # weights back; waived, it checks nothing of the chunk.
+    before = {k: v.clone() for k, v in bb.state_dict().items()}
+    check_backbone_contract(bb)
+    assert all(torch.equal(before[k], v) for k, v in bb.state_dict().items())
+    check_backbone_contract(bb, chunk_sensitivity=False)
+    # tiny_for_tests has taken one real training step: chunk 0 reaches prediction 0 without the contract's step.
     check_backbone_contract(LeWMBackbone.tiny_for_tests())
 
 

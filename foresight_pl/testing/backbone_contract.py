@@ -78,9 +78,10 @@ def _chunk_effect_after_one_step(
     chunks: torch.Tensor,
     states: torch.Tensor | None,
 ) -> float:
-    """:func:`_chunk_effect` after one Adam step (lr 1e-3) on training_losses; the weights are restored after."""
+    """:func:`_chunk_effect` after one Adam step (lr 1e-3) on training_losses; the weights and buffers (e.g.
+    BatchNorm running statistics, which the training-mode step moves) are restored after."""
     params = [p for g in groups for _, p in g["params"]]
-    saved = [p.detach().clone() for p in params]
+    saved = {k: v.detach().clone() for k, v in bb.state_dict().items()}
     optimiser = torch.optim.Adam(params, lr=1e-3)
     try:
         bb.train()
@@ -90,9 +91,7 @@ def _chunk_effect_after_one_step(
         with torch.no_grad():
             return _chunk_effect(bb, tokens, chunks, states)
     finally:
-        with torch.no_grad():
-            for p, value in zip(params, saved, strict=True):
-                p.copy_(value)
+        bb.load_state_dict(saved)
         bb.zero_grad(set_to_none=True)
         bb.eval()
 
@@ -111,6 +110,27 @@ def check_backbone_contract(
     chunk_sensitivity=False waives the check that chunk 0 can change the prediction of step 0 (at the given
     weights or after one gradient step): only for a predictor that ignores its actions by design.
     """
+    saved = {k: v.detach().clone() for k, v in backbone.state_dict().items()}
+    training = backbone.training
+    try:
+        return _check_backbone_contract(
+            backbone, batch=batch, steps=steps, seed=seed, atol=atol, chunk_sensitivity=chunk_sensitivity
+        )
+    finally:  # the contract leaves the backbone as it found it (weights, buffers, mode)
+        backbone.load_state_dict(saved)
+        backbone.train(training)
+
+
+def _check_backbone_contract(
+    backbone: Backbone,
+    *,
+    batch: int = 2,
+    steps: int | None = None,
+    seed: int = 0,
+    atol: float = 1e-5,
+    chunk_sensitivity: bool = True,
+) -> dict[str, float]:
+    """check_backbone_contract's checks; they may move BatchNorm statistics and weights, which it puts back."""
     bb = backbone
     _check_attributes(bb)
     k = steps if steps is not None else max(2, min(bb.context_len, 3))
