@@ -42,7 +42,7 @@ OPTIONAL_STAGES = ("lewm",)
 DATA_KINDS = ("sim", "synthetic")
 SIM_TASKS = ("stack", "bins", "upright")  # the sim demo cycles through the three tasks, episode by episode
 # Sim demo rollouts are fixed-length (every episode runs the whole budget, as robot evaluations do) and seen
-# from above, where a dropped or toppled object stays in view: docs/quality.md measured both choices.
+# from above, where a dropped or toppled object stays in view (docs/results.md#lessons-that-still-hold).
 SIM_CAMERA, SIM_CALLS = "top", 70
 TOTAL = 7  # numbered steps of the full demo
 # The rows of configs/demo/eval.yaml that `foresight demo` evaluates (its other rows: --full), chosen for time
@@ -133,7 +133,7 @@ def configs_root(explicit: str | Path | None = None) -> Path:
     """The `configs/` folder: --configs, else the package's (the shipped configs: package data of a wheel; in a
     source checkout foresight_pl/configs links to the top-level configs/)."""
     root = Path(explicit) if explicit else Path(__file__).resolve().parent / "configs"
-    # The small-CPU configs (docs/quality.md); configs/*/tiny.yaml stay for the tests and the "before" numbers.
+    # The small-CPU configs (docs/results.md#what-each-setting-is-for); configs/*/tiny.yaml stay for the tests.
     needed = ["predictor/cpu_small.yaml", "extract/cpu_small.yaml", "eval/cpu_small.yaml", "demo/predictor.yaml",
               "demo/extract.yaml", "demo/eval.yaml"]  # fmt: skip
     missing = [n for n in needed if not (root / n).is_file()]

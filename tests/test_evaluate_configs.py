@@ -35,7 +35,7 @@ def test_shipped_eval_configs_parse(path):
     if path.stem == "cpu_small":
         assert cfg.detector.rollout_score == "calibrated" and cfg.detector.module_args["standardize"]
         # Small data: the band's σ_t is the pointwise std, every calibration success used leave-one-out
-        # (docs/quality.md rounds 5 and 7).
+        # (docs/results.md#the-band).
         assert (cfg.modulation, cfg.split_fraction, cfg.band_scheme) == ("std", 0.5, "jackknife")
         # binned_linear alone is fitted by full-batch L-BFGS and refitted on train + val; the paper's heads keep Adam.
         for m in cfg.methods:

@@ -42,7 +42,7 @@ def test_every_config_is_tested():
 
 
 def test_cpu_small_config_starts_from_copy_last(capsys):
-    # docs/quality.md: the small-CPU starting point (not the paper's from-scratch init).
+    # docs/results.md#predictor-and-latents: the small-CPU starting point (not the paper's from-scratch init).
     cfg = _parse(CONFIGS / "cpu_small.yaml", capsys)
     backbone = cfg["model"]["init_args"]["backbone"]["init_args"]
     assert backbone["predictor_init"] == "copy_last" and backbone["predictor_width"] == 96

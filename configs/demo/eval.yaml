@@ -26,7 +26,7 @@ methods:
     head_kwargs: {num_bins: 8}
     detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, cross_fit: 5, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
   # the same head on the frame's 8 x 8 pooled colour and colour edges (not the world model: a direct view of the
-  # frame, docs/quality.md round 11; on the demo's mixed set 0.805 against 0.697 on z_p)
+  # frame, docs/results.md#frame-kinds-pixels-and-edges; on the demo's mixed set 0.805 against 0.697 on z_p)
   - head: binned_linear
     features: pixels+edges
     head_kwargs: {num_bins: 8}

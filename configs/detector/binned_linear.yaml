@@ -36,7 +36,7 @@ trainer:
       init_args:
         alphas: [0.02, 0.05, 0.10, 0.15, 0.20, 0.25, 0.30, 0.35, 0.40, 0.45, 0.50, 0.60, 0.70, 0.80, 0.90]   # paper's α grid
         quantile: finite_sample    # q̂ = the ⌈(n+1)(1−α)⌉-th smallest score (guarantee); "linear" = reference code
-        modulation: std            # σ_t = pointwise std over set A (as cpu_small, docs/quality.md round 5); tfunc = FAIL-Detect/SAFE
+        modulation: std            # σ_t = pointwise std over set A (as cpu_small, docs/results.md#the-band); tfunc = FAIL-Detect/SAFE
         split_fraction: 0.5        # with scheme split: half the calibration successes give μ_t, σ_t, half give q̂ (reference 0.3)
         scheme: jackknife          # every success gives μ_t, σ_t and a leave-one-out score (as cpu_small; docs/conformal.md) | split
         seed: 0                    # seed of that split
@@ -50,7 +50,7 @@ model:
       bin_calls: null              # b; null = ceil(median training length / num_bins), set when fit starts
       dropout: 0.0                 # input dropout (none: the read-out is linear and L2-regularised)
     input_dim: null                # null: taken from the features (data.feature_dim) when fit starts
-    optimizer: lbfgs               # full-batch L-BFGS on loss + (weight_decay/2)·‖W‖² (docs/quality.md round 4) | adam (paper)
+    optimizer: lbfgs               # full-batch L-BFGS on loss + (weight_decay/2)·‖W‖² (docs/results.md#the-binned_linear-head) | adam (paper)
     lbfgs_iterations: 20           # L-BFGS iterations per epoch (one epoch = one L-BFGS step)
     lr: 1.0e-3                     # Adam's learning rate, used only with optimizer: adam (L-BFGS's line search sets its step)
     weight_decay: 1.0e-4           # L2 λ on the weight matrices (with adam: its coupled weight decay; paper 1e-2 for Adam)

@@ -10,9 +10,9 @@ output_dir: demo_output/eval        # results.md/csv/json, sweep.csv, scores.jso
 folds: [0, 1, 2]                    # rounds to run; round r trains/calibrates on the other folds, tests on fold r
 alphas: [0.02, 0.05, 0.10, 0.15, 0.20, 0.25, 0.30, 0.35, 0.40, 0.45, 0.50, 0.60, 0.70, 0.80, 0.90]  # paper grid
 quantile: finite_sample             # band quantile: finite_sample (⌈(n+1)(1−α)⌉-th, guarantee) | linear (reference code)
-modulation: std                     # band width σ_t: std (pointwise std over set A) | tfunc (reference); docs/quality.md round 5
+modulation: std                     # band width σ_t: std (pointwise std over set A) | tfunc (reference); docs/results.md#the-band
 split_fraction: 0.5                 # with band_scheme split: calib successes giving μ_t, σ_t (set A; the rest give q̂); 0.3 = reference
-band_scheme: jackknife              # every calib success gives μ_t, σ_t and a leave-one-out score (docs/conformal.md; quality.md round 7) | split (paper)
+band_scheme: jackknife              # every calib success gives μ_t, σ_t and a leave-one-out score (docs/conformal.md; docs/results.md#the-band) | split (paper)
 methods:                            # binned_linear rows of configs/eval/cpu_small.yaml (same head, same detector keys)
   - head: binned_linear             # LeWM z_p
     features: predicted
@@ -50,11 +50,11 @@ detector:                           # training of every detector (FailureDetecto
   weight_decay: 1.0e-2              # L2 λ on weight matrices (paper: 1e-2)
   module_args:                      # more FailureDetectorModule arguments
     standardize: true               # features standardised with the training calls' mean/std (z_h: small spread, large offsets)
-    max_loss_weight: 0.0            # no max-score loss term: λ = 0.5 and 1.0 scored lower (docs/quality.md)
+    max_loss_weight: 0.0            # no max-score loss term: λ = 0.5 and 1.0 scored lower (docs/results.md#detector-training)
   ensemble: 1                       # K > 1: cross-validated ensemble of K heads on train + val parts (docs/evaluation.md)
   cross_fit: 1                      # K >= 3: cross-fitted calibration over train + val + calib (binned_linear rows: 5; docs/evaluation.md)
-  train_only_weight: 0.1            # loss weight of a train-only rollout (another task: `data split --train-only-tasks`; tested tasks 1): 0.1 >= alone on bins, stack, upright; 1.0 costs stack 0.12 ROC-AUC (docs/quality.md round 9)
-  refit_on_val: false               # true: retrain on train + val for the selected epoch count (Adam heads: helps from ~100 val rollouts; docs/quality.md)
+  train_only_weight: 0.1            # loss weight of a train-only rollout (another task: `data split --train-only-tasks`; tested tasks 1): 0.1 >= alone on bins, stack, upright; 1.0 costs stack 0.12 ROC-AUC (docs/results.md#opt-in-other-tasks-rollouts-as-train-only-data)
+  refit_on_val: false               # true: retrain on train + val for the selected epoch count (Adam heads: helps from ~100 val rollouts; docs/results.md#a-few-hundred-rollouts)
   rollout_score: calibrated         # (s_t − μ_t)/σ_t by the calib successes before the max (ROC only; alarms unchanged) | raw: s_t (paper)
   accelerator: cpu                  # cpu | gpu | auto (one device per detector run)
   num_workers: 0                    # DataLoader workers; features are in memory, 0 is fastest

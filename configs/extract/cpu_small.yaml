@@ -1,7 +1,7 @@
 # foresight extract --config configs/extract/cpu_small.yaml --data.init_args.shards DIR \
 #     --model.init_args.predictor_checkpoint runs/predictor_cpu_small/checkpoints/best.ckpt \
 #     --trainer.callbacks.init_args.out_dir FEATURES_DIR
-# Features for small CPU data (docs/quality.md): the backbone is rebuilt from the predictor checkpoint of
+# Features for small CPU data (docs/results.md#what-each-setting-is-for): the backbone is rebuilt from the predictor checkpoint of
 # configs/predictor/cpu_small.yaml (backbone: null), so its action width, chunk length, image size and pooling
 # never have to be repeated here and cannot disagree with what the predictor was trained with.
 seed_everything: 0              # extraction is deterministic; the seed only fixes any random init
@@ -12,8 +12,8 @@ model:
     predictor_checkpoint: null  # REQUIRED: the `foresight fit` checkpoint of configs/predictor/cpu_small.yaml
     backbone: null              # rebuilt from that checkpoint's hyper-parameters, with its trained weights
     pool_grid: null             # null: the checkpoint backbone's pooling; 1 = mean over patches, 2 = 2 x 2 cell means
-    pixel_size: 8               # also write `pixels` (frames average-pooled to 8 x 8 RGB, 192 values) for pixels / hidden+pixels heads (quality.md round 7: 8 beat 16 alone); null: z only
-    edge_grid: 8                # also write `edges` (each frame's colour structure tensor averaged over 8 x 8 cells, 384 values) for edges / pixels+edges heads (quality.md round 11); null: none
+    pixel_size: 8               # also write `pixels` (frames average-pooled to 8 x 8 RGB, 192 values) for pixels / hidden+pixels heads (docs/results.md#frame-kinds-pixels-and-edges: 8 beat 16 alone); null: z only
+    edge_grid: 8                # also write `edges` (each frame's colour structure tensor averaged over 8 x 8 cells, 384 values) for edges / pixels+edges heads (docs/results.md#frame-kinds-pixels-and-edges); null: none
 data:
   class_path: foresight_pl.features.extraction.RolloutEpisodesDataModule
   init_args:

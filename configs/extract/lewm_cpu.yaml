@@ -12,8 +12,8 @@ model:
     predictor_checkpoint: null  # REQUIRED: the `foresight fit` checkpoint of configs/predictor/lewm_cpu.yaml
     backbone: null              # rebuilt from that checkpoint's hyper-parameters, with its trained weights
     pool_grid: null             # LeWM has one token per frame (the CLS embedding): nothing to pool
-    pixel_size: 8               # also write `pixels` (frames average-pooled to 8 x 8 RGB, 192 values) for pixels / hidden+pixels heads (quality.md round 7: 8 beat 16 alone); null: z only
-    edge_grid: 8                # also write `edges` (each frame's colour structure tensor averaged over 8 x 8 cells, 384 values) for edges / pixels+edges heads (quality.md round 11); null: none
+    pixel_size: 8               # also write `pixels` (frames average-pooled to 8 x 8 RGB, 192 values) for pixels / hidden+pixels heads (docs/results.md#frame-kinds-pixels-and-edges: 8 beat 16 alone); null: z only
+    edge_grid: 8                # also write `edges` (each frame's colour structure tensor averaged over 8 x 8 cells, 384 values) for edges / pixels+edges heads (docs/results.md#frame-kinds-pixels-and-edges); null: none
 data:
   class_path: foresight_pl.features.extraction.RolloutEpisodesDataModule
   init_args:

@@ -1,7 +1,7 @@
 # Starting point for your own small data on a CPU (~100 rollouts, no GPU): the tiny V-JEPA 2 encoder
 # (frozen, random weights from seed_everything) and a small AC predictor that starts AS the copy-last-frame
 # predictor (predictor_init: copy_last, so z_p is never worse than "nothing changes" at the start) and trains
-# long enough to move past it. Measured against configs/predictor/tiny.yaml in docs/quality.md.
+# long enough to move past it. Measured against configs/predictor/tiny.yaml in docs/results.md#predictor-and-latents.
 # The paper's configuration stays in configs/predictor/{libero_long,...}.yaml; tiny.yaml is the demo's.
 # Set your data's action width and chunk length (checked against index.json before training):
 #   foresight fit --config configs/predictor/cpu_small.yaml --data.shards DIR \
@@ -13,7 +13,7 @@ trainer:
   devices: 1                       # processes; 2 with strategy ddp runs two gloo ranks
   strategy: auto                   # "ddp" for several processes (the batch below is per process)
   precision: 32-true               # "bf16-mixed" also works on CPU but is slower there
-  max_epochs: 20                   # passes over the training clips; best val/loss kept (docs/quality.md)
+  max_epochs: 20                   # passes over the training clips; best val/loss kept (docs/results.md#predictor-and-latents)
   gradient_clip_val: 1.0           # clip the global gradient norm at 1
   log_every_n_steps: 10            # how often step losses and the LR are written
   num_sanity_val_steps: 0          # no sanity validation pass (saves time on 2 cores)
@@ -53,7 +53,7 @@ model:
         use_state: false           # no proprioception token
         context_len: 8             # window of 8 policy calls, as at extraction time
         img_size: 64               # frames are resized to 64x64 (16 patches); 128 costs 4x per frame
-        pool_grid: 2               # z_h, z_p = means of the 2 x 2 quadrants (4 x 96 = 384 dims; 1 = the paper's global mean): docs/quality.md
+        pool_grid: 2               # z_h, z_p = means of the 2 x 2 quadrants (4 x 96 = 384 dims; 1 = the paper's global mean): docs/results.md#predictor-and-latents
     rollout_steps: 2               # n of the autoregressive rollout loss
     lr: 3.0e-4                     # peak learning rate: lower than tiny.yaml's 1e-3, which first pushes a copy_last start away from copy
     start_lr: 3.0e-5               # learning rate at step 0 (linear warm-up to lr)

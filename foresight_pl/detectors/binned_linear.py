@@ -13,7 +13,7 @@ set at fit time by :meth:`set_success_statistics`). A linear read-out of x can o
 direction"; a failure often shows as *something unusual anywhere* (a cube left on the table wherever it
 fell, a bar lying in any direction), which moves x away from the successes of that stage in different
 directions from rollout to rollout. d_t turns that into a feature a linear read-out can weigh: the logit
-becomes a diagonal-Gaussian anomaly score of the stage plus the linear one (docs/quality.md, round 10).
+becomes a diagonal-Gaussian anomaly score of the stage plus the linear one (docs/results.md#opt-in-success_deviation).
 """
 
 from __future__ import annotations

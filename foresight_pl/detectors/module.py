@@ -93,7 +93,7 @@ class FailureDetectorModule(pl.LightningModule):
             training loss + (weight_decay / 2)·Σ‖W‖² over the weight matrices, the objective that Adam's
             coupled weight decay descends, solved towards its optimum instead of stopped early. For
             convex heads (binned_linear) that optimum is unique, so the fit no longer depends on which
-            epoch a small val split happens to favour (docs/quality.md, round 4). Needs every training
+            epoch a small val split happens to favour (docs/results.md#the-binned_linear-head). Needs every training
             episode in one batch (data.batch_size ≥ training episodes); one epoch = one L-BFGS step; ``lr`` is
             not used (the line search sets the step).
         lbfgs_iterations: L-BFGS iterations (closure evaluations bound ×1.25) per epoch.
@@ -101,7 +101,7 @@ class FailureDetectorModule(pl.LightningModule):
             s̃_t = a·s_t + (1 − a)·s̃_{t−1} (:mod:`foresight_pl.detectors.smoothing`), applied wherever scores
             come out (``score_episodes``, ``predict_step``, the bands, the online monitor); training and the
             val/auroc that selects the epoch are unchanged (they read the per-call score).
-            None (default) = the paper's raw per-call score; cpu_small uses 0.3 (docs/quality.md, round 5).
+            None (default) = the paper's raw per-call score; cpu_small uses 0.3 (docs/results.md#the-band).
     """
 
     def __init__(
@@ -320,7 +320,8 @@ class FailureDetectorModule(pl.LightningModule):
         logits = self(batch["x"], batch["mask"])
         loss = self.loss(logits, batch)
         # Selection reads the unsmoothed per-call score: a smoothed val/auroc peaked after the first L-BFGS step on
-        # every fold of the sim sets (an underfit head; docs/quality.md, round 5), so smoothing is post-processing.
+        # every fold of the sim sets (an underfit head; docs/results.md#score-smoothing), so smoothing is
+        # post-processing.
         metric.update(masked_max(torch.sigmoid(logits), batch["mask"]), batch["label"].long())
         bs = len(batch["label"])
         self.log(f"{prefix}/loss", loss, on_step=False, on_epoch=True, batch_size=bs, sync_dist=True)

@@ -96,7 +96,7 @@ class DetectorTrainingConfig:
     """Loss weight of each train-only episode (another task's rollout, `foresight data split --train-only-tasks`)
     relative to 1 for a rollout of the tested tasks; class weights count episodes by these weights. 1: pooled
     as they are; between 0 and 1: the other tasks inform the fit without outvoting the tested task's own
-    rollouts (docs/quality.md, round 9). No effect without train-only episodes."""
+    rollouts (docs/results.md#opt-in-other-tasks-rollouts-as-train-only-data). No effect without train-only episodes."""
     rollout_score: Literal["raw", "calibrated"] = "raw"
     """raw: scores s_t as the head gives them (paper); calibrated: z_t = (s_t − μ_t)/σ_t over the calibration
     successes at call t, bands transformed alike (alarms unchanged, ROC-AUC of max_t z_t); see

@@ -1,9 +1,9 @@
 """Choosing a method per fold without its test fold: the highest out-of-fold ROC-AUC.
 
-Which input is best depends on the task (docs/quality.md: the pooled frame on two sim tasks, z on the
-third), and picking the best row of results.md picks it on the test folds, which flatters it. A cross-fitted
-method (`detector.cross_fit: K`) scores every non-test rollout of a round with the one member that never
-trained, selected or calibrated on it; the ROC-AUC of that pool (`oof_auroc` on the band lines of
+Which input is best depends on the task (docs/results.md#out-of-fold-selection: the pooled frame on two sim
+tasks, z on the third), and picking the best row of results.md picks it on the test folds, which flatters
+it. A cross-fitted method (`detector.cross_fit: K`) scores every non-test rollout of a round with the one
+member that never trained, selected or calibrated on it; the ROC-AUC of that pool (`oof_auroc` on the band lines of
 scores.jsonl) ranks the methods of the round on data the test fold never entered. The "selected" row of
 the report is, per fold, the test result of the method ranked first there, with the operating α chosen over
 folds as for every other row.

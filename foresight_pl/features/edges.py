@@ -6,7 +6,7 @@ Its six distinct entries (rr, rg, rb, gg, gb, bb) are averaged over a grid × gr
 cell says how much colour changes inside it and *between which colours*: a red cube in a red bin changes
 brightness along one colour direction, a red cube in a green bin changes hue. Mean pooling (``pixels``)
 blurs both into one average colour; a linear read-out cannot recover the difference, a linear read-out of
-these second moments can (docs/quality.md, round 11).
+these second moments can (docs/results.md#frame-kinds-pixels-and-edges).
 """
 
 from __future__ import annotations

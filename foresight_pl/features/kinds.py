@@ -14,9 +14,9 @@ kinds) how to compute it from a call's frame; every kind is stored as float16 in
 
 A detector input is one kind, or several joined by "+" and concatenated per call: "hidden+pixels" feeds the
 detector [z_h(t), pooled pixels(t)] at every call, the world model's latent beside a cheap direct view of the
-frame (docs/quality.md, round 6: with a few hundred rollouts this reached BalAcc ≥ 0.85 on every sim task
-where z_h alone did not). Every part must be stored for every episode; nothing is padded or dropped to make
-lengths agree.
+frame (docs/results.md#frame-kinds-pixels-and-edges: with a few hundred rollouts this reached BalAcc ≥ 0.85 on
+every sim task where z_h alone did not). Every part must be stored for every episode; nothing is padded or
+dropped to make lengths agree.
 """
 
 from __future__ import annotations

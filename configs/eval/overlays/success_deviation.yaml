@@ -2,7 +2,7 @@
 # its stage beside the features (head_kwargs success_deviation; docs/detectors.md), with a 10x stronger L2 (the
 # read-out is twice as wide):
 #   foresight evaluate --config configs/eval/cpu_small.yaml --config configs/eval/overlays/success_deviation.yaml ...
-# Measured at 150 sim rollouts per task (docs/quality.md round 10), against cpu_small: ROC-AUC up on 13 of 15
+# Measured at 150 sim rollouts per task (docs/results.md#opt-in-success_deviation), against cpu_small: ROC-AUC up on 13 of 15
 # task x input cells (bins' best row 0.804 -> 0.843, upright's 0.912 -> 0.945) but stack's pooled frame, its best
 # input, fell 0.938 -> 0.825. So it is an option to compare on your folds, not the default; the report's
 # "Selected without the test fold" row and `foresight deploy --method auto` choose among the rows of one run.

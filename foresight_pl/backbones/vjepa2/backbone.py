@@ -122,7 +122,7 @@ class VJEPA2Backbone(Backbone):
         encode_batch_frames: encode at most this many frames at once (bounds memory for large models).
         pool_grid: pooled features (z_h, z_p) are the mean over all patches (1, the paper's) or the means of a
             pool_grid x pool_grid grid of patch cells, concatenated (width pool_grid² · D): a global mean
-            keeps what is in the image but not where, which small scenes need (docs/quality.md).
+            keeps what is in the image but not where, which small scenes need (docs/results.md#predictor-and-latents).
     """
 
     def __init__(
