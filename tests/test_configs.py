@@ -14,7 +14,7 @@ CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 # folder -> the verb that reads its files; demo/ files are overlays on the tiny config of their stage.
 VERBS = {"predictor": "fit", "detector": "fit", "extract": "extract", "eval": "evaluate"}
 DEMO_BASE = {"predictor": ("fit", "predictor/tiny.yaml"), "extract": ("extract", "extract/tiny.yaml"),
-             "eval": ("evaluate", "eval/tiny.yaml")}  # fmt: skip
+             "eval": ("evaluate", "eval/tiny.yaml"), "lewm_eval": ("evaluate", "eval/lewm_cpu.yaml")}  # fmt: skip
 
 
 def _argv(path: Path) -> list[str]:

@@ -13,6 +13,7 @@ from foresight_pl.evaluation.retrain import extract_config_for_round, fit_config
 
 ROOT = Path(__file__).resolve().parents[1]
 EVAL_CONFIGS = sorted((ROOT / "configs" / "eval").glob("*.yaml"))
+PAPER_STYLE = [p for p in EVAL_CONFIGS if p.stem != "lewm_cpu"]  # lewm_cpu: LeWM's rows, tested below
 
 
 def test_there_is_an_eval_config_per_benchmark():
@@ -20,7 +21,17 @@ def test_there_is_an_eval_config_per_benchmark():
     assert {"tiny", "libero_long", "maniskill_long", "behavior1k", "real_franka", "real_reactorx"} <= names
 
 
-@pytest.mark.parametrize("path", EVAL_CONFIGS, ids=lambda p: p.stem)
+def test_lewm_eval_config_reads_lewm_latents_beside_the_frame_and_surprise():
+    cfg = parse_eval_config(["--config", str(ROOT / "configs" / "eval" / "lewm_cpu.yaml")])
+    assert tuple(cfg.alphas) == PAPER_ALPHAS
+    kinds = {"predicted", "hidden", "pixels", "predicted+pixels"}
+    assert {(m.head, m.features) for m in cfg.methods} == {("binned_linear", k) for k in kinds}
+    assert all(cfg.method_detector(m).cross_fit == 5 for m in cfg.methods)  # as cpu_small's binned_linear rows
+    assert {b.name for b in cfg.baselines} == {"surprise", "logpzo"}  # surprise beside FAIL-Detect
+    assert (cfg.modulation, cfg.band_scheme, cfg.detector.rollout_score) == ("std", "jackknife", "calibrated")
+
+
+@pytest.mark.parametrize("path", PAPER_STYLE, ids=lambda p: p.stem)
 def test_shipped_eval_configs_parse(path):
     cfg = parse_eval_config(["--config", str(path)])
     assert tuple(cfg.alphas) == PAPER_ALPHAS

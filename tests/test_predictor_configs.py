@@ -38,7 +38,14 @@ def _parse(path: Path, capsys) -> dict:
 
 def test_every_config_is_tested():
     # paper_base.yaml: the recipe the five PAPER configs share (`base: paper_base.yaml`)
-    assert {p.stem for p in CONFIGS.glob("*.yaml")} == set(PAPER) | {"tiny", "auto", "cpu_small", "paper_base"}
+    # lewm_cpu.yaml: the LeWM backbone's CPU recipe, fitted and extracted by tests/test_lewm_pipeline.py
+    assert {p.stem for p in CONFIGS.glob("*.yaml")} == set(PAPER) | {
+        "tiny",
+        "auto",
+        "cpu_small",
+        "paper_base",
+        "lewm_cpu",
+    }
 
 
 def test_cpu_small_config_starts_from_copy_last(capsys):

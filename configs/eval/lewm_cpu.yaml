@@ -16,19 +16,19 @@ band_scheme: jackknife              # every calib success gives μ_t, σ_t and a
 methods:                            # binned_linear rows of configs/eval/cpu_small.yaml (same head, same detector keys)
   - head: binned_linear             # LeWM z_p
     features: predicted
-    head_args: {num_bins: 8}
+    head_kwargs: {num_bins: 8}
     detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, cross_fit: 5, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
   - head: binned_linear             # LeWM z_h
     features: hidden
-    head_args: {num_bins: 8}
+    head_kwargs: {num_bins: 8}
     detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, cross_fit: 5, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
   - head: binned_linear             # the 8 x 8 pooled frame alone: the reference input
     features: pixels
-    head_args: {num_bins: 8}
+    head_kwargs: {num_bins: 8}
     detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, cross_fit: 5, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
   - head: binned_linear             # LeWM z_p beside the pooled frame (the CLS latent keeps what, the frame keeps where)
     features: predicted+pixels
-    head_args: {num_bins: 8}
+    head_kwargs: {num_bins: 8}
     detector: {batch_size: 4096, weight_decay: 1.0e-4, patience: 8, refit_on_val: true, cross_fit: 5, module_args: {optimizer: lbfgs, score_smoothing: 0.3}}
 baselines:                          # beside the heads, same splits and band settings (docs/baselines.md)
   # surprise: LeWM's own error e_t = mean_d (z_p(t−1) − z_h(t))², by its departure from the calib successes' per-call

@@ -36,7 +36,7 @@ model:
   class_path: foresight_pl.predictor.module.ACPredictorModule
   init_args:
     backbone:
-      class_path: lewm             # foresight_pl.backbones.lewm.backbone.LeWMBackbone (entry point)
+      class_path: foresight_pl.backbones.lewm.backbone.LeWMBackbone   # the entry-point name `lewm` works too
       init_args:
         preset: cpu                # 64 px, patch 8 (64 patches), width 96, 4 ViT layers (3 heads), predictor 3 layers (4 x 24)
         action_dim: 4              # YOUR data's action width; checked against index.json
