@@ -52,13 +52,25 @@ def stages(target: Path) -> list[Path]:
     return sorted(target.parent.glob(f".{target.name}{TMP_TAG}*"))
 
 
+def _default_sigint() -> None:
+    """In the child before exec: SIGINT back to its default, so Python installs its KeyboardInterrupt handler
+    (a pytest-xdist worker ignores SIGINT, and an ignored signal stays ignored across exec)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def interrupted(argv_for, olds: dict[tuple[str, str], Path], started: str) -> None:
     """Run the console script `argv_for(key, old)` for every (command, signal) key at once, each on its own copy
     of the old output, and send the signal once its temp directory holds `started`: each copy is byte-identical
     afterwards; a SIGINTed run removed its temp directory, a SIGKILLed one left it beside."""
     before = {k: digest(p) for k, p in olds.items()}
     procs = {
-        k: subprocess.Popen([EXE, *argv_for(k, p)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        k: subprocess.Popen(
+            [EXE, *argv_for(k, p)],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+            preexec_fn=_default_sigint,
+        )
         for k, p in olds.items()
     }
     waiting, deadline = set(procs), time.monotonic() + 240
@@ -295,7 +307,7 @@ def test_hdf5_labels_are_never_guessed(tmp_path, capsys, change, expect):
 
 def test_label_words_and_booleans_map_to_the_documented_labels():
     """1 = failure, 0 = success; true/false read as "succeeded?" (docs/data.md)."""
-    from foresight_pl.data.convert_common import parse_label, success_flag
+    from foresight_pl.data.convert.common import parse_label, success_flag
 
     assert [parse_label(v, "x") for v in (True, False, 0, 1)] == [0, 1, 0, 1]
     words = ["true", "FALSE", "success", "failure", "ok", "fail", " 0 ", "1"]
