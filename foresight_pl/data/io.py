@@ -20,3 +20,11 @@ def write_json_atomic(path: str | os.PathLike, obj: Any, *, indent: int | None =
     tmp.write_text(text)
     os.replace(tmp, path)
     return path
+
+
+def index_format(index: str | os.PathLike) -> str | None:
+    """The `format` an index.json declares ("unreadable" when it is not a JSON object; None when it names none)."""
+    try:
+        return json.loads(Path(index).read_text()).get("format")
+    except (ValueError, AttributeError, UnicodeDecodeError):
+        return "unreadable"

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from foresight_pl.data.images import decode_image, encode_image
+from foresight_pl.data.io import index_format
 from foresight_pl.data.remote import is_url, join
 from foresight_pl.data.schema import (
     IMAGE_FORMATS,
@@ -161,10 +162,7 @@ def _old_data_set(out: Path) -> list[Path]:
         raise DataError(f"{out}: expected a directory for the shards, found a file")
     index = out / INDEX_FILE
     if index.is_file():
-        try:
-            fmt = json.loads(index.read_text()).get("format")
-        except (ValueError, AttributeError, UnicodeDecodeError):
-            fmt = "unreadable"
+        fmt = index_format(index)
         if fmt != INDEX_FORMAT:
             raise DataError(
                 f"{out}: holds another kind of data set (index.json format {fmt!r}, expected {INDEX_FORMAT!r}); "

@@ -24,6 +24,7 @@ from torch.utils.data import DataLoader, IterableDataset
 
 from foresight_pl.backbones.base import Backbone, check_states
 from foresight_pl.backbones.checkpoints import read_checkpoint
+from foresight_pl.data.io import index_format
 from foresight_pl.data.shards import check_shard_files, iter_episodes, read_index
 from foresight_pl.data.splits import Splits
 from foresight_pl.errors import CheckpointError, ConfigError, DataError, ForesightError
@@ -353,10 +354,7 @@ def check_feature_dir(out_dir: str | Path) -> None:
     index = Path(out_dir) / "index.json"
     if not index.is_file():
         return
-    try:
-        fmt = json.loads(index.read_text()).get("format")
-    except (ValueError, AttributeError, UnicodeDecodeError):
-        fmt = "unreadable"
+    fmt = index_format(index)
     if fmt != FEATURE_INDEX_FORMAT:
         raise DataError(
             f"{out_dir}: holds another kind of data set (index.json format {fmt!r}, expected "
